@@ -1,0 +1,23 @@
+"""The store: the database, the blob store and the transactional operations every FoldLoop
+process shares. Plain SQLAlchemy, no Flask: the worker and the learner have no web app."""
+
+from store.blobs import BlobStore, open_blob_store
+from store.config import Settings, load_settings
+from store.db import Database, open_database
+
+__all__ = ["BlobStore", "Database", "Settings", "load_settings", "open_blob_store", "open_database", "init_app"]
+
+
+def init_app(app: object) -> None:
+    """Attach this process's database and blob store to a web app as
+    ``app.extensions["foldloop.store"] = (Database, BlobStore)``, honouring ``DATABASE_URL``
+    and ``BLOB_DIR`` in the app's config (tests set them). Duck-typed: the store never imports
+    Flask."""
+    config = getattr(app, "config")
+    settings = load_settings(
+        **{key: config[name] for key, name in (("database_url", "DATABASE_URL"), ("blob_dir", "BLOB_DIR")) if name in config}
+    )
+    getattr(app, "extensions")["foldloop.store"] = (
+        Database(settings.resolved_database_url()),
+        open_blob_store(settings),
+    )

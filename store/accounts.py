@@ -1,0 +1,142 @@
+"""Users and API tokens. Passwords are hashed on the model; tokens are shown once and stored
+as their sha256, so a leaked database does not leak working credentials."""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import re
+import secrets
+
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
+
+from store import audit
+from store.db import Database
+from store.enums import Role
+from store.errors import Conflict, InvalidInput, NotFound
+from store.models import ApiToken, User, utcnow
+
+_USERNAME = re.compile(r"^[A-Za-z0-9_.-]{2,64}$")
+TOKEN_PREFIX = "fl_"
+_LAST_USED_RESOLUTION = dt.timedelta(minutes=1)
+
+
+def _role(role: Role | str) -> Role:
+    try:
+        return Role(role)
+    except ValueError:
+        raise InvalidInput(f"unknown role {role!r}; choose one of {', '.join(r.value for r in Role)}") from None
+
+
+def create_user(db: Database, username: str, password: str, role: Role | str, *, actor: str = "cli") -> User:
+    if not _USERNAME.match(username):
+        raise InvalidInput("a username is 2-64 letters, digits, '.', '_' or '-'")
+    user = User(username=username, role=_role(role), active=True)
+    try:
+        user.set_password(password)
+    except ValueError as error:
+        raise InvalidInput(str(error)) from None
+    try:
+        with db.transaction() as session:
+            session.add(user)
+            session.flush()
+            audit.record(session, actor, "user.create", "user", user.id, role=user.role.value)
+    except IntegrityError:
+        raise Conflict(f"user {username!r} already exists") from None
+    return user
+
+
+def get_user(db: Database, username: str) -> User:
+    with db.session() as session:
+        user = session.scalar(select(User).where(User.username == username))
+    if user is None:
+        raise NotFound(f"no user {username!r}")
+    return user
+
+
+def list_users(db: Database) -> list[User]:
+    with db.session() as session:
+        return list(session.scalars(select(User).order_by(User.username)))
+
+
+def authenticate(db: Database, username: str, password: str) -> User | None:
+    """The active user with these credentials, or None (the caller says nothing more, so a
+    wrong name and a wrong password look the same)."""
+    with db.session() as session:
+        user = session.scalar(select(User).where(User.username == username))
+    if user is None or not user.active or not user.check_password(password):
+        return None
+    return user
+
+
+def set_password(db: Database, username: str, password: str, *, actor: str = "cli") -> None:
+    with db.transaction() as session:
+        user = session.scalar(select(User).where(User.username == username))
+        if user is None:
+            raise NotFound(f"no user {username!r}")
+        try:
+            user.set_password(password)
+        except ValueError as error:
+            raise InvalidInput(str(error)) from None
+        audit.record(session, actor, "user.set_password", "user", user.id)
+
+
+def set_active(db: Database, username: str, active: bool, *, actor: str = "cli") -> None:
+    with db.transaction() as session:
+        user = session.scalar(select(User).where(User.username == username))
+        if user is None:
+            raise NotFound(f"no user {username!r}")
+        user.active = active
+        audit.record(session, actor, "user.enable" if active else "user.disable", "user", user.id)
+
+
+def _token_hash(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def create_token(db: Database, username: str, name: str, *, actor: str = "cli") -> tuple[ApiToken, str]:
+    """A new token for ``username``; returns the row and the plaintext, which is never stored."""
+    if not name.strip():
+        raise InvalidInput("a token needs a name (what it is for)")
+    plaintext = TOKEN_PREFIX + secrets.token_urlsafe(32)
+    with db.transaction() as session:
+        user = session.scalar(select(User).where(User.username == username))
+        if user is None:
+            raise NotFound(f"no user {username!r}")
+        token = ApiToken(user_id=user.id, name=name, prefix=plaintext[:10], token_hash=_token_hash(plaintext))
+        session.add(token)
+        session.flush()
+        audit.record(session, actor, "token.create", "api_token", token.id, user=username, name=name)
+        token.user = user
+    return token, plaintext
+
+
+def list_tokens(db: Database) -> list[ApiToken]:
+    with db.session() as session:
+        return list(session.scalars(select(ApiToken).order_by(ApiToken.id)))
+
+
+def revoke_token(db: Database, token_id: int, *, actor: str = "cli") -> None:
+    with db.transaction() as session:
+        token = session.get(ApiToken, token_id)
+        if token is None:
+            raise NotFound(f"no token {token_id}")
+        if token.revoked_at is not None:
+            raise Conflict(f"token {token_id} is already revoked")
+        token.revoked_at = utcnow()
+        audit.record(session, actor, "token.revoke", "api_token", token_id)
+
+
+def user_for_token(db: Database, plaintext: str) -> User | None:
+    """The active user a bearer token belongs to, or None for an unknown or revoked token.
+    ``last_used_at`` is refreshed at most once a minute, so API reads stay reads."""
+    with db.session() as session:
+        token = session.scalar(select(ApiToken).where(ApiToken.token_hash == _token_hash(plaintext)))
+    if token is None or token.revoked_at is not None or not token.user.active:
+        return None
+    now = utcnow()
+    if token.last_used_at is None or now - token.last_used_at > _LAST_USED_RESOLUTION:
+        with db.transaction() as session:
+            session.execute(update(ApiToken).where(ApiToken.id == token.id).values(last_used_at=now))
+    return token.user

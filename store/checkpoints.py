@@ -1,0 +1,147 @@
+"""Checkpoints: candidates the learner adds, and the one current per garment category.
+
+``current_checkpoints`` has the category as its primary key, so "exactly one current
+checkpoint per category" holds in the database itself; publishing and rolling back only move
+that pointer, in the same transaction as the status change and its audit event.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from store import audit
+from store.blobs import BlobStore
+from store.db import Database
+from store.enums import CheckpointStatus, GarmentCategory
+from store.errors import Conflict, NotFound
+from store.models import Checkpoint, CurrentCheckpoint, utcnow
+
+log = logging.getLogger(__name__)
+
+
+def add_checkpoint(
+    db: Database,
+    blobs: BlobStore,
+    data: bytes,
+    *,
+    category: GarmentCategory,
+    config_name: str,
+    parent_version: int | None = None,
+    training_summary: dict[str, Any] | None = None,
+    validation_metrics: dict[str, Any] | None = None,
+) -> Checkpoint:
+    """Store the checkpoint bytes (blob first), then a candidate row with the next version."""
+    digest = blobs.put_bytes(data)
+    for _attempt in range(5):
+        try:
+            with db.transaction() as session:
+                version = (session.scalar(select(func.max(Checkpoint.version))) or 0) + 1
+                checkpoint = Checkpoint(
+                    version=version,
+                    category=category,
+                    parent_version=parent_version,
+                    blob_hash=digest,
+                    blob_size=len(data),
+                    config_name=config_name,
+                    training_summary=training_summary or {},
+                    validation_metrics=validation_metrics or {},
+                )
+                session.add(checkpoint)
+                session.flush()
+                log.info("checkpoint v%d added (%s, %d bytes)", version, category.value, len(data))
+                return checkpoint
+        except IntegrityError:
+            continue  # another learner took this version number at the same moment
+    raise Conflict("could not allocate a checkpoint version; too many concurrent writers")
+
+
+def _get(session: Session, version: int) -> Checkpoint:
+    checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version).with_for_update())
+    if checkpoint is None:
+        raise NotFound(f"no checkpoint version {version}")
+    return checkpoint
+
+
+def _point_at(session: Session, checkpoint: Checkpoint) -> int | None:
+    """Make ``checkpoint`` current for its category; the version it replaces, if any."""
+    pointer = session.get(CurrentCheckpoint, checkpoint.category, with_for_update=True)
+    previous = pointer.checkpoint.version if pointer is not None else None
+    if pointer is None:
+        session.add(CurrentCheckpoint(category=checkpoint.category, checkpoint_id=checkpoint.id))
+    else:
+        pointer.checkpoint_id = checkpoint.id
+        pointer.since = utcnow()
+    return previous
+
+
+def publish_checkpoint(db: Database, version: int, *, actor: str, user_id: int | None = None) -> Checkpoint:
+    """Publish a candidate and make it current; workers load it at their next episode."""
+    with db.transaction() as session:
+        checkpoint = _get(session, version)
+        if checkpoint.status is not CheckpointStatus.candidate:
+            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}, not a candidate")
+        checkpoint.status = CheckpointStatus.published
+        checkpoint.published_at = utcnow()
+        previous = _point_at(session, checkpoint)
+        audit.record(session, actor, "checkpoint.publish", "checkpoint", version, user_id=user_id,
+                     category=checkpoint.category.value, replaces=previous)
+        log.info("checkpoint v%d published for %s (was v%s)", version, checkpoint.category.value, previous)
+        return checkpoint
+
+
+def reject_checkpoint(db: Database, version: int, *, actor: str, reason: str, user_id: int | None = None) -> Checkpoint:
+    with db.transaction() as session:
+        checkpoint = _get(session, version)
+        if checkpoint.status is not CheckpointStatus.candidate:
+            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}, not a candidate")
+        checkpoint.status = CheckpointStatus.rejected
+        audit.record(session, actor, "checkpoint.reject", "checkpoint", version, user_id=user_id, reason=reason)
+        return checkpoint
+
+
+def rollback(db: Database, version: int, *, actor: str, user_id: int | None = None) -> Checkpoint:
+    """Make an earlier published checkpoint current again (also serves to promote one)."""
+    with db.transaction() as session:
+        checkpoint = _get(session, version)
+        if checkpoint.status is not CheckpointStatus.published:
+            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}; only published ones can be current")
+        previous = _point_at(session, checkpoint)
+        if previous == version:
+            raise Conflict(f"checkpoint v{version} is already current for {checkpoint.category.value}")
+        audit.record(session, actor, "checkpoint.rollback", "checkpoint", version, user_id=user_id,
+                     category=checkpoint.category.value, replaces=previous)
+        log.info("checkpoint v%d made current again for %s (was v%s)", version, checkpoint.category.value, previous)
+        return checkpoint
+
+
+def retire_checkpoint(db: Database, version: int, *, actor: str, user_id: int | None = None) -> Checkpoint:
+    """Take a published checkpoint out of service; the current one cannot be retired."""
+    with db.transaction() as session:
+        checkpoint = _get(session, version)
+        if checkpoint.status is not CheckpointStatus.published:
+            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}, not published")
+        pointer = session.get(CurrentCheckpoint, checkpoint.category)
+        if pointer is not None and pointer.checkpoint_id == checkpoint.id:
+            raise Conflict(f"checkpoint v{version} is current; roll back to another one first")
+        checkpoint.status = CheckpointStatus.retired
+        audit.record(session, actor, "checkpoint.retire", "checkpoint", version, user_id=user_id)
+        return checkpoint
+
+
+def current_checkpoint(db: Database, category: GarmentCategory) -> Checkpoint | None:
+    with db.session() as session:
+        pointer = session.get(CurrentCheckpoint, category)
+        return None if pointer is None else pointer.checkpoint
+
+
+def load_checkpoint_bytes(db: Database, blobs: BlobStore, version: int) -> bytes:
+    with db.session() as session:
+        checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
+        if checkpoint is None:
+            raise NotFound(f"no checkpoint version {version}")
+        return blobs.get_bytes(checkpoint.blob_hash)

@@ -1,0 +1,365 @@
+"""Handing samples to annotators and taking their answers: the concurrency core of annotation.
+
+A sample has room for ``annotations_needed`` answers. Room is taken by a live lease and kept
+by the annotation that closes it, so ``annotations_done + leases_live < annotations_needed``
+says whether someone else may have it. Gold samples are exams: every annotator gets each
+once, so only the per-annotator rule applies to them.
+
+Leasing is one guarded UPDATE on the sample row. On PostgreSQL its subquery takes the row with
+``FOR UPDATE SKIP LOCKED`` (concurrent annotators pass over each other's rows instead of
+queueing) and the guard is re-checked on the row it locked; on SQLite ``BEGIN IMMEDIATE``
+serialises writers, so the same statement is atomic there too.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import logging
+import random
+import secrets
+from collections import Counter
+from dataclasses import dataclass
+from typing import Literal
+
+from sqlalchemy import exists, func, or_, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from store.db import Database
+from store.enums import LeaseStatus
+from store.errors import LeaseError, NotFound
+from store.models import Annotation, Lease, Sample, utcnow
+from store.payloads import AnnotationPayload, parse_annotation
+
+log = logging.getLogger(__name__)
+
+QueueOrder = Literal["newest", "uncertain", "random"]
+QUEUE_ORDERS: tuple[QueueOrder, ...] = ("newest", "uncertain", "random")
+DEFAULT_LEASE_SECONDS = 300
+
+
+@dataclass(frozen=True)
+class LeaseGrant:
+    """What an annotator holds: the token is shown once and only its hash is stored."""
+
+    token: str
+    lease_id: int
+    sample_id: int
+    expires_at: dt.datetime
+
+
+def hash_token(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def _order_by(order: QueueOrder) -> tuple:
+    if order == "newest":
+        return (Sample.created_at.desc(), Sample.id.desc())
+    if order == "uncertain":
+        return (Sample.uncertainty.desc(), Sample.id.desc())
+    if order == "random":
+        return (func.random(),)
+    raise ValueError(f"unknown queue order {order!r}; choose one of {', '.join(QUEUE_ORDERS)}")
+
+
+def _has_room():
+    return Sample.annotations_done + Sample.leases_live < Sample.annotations_needed
+
+
+def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) -> int | None:
+    """Reserve room on the first eligible sample; return its id or None when there is none."""
+    candidate = (
+        select(Sample.id)
+        .where(
+            Sample.is_gold.is_(gold),
+            Sample.is_gold if gold else _has_room(),
+            ~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id),
+            ~exists().where(
+                Lease.sample_id == Sample.id, Lease.user_id == user_id, Lease.status == LeaseStatus.live
+            ),
+        )
+        .order_by(*_order_by(order))
+        .limit(1)
+        .with_for_update(skip_locked=True)
+        .scalar_subquery()
+    )
+    statement = (
+        update(Sample)
+        .where(Sample.id == candidate, or_(Sample.is_gold, _has_room()))
+        .values(leases_live=Sample.leases_live + 1)
+        .returning(Sample.id)
+    )
+    return session.execute(statement).scalar_one_or_none()
+
+
+def lease_next_sample(
+    db: Database,
+    user_id: int,
+    *,
+    order: QueueOrder = "newest",
+    gold_rate: float = 0.0,
+    lease_seconds: int = DEFAULT_LEASE_SECONDS,
+    rng: random.Random | None = None,
+    now: dt.datetime | None = None,
+) -> LeaseGrant | None:
+    """Lease the next sample this annotator may answer, or None when the queue is empty for
+    them. With probability ``gold_rate`` a gold sample they have not answered comes first."""
+    if not 0.0 <= gold_rate <= 1.0:
+        raise ValueError(f"gold_rate must be within [0, 1], got {gold_rate}")
+    if lease_seconds <= 0:
+        raise ValueError(f"lease_seconds must be positive, got {lease_seconds}")
+    _order_by(order)  # validate before touching the database
+    now = now or utcnow()
+    expire_leases(db, now=now)
+    want_gold = gold_rate > 0 and (rng or random).random() < gold_rate
+    for attempt in range(3):
+        try:
+            with db.transaction() as session:
+                sample_id = None
+                if want_gold:
+                    sample_id = _take_one(session, user_id, gold=True, order=order)
+                if sample_id is None:
+                    sample_id = _take_one(session, user_id, gold=False, order=order)
+                if sample_id is None:
+                    return None
+                token = secrets.token_urlsafe(32)
+                lease = Lease(
+                    sample_id=sample_id,
+                    user_id=user_id,
+                    token_hash=hash_token(token),
+                    created_at=now,
+                    expires_at=now + dt.timedelta(seconds=lease_seconds),
+                )
+                session.add(lease)
+                session.flush()
+                log.info("leased sample %d to user %d (lease %d)", sample_id, user_id, lease.id)
+                return LeaseGrant(token, lease.id, sample_id, lease.expires_at)
+        except IntegrityError:
+            # the same annotator raced themselves (two tabs) onto one sample: try again
+            log.debug("lease race for user %d, attempt %d", user_id, attempt)
+    return None
+
+
+def expire_leases(db: Database, *, now: dt.datetime | None = None) -> int:
+    """Return the room of every lease past its expiry to the pool; the number released.
+    Rows are locked in id order with SKIP LOCKED so concurrent callers never deadlock."""
+    now = now or utcnow()
+    with db.transaction() as session:
+        expired = session.execute(
+            select(Lease.id, Lease.sample_id)
+            .where(Lease.status == LeaseStatus.live, Lease.expires_at <= now)
+            .order_by(Lease.id)
+            .with_for_update(skip_locked=True)
+        ).all()
+        if not expired:
+            return 0
+        session.execute(
+            update(Lease)
+            .where(Lease.id.in_([lease_id for lease_id, _ in expired]))
+            .values(status=LeaseStatus.released, closed_at=now)
+        )
+        _give_back_room(session, Counter(sample_id for _, sample_id in expired))
+        log.info("expired %d leases", len(expired))
+        return len(expired)
+
+
+def _give_back_room(session: Session, per_sample: Counter[int]) -> None:
+    for sample_id in sorted(per_sample):
+        session.execute(
+            update(Sample)
+            .where(Sample.id == sample_id)
+            .values(leases_live=Sample.leases_live - per_sample[sample_id])
+        )
+
+
+def _close_live_lease(
+    session: Session, token: str, user_id: int, status: LeaseStatus, now: dt.datetime
+) -> tuple[int, int] | None:
+    """Close the caller's live, unexpired lease; (lease id, sample id) or None."""
+    row = session.execute(
+        update(Lease)
+        .where(
+            Lease.token_hash == hash_token(token),
+            Lease.user_id == user_id,
+            Lease.status == LeaseStatus.live,
+            Lease.expires_at > now,
+        )
+        .values(status=status, closed_at=now)
+        .returning(Lease.id, Lease.sample_id)
+    ).first()
+    return None if row is None else (row[0], row[1])
+
+
+def _lease_problem(session: Session, token: str, user_id: int, now: dt.datetime) -> LeaseError:
+    """Say why a token could not be used, in words a client can act on."""
+    lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+    if lease is None:
+        return LeaseError("unknown lease token")
+    if lease.user_id != user_id:
+        return LeaseError("this lease belongs to another annotator")
+    if lease.status is not LeaseStatus.live:
+        return LeaseError(f"this lease is already {lease.status.value}")
+    return LeaseError(f"this lease expired at {lease.expires_at.isoformat()}; lease a new sample")
+
+
+def renew_lease(
+    db: Database,
+    token: str,
+    user_id: int,
+    *,
+    lease_seconds: int = DEFAULT_LEASE_SECONDS,
+    now: dt.datetime | None = None,
+) -> dt.datetime:
+    """Extend a live lease (the page's heartbeat); the new expiry."""
+    now = now or utcnow()
+    expires_at = now + dt.timedelta(seconds=lease_seconds)
+    with db.transaction() as session:
+        renewed = session.execute(
+            update(Lease)
+            .where(
+                Lease.token_hash == hash_token(token),
+                Lease.user_id == user_id,
+                Lease.status == LeaseStatus.live,
+                Lease.expires_at > now,
+            )
+            .values(expires_at=expires_at)
+            .returning(Lease.id)
+        ).first()
+        if renewed is None:
+            raise _lease_problem(session, token, user_id, now)
+    return expires_at
+
+
+def release_lease(db: Database, token: str, user_id: int, *, now: dt.datetime | None = None) -> int:
+    """Give a sample back unanswered (skip, or the page closed); the sample's id."""
+    now = now or utcnow()
+    with db.transaction() as session:
+        closed = _close_live_lease(session, token, user_id, LeaseStatus.released, now)
+        if closed is None:
+            raise _lease_problem(session, token, user_id, now)
+        _give_back_room(session, Counter([closed[1]]))
+        log.info("released lease %d of sample %d", *closed)
+        return closed[1]
+
+
+def submit_annotation(
+    db: Database,
+    token: str,
+    user_id: int,
+    payload: AnnotationPayload | dict,
+    idempotency_key: str,
+    *,
+    now: dt.datetime | None = None,
+) -> Annotation:
+    """Record the answer for a leased sample and close the lease, in one transaction.
+
+    The same idempotency key again returns the first annotation and writes nothing, so a
+    double click or a retried request is harmless. A stale, closed or foreign token is
+    refused with ``LeaseError``; an answer that names candidates the sample does not have is
+    refused with ``InvalidInput``; in both cases nothing is written."""
+    answer = parse_annotation(payload)
+    if not 0 < len(idempotency_key) <= 128:
+        raise ValueError("an idempotency key of 1 to 128 characters is required")
+    now = now or utcnow()
+    with db.transaction() as session:
+        earlier = _by_key(session, user_id, idempotency_key)
+        if earlier is not None:
+            return earlier
+        closed = _close_live_lease(session, token, user_id, LeaseStatus.submitted, now)
+        if closed is None:
+            earlier = _by_key(session, user_id, idempotency_key)  # a concurrent retry won
+            if earlier is not None:
+                return earlier
+            raise _lease_problem(session, token, user_id, now)
+        lease_id, sample_id = closed
+        sample = session.get(Sample, sample_id)
+        assert sample is not None  # the lease's foreign key guarantees it
+        check_against_sample(answer, sample)
+        annotation = _new_annotation(answer, sample_id, user_id, idempotency_key, now, lease_id=lease_id)
+        session.add(annotation)
+        session.execute(
+            update(Sample)
+            .where(Sample.id == sample_id)
+            .values(
+                leases_live=Sample.leases_live - 1,
+                annotations_done=Sample.annotations_done + 1,
+            )
+        )
+        session.flush()
+        log.info("annotation %d on sample %d by user %d", annotation.id, sample_id, user_id)
+        return annotation
+
+
+def amend_annotation(
+    db: Database,
+    annotation_id: int,
+    user_id: int,
+    payload: AnnotationPayload | dict,
+    idempotency_key: str,
+    *,
+    now: dt.datetime | None = None,
+) -> Annotation:
+    """Correct one's own earlier answer: a new row that supersedes it (annotations are
+    append-only), without a lease and without taking more room on the sample."""
+    answer = parse_annotation(payload)
+    now = now or utcnow()
+    with db.transaction() as session:
+        earlier = _by_key(session, user_id, idempotency_key)
+        if earlier is not None:
+            return earlier
+        original = session.get(Annotation, annotation_id)
+        if original is None or original.user_id != user_id:
+            raise NotFound(f"you have no annotation {annotation_id}")
+        sample = session.get(Sample, original.sample_id)
+        assert sample is not None
+        check_against_sample(answer, sample)
+        annotation = _new_annotation(answer, sample.id, user_id, idempotency_key, now)
+        annotation.supersedes_id = original.id
+        session.add(annotation)
+        session.flush()
+        return annotation
+
+
+def check_against_sample(answer: AnnotationPayload, sample: Sample) -> None:
+    """Refuse comparisons that name fling candidates the sample's prediction does not have."""
+    from store.errors import InvalidInput
+
+    highest = answer.max_candidate_index()
+    if highest < 0:
+        return
+    candidates = (sample.prediction or {}).get("candidates_xyz") or []
+    if highest >= len(candidates):
+        raise InvalidInput(
+            f"comparison names candidate {highest} but sample {sample.id} has {len(candidates)}"
+        )
+
+
+def _by_key(session: Session, user_id: int, key: str) -> Annotation | None:
+    return session.scalar(
+        select(Annotation).where(Annotation.user_id == user_id, Annotation.idempotency_key == key)
+    )
+
+
+def _new_annotation(
+    answer: AnnotationPayload,
+    sample_id: int,
+    user_id: int,
+    key: str,
+    now: dt.datetime,
+    *,
+    lease_id: int | None = None,
+) -> Annotation:
+    return Annotation(
+        sample_id=sample_id,
+        user_id=user_id,
+        lease_id=lease_id,
+        action=answer.action,
+        invalid_reason=answer.invalid_reason,
+        action_points=[list(point) for point in answer.action_points],
+        comparisons=[comparison.model_dump(mode="json") for comparison in answer.comparisons],
+        best_vs_all=answer.best_vs_all,
+        seconds_spent=answer.seconds_spent,
+        idempotency_key=key,
+        created_at=now,
+    )

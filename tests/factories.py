@@ -1,0 +1,158 @@
+"""Realistic store contents for tests of the web app, the export and the learner: accounts, a
+round with episodes, and samples whose arrays and prediction look like a worker's.
+
+The garment is a flat T-shirt-shaped cloud on the table (world frame, metres, z up) seen by an
+overhead camera; the prediction has K fling candidates on the cloud and K×K scores, in the
+shape of ``Prediction.to_dict()``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from store.accounts import create_user
+from store.blobs import BlobStore
+from store.db import Database
+from store.enums import ActionType, Backend, GarmentCategory, Role, Split
+from store.models import Garment, Sample, User
+from store.rounds import claim_next_episode, start_round
+from store.samples import SampleFields, log_sample
+
+PASSWORD = "correct-horse-battery"
+IMAGE_SHAPE = (480, 640)
+CAMERA_HEIGHT = 1.2
+FOCAL = 600.0
+
+
+@dataclass
+class Accounts:
+    admin: User
+    operator: User
+    annotators: list[User]
+
+
+def make_accounts(db: Database, annotators: int = 2) -> Accounts:
+    return Accounts(
+        admin=create_user(db, "admin", PASSWORD, Role.admin),
+        operator=create_user(db, "operator", PASSWORD, Role.operator),
+        annotators=[create_user(db, f"annotator{i}", PASSWORD, Role.annotator) for i in range(annotators)],
+    )
+
+
+def make_garment(db: Database, name: str = "ls-train-000", category: GarmentCategory = GarmentCategory.long_sleeve) -> Garment:
+    with db.transaction() as session:
+        garment = Garment(name=name, category=category, split=Split.train, width_m=0.7, length_m=0.75,
+                          material="cotton")
+        session.add(garment)
+    return garment
+
+
+def tshirt_cloud(rng: np.random.Generator, n: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) float32 world points of a flat shirt at the table centre and (n, 3) uint8 colours."""
+    body = np.column_stack([rng.uniform(-0.25, 0.25, n), rng.uniform(-0.35, 0.30, n)])
+    sleeve = rng.random(n) < 0.3
+    side = np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    body[sleeve, 0] = side[sleeve] * rng.uniform(0.25, 0.55, sleeve.sum())
+    body[sleeve, 1] = rng.uniform(0.10, 0.30, sleeve.sum())
+    xyz = np.column_stack([body, rng.uniform(0.0, 0.01, n)]).astype(np.float32)
+    rgb = np.clip(np.array([40, 90, 200]) + rng.normal(0, 12, (n, 3)), 0, 255).astype(np.uint8)
+    return xyz, rgb
+
+
+def camera() -> dict:
+    intrinsics = [[FOCAL, 0.0, IMAGE_SHAPE[1] / 2], [0.0, FOCAL, IMAGE_SHAPE[0] / 2], [0.0, 0.0, 1.0]]
+    # camera looks straight down from CAMERA_HEIGHT: x right, y down (world -y), z into the table
+    extrinsics = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, CAMERA_HEIGHT], [0.0, 0.0, 0.0, 1.0]]
+    return {"intrinsics": intrinsics, "extrinsics": extrinsics, "width": IMAGE_SHAPE[1], "height": IMAGE_SHAPE[0]}
+
+
+def render(xyz: np.ndarray, rgb: np.ndarray) -> dict[str, np.ndarray]:
+    """Top-down RGB, depth (metres, float32) and mask images of the cloud."""
+    height, width = IMAGE_SHAPE
+    u = np.clip((xyz[:, 0] * FOCAL / CAMERA_HEIGHT + width / 2).astype(int), 0, width - 1)
+    v = np.clip((-xyz[:, 1] * FOCAL / CAMERA_HEIGHT + height / 2).astype(int), 0, height - 1)
+    image = np.full((height, width, 3), 200, np.uint8)
+    depth = np.full((height, width), CAMERA_HEIGHT, np.float32)
+    mask = np.zeros((height, width), bool)
+    image[v, u] = rgb
+    depth[v, u] = CAMERA_HEIGHT - xyz[:, 2]
+    mask[v, u] = True
+    return {"image": image, "depth": depth, "mask": mask}
+
+
+def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
+    """A fling prediction with K candidates on the cloud and K×K scores (diagonal masked)."""
+    candidates = xyz[rng.choice(len(xyz), k, replace=False)]
+    r_c = rng.normal(0, 1, (k, k)).astype(np.float32)
+    r_a = rng.normal(0, 1, (k, k)).astype(np.float32)
+    r_c, r_a = (r_c + r_c.T) / 2, (r_a + r_a.T) / 2
+    r_ca = 0.3 * r_c + 0.7 * r_a
+    distance = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1)
+    unsafe = distance < 0.15
+    for matrix in (r_c, r_a, r_ca):
+        np.fill_diagonal(matrix, np.nan)
+    scores = np.where(unsafe | np.eye(k, dtype=bool), -np.inf, np.nan_to_num(r_ca, nan=-np.inf))
+    best = np.unravel_index(np.argmax(scores), scores.shape)
+    fold = xyz[rng.choice(len(xyz), 4, replace=False)].tolist()
+    nan_to_none = lambda matrix: [[None if np.isnan(v) else float(v) for v in row] for row in matrix]  # noqa: E731
+    return {
+        "action_type": ActionType.fling.value,
+        "action_probs": {"fling": 0.8, "drag": 0.1, "pick_and_place": 0.1},
+        "smoothed_score": 0.04,
+        "is_smoothed": False,
+        "candidates_xyz": candidates.tolist(),
+        "candidates_nocs": rng.random((k, 3)).tolist(),
+        "r_c": nan_to_none(r_c),
+        "r_a": nan_to_none(r_a),
+        "r_ca": nan_to_none(r_ca),
+        "unsafe": unsafe.tolist(),
+        "best_pair": [int(best[0]), int(best[1])],
+        "fold1": {"pick": fold[:2], "place": fold[2:]},
+        "fold2": {"pick": fold[2:], "place": fold[:2]},
+    }
+
+
+def make_samples(
+    db: Database,
+    blobs: BlobStore,
+    count: int,
+    *,
+    points: int = 20_000,
+    seed: int = 0,
+    garment: Garment | None = None,
+    worker: str = "sim-0",
+) -> list[Sample]:
+    """One running round, one claimed episode, ``count`` logged fling samples."""
+    rng = np.random.default_rng(seed)
+    garment = garment or make_garment(db)
+    start_round(db, name="test round", category=garment.category, garment_ids=[garment.id],
+                target_episodes=1, backend=Backend.sim, actor="test", seed=seed)
+    episode = claim_next_episode(db, worker)
+    assert episode is not None
+    samples = []
+    for step in range(count):
+        xyz, rgb = tshirt_cloud(rng, points)
+        predicted = prediction(xyz, rng)
+        pair = predicted["best_pair"]
+        samples.append(
+            log_sample(
+                db,
+                blobs,
+                episode.id,
+                step,
+                {"xyz": xyz, "rgb": rgb, **render(xyz, rgb)},
+                SampleFields(
+                    camera=camera(),
+                    prediction=predicted,
+                    checkpoint_version=None,
+                    action_type=ActionType.fling,
+                    action_points=[predicted["candidates_xyz"][pair[0]], predicted["candidates_xyz"][pair[1]]],
+                    metrics_before={"coverage": 0.5 + 0.02 * step, "iou": 0.4},
+                    metrics_after={"coverage": 0.55 + 0.02 * step, "iou": 0.45},
+                    uncertainty=float(rng.random()),
+                ),
+            )
+        )
+    return samples
