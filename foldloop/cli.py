@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "users": "store.cli:users",
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
+    "web": "app.cli:web",
 }
 
 

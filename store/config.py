@@ -28,8 +28,11 @@ class Settings(BaseSettings):
     s3_access_key_id: str | None = None
     s3_secret_access_key: str | None = None
 
-    # annotation leases
+    # annotation queue: lease length, order ("newest" first so feedback is on the current
+    # policy, "uncertain" first, or "random") and the share of gold (exam) samples mixed in
     lease_seconds: int = Field(default=300, gt=0)
+    queue_order: Literal["newest", "uncertain", "random"] = "newest"
+    gold_rate: float = Field(default=0.05, ge=0.0, le=1.0)
 
     # web app
     secret_key: str | None = None

@@ -1,0 +1,83 @@
+"""The FoldLoop web app: annotators, operators and admins in one Flask process.
+
+``create_app`` builds a new app on every call (the Flask tutorial's factory): defaults, then
+``FOLDLOOP_*`` settings, then the test's dict. One blueprint per area of the site.
+"""
+
+from __future__ import annotations
+
+import importlib
+import secrets
+from pathlib import Path
+from typing import Any
+
+from flask import Flask
+
+import store
+from store.config import load_settings
+
+# module:attribute of every blueprint, one per area of the site
+BLUEPRINTS: tuple[str, ...] = (
+    "app.auth:bp",
+)
+
+# the navigation bar: (endpoint, label, roles that see it); links to areas not registered are left out
+NAV: tuple[tuple[str, str, frozenset[str]], ...] = (
+    ("annotate.index", "Annotate", frozenset({"annotator", "admin"})),
+    ("operate.index", "Operate", frozenset({"operator", "admin"})),
+    ("checkpoints.index", "Checkpoints", frozenset({"operator", "admin"})),
+    ("dashboard.index", "Dashboard", frozenset({"operator", "admin"})),
+    ("exam.index", "Exam & agreement", frozenset({"admin"})),
+)
+
+TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+
+
+def create_app(test_config: dict[str, Any] | None = None) -> Flask:
+    settings = load_settings()
+    app = Flask(__name__, template_folder=str(TEMPLATES), instance_path=str(Path.cwd() / "var"))
+    app.config.from_mapping(
+        DATABASE_URL=settings.resolved_database_url(),
+        BLOB_DIR=str(settings.resolved_blob_dir()),
+        LEASE_SECONDS=settings.lease_seconds,
+        QUEUE_ORDER=settings.queue_order,
+        GOLD_RATE=settings.gold_rate,
+        SESSION_COOKIE_HTTPONLY=True,
+        SESSION_COOKIE_SAMESITE="Lax",
+        MAX_CONTENT_LENGTH=2 * 1024 * 1024,
+    )
+    if test_config is None:
+        app.config["SECRET_KEY"] = settings.secret_key or _instance_secret(Path(app.instance_path))
+    else:
+        app.config.from_mapping(test_config)
+    store.init_app(app)
+    from app import auth, errors
+
+    auth.init_app(app)
+    errors.init_app(app)
+    for target in BLUEPRINTS:
+        module_name, attribute = target.split(":")
+        app.register_blueprint(getattr(importlib.import_module(module_name), attribute))
+
+    @app.context_processor
+    def _navigation() -> dict[str, Any]:
+        return {"nav_links": lambda: [link for link in NAV if link[0] in app.view_functions]}
+
+    return app
+
+
+def _instance_secret(instance: Path) -> str:
+    """A per-installation secret kept in the instance folder, so a local install needs no
+    manual step and two checkouts never share session keys. Shared deployments set
+    FOLDLOOP_SECRET_KEY instead."""
+    path = instance / "secret_key"
+    if not path.exists():
+        instance.mkdir(parents=True, exist_ok=True)
+        path.write_text(secrets.token_hex(32))
+        path.chmod(0o600)
+    return path.read_text().strip()
+
+
+def store_of(app: Flask) -> tuple[store.Database, store.BlobStore]:
+    """The app's (Database, BlobStore)."""
+    return app.extensions["foldloop.store"]

@@ -1,0 +1,151 @@
+"""Logging in and out, and who may see what.
+
+People log in with a password (a session cookie, CSRF-checked on every unsafe request);
+scripts, workers and the simulated annotator send ``Authorization: Bearer <token>`` with an
+API token from ``foldloop tokens create``. Both arrive as ``current_user``, so every view is
+guarded the same way: ``@role_required("operator", "admin")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import wraps
+from typing import Any, TypeVar
+from urllib.parse import urlparse
+
+from flask import Blueprint, Flask, abort, current_app, flash, redirect, render_template, request, url_for
+from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
+from flask_wtf import FlaskForm
+from flask_wtf.csrf import CSRFProtect
+from wtforms import PasswordField, StringField
+from wtforms.validators import DataRequired, Length
+
+from store import accounts
+from store.enums import Role
+from store.models import User
+
+bp = Blueprint("auth", __name__, url_prefix="/auth")
+login_manager = LoginManager()
+csrf = CSRFProtect()
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+# where each role lands after logging in
+HOME = {Role.annotator: "annotate.index", Role.operator: "operate.index", Role.admin: "operate.index"}
+
+
+@dataclass(frozen=True)
+class SessionUser(UserMixin):
+    """What a request knows about its user; the store's row stays in the store."""
+
+    id: int
+    username: str
+    role: Role
+
+    @classmethod
+    def of(cls, user: User) -> SessionUser:
+        return cls(user.id, user.username, user.role)
+
+
+def _database():
+    return current_app.extensions["foldloop.store"][0]
+
+
+@login_manager.user_loader
+def _load_user(user_id: str) -> SessionUser | None:
+    with _database().session() as session:
+        user = session.get(User, int(user_id))
+    # a disabled account loses its open sessions on the next request
+    return SessionUser.of(user) if user is not None and user.active else None
+
+
+@login_manager.request_loader
+def _load_token_user(req: Any) -> SessionUser | None:
+    header = req.headers.get("Authorization", "")
+    if not header.startswith("Bearer "):
+        return None
+    user = accounts.user_for_token(_database(), header[len("Bearer "):].strip())
+    return SessionUser.of(user) if user is not None else None
+
+
+@login_manager.unauthorized_handler
+def _unauthorized():
+    from app.errors import wants_json
+
+    if wants_json() or request.headers.get("Authorization"):
+        abort(401, "log in or send a valid API token")
+    return redirect(url_for("auth.login", next=request.full_path))
+
+
+def role_required(*roles: str) -> Callable[[F], F]:
+    """Only logged-in users (session or token) with one of ``roles`` get past; others get
+    401 (not logged in) or 403 (logged in, wrong role)."""
+    allowed = {Role(role) for role in roles}
+
+    def decorate(view: F) -> F:
+        @wraps(view)
+        def guarded(*args: Any, **kwargs: Any) -> Any:
+            if not current_user.is_authenticated:
+                return login_manager.unauthorized()
+            if current_user.role not in allowed:
+                abort(403, f"this page is for {', '.join(sorted(r.value for r in allowed))}")
+            return view(*args, **kwargs)
+
+        return guarded  # type: ignore[return-value]
+
+    return decorate
+
+
+class LoginForm(FlaskForm):
+    username = StringField("Username", validators=[DataRequired(), Length(max=64)])
+    password = PasswordField("Password", validators=[DataRequired(), Length(max=256)])
+
+
+def _safe_next(target: str | None) -> str | None:
+    """Only same-site paths, so a crafted link cannot send a user elsewhere after login."""
+    if not target:
+        return None
+    parsed = urlparse(target)
+    return target if not parsed.scheme and not parsed.netloc and target.startswith("/") else None
+
+
+@bp.route("/login", methods=["GET", "POST"])
+def login():
+    form = LoginForm()
+    if form.validate_on_submit():
+        user = accounts.authenticate(_database(), form.username.data, form.password.data)
+        if user is None:
+            flash("Wrong username or password, or the account is disabled.", "error")
+        else:
+            login_user(SessionUser.of(user))
+            return redirect(_safe_next(request.args.get("next")) or url_for(HOME[user.role]))
+    return render_template("auth/login.html", form=form)
+
+
+@bp.route("/logout", methods=["POST"])
+def logout():
+    logout_user()
+    return redirect(url_for("auth.login"))
+
+
+def init_app(app: Flask) -> None:
+    login_manager.init_app(app)
+    # Token-authenticated requests carry no cookie and need no CSRF check; browser requests
+    # (forms and the annotation page's fetch calls, which send X-CSRFToken) always get one.
+    app.config.setdefault("WTF_CSRF_CHECK_DEFAULT", False)
+    csrf.init_app(app)
+
+    @app.before_request
+    def _csrf_unless_token() -> None:
+        if request.method in {"GET", "HEAD", "OPTIONS"} or not app.config.get("WTF_CSRF_ENABLED", True):
+            return
+        if request.headers.get("Authorization", "").startswith("Bearer "):
+            return
+        csrf.protect()
+
+    @app.route("/")
+    def index():
+        if not current_user.is_authenticated:
+            return redirect(url_for("auth.login"))
+        return redirect(url_for(HOME[current_user.role]))

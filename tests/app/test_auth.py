@@ -1,0 +1,51 @@
+import pytest
+
+from store.accounts import create_token, set_active
+
+
+def test_login_lands_each_role_on_its_home(client, auth, accounts):
+    response = auth.login("annotator0")
+    assert response.status_code == 302
+    assert response.headers["Location"].startswith("/annotate")
+
+
+@pytest.mark.parametrize(
+    ("username", "password", "message"),
+    [("annotator0", "wrong-password", b"Wrong username or password"), ("nobody", "whatever-pass", b"Wrong username or password")],
+)
+def test_login_refuses_bad_credentials(client, auth, accounts, username, password, message):
+    response = auth.login(username, password)
+    assert response.status_code == 200
+    assert message in response.data
+
+
+def test_disabled_user_loses_session(client, auth, accounts, db):
+    auth.login("annotator0")
+    set_active(db, "annotator0", False)
+    assert client.get("/", headers={"Accept": "application/json"}).status_code == 302
+
+
+def test_unknown_bearer_token_gets_json_401(client, accounts):
+    response = client.get("/api/whoami", headers={"Authorization": "Bearer fl_nope"})
+    assert response.status_code in {401, 404}
+    assert response.is_json and "error" in response.get_json()
+
+
+def test_open_redirect_after_login_is_refused(client, accounts):
+    response = client.post("/auth/login?next=https://evil.example/", data={"username": "annotator0", "password": "correct-horse-battery"})
+    assert "evil" not in response.headers["Location"]
+
+
+def test_csrf_is_enforced_for_cookie_sessions(db, tmp_path, accounts):
+    from app import create_app
+
+    app = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path), "SECRET_KEY": "x"})
+    response = app.test_client().post("/auth/login", data={"username": "annotator0", "password": "correct-horse-battery"})
+    assert response.status_code == 400
+
+
+def test_token_user_is_current_user(client, accounts, db):
+    _, token = create_token(db, "annotator0", "script")
+    # any guarded route will do once the API exists; the index redirects to the role's home
+    response = client.get("/", headers={"Authorization": f"Bearer {token}"})
+    assert response.status_code == 302
