@@ -19,6 +19,10 @@ from store.config import load_settings
 # module:attribute of every blueprint, one per area of the site
 BLUEPRINTS: tuple[str, ...] = (
     "app.auth:bp",
+    "app.operate:bp",
+    "app.checkpoints:bp",
+    "app.dashboard:bp",
+    "app.exam:bp",
 )
 
 # the navigation bar: (endpoint, label, roles that see it); links to areas not registered are left out

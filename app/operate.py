@@ -1,0 +1,297 @@
+"""The operator console: start collection rounds, pause, resume or abort them, and watch the
+rounds, their episodes step by step, the workers' heartbeats and the annotation backlog.
+
+Every view answers JSON to ``Accept: application/json`` (token-authenticated scripts
+included) with the same data the page shows, and every action validates the same way for both.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from flask import Blueprint, current_app, flash, jsonify, render_template, url_for
+from sqlalchemy import func, select
+
+from app.auth import role_required
+from app.errors import wants_json
+from app.replies import actor, done, posted, posted_list, refused
+from store.db import Database
+from store.enums import Backend, CheckpointStatus, GarmentCategory, LeaseStatus, RoundStatus
+from store.errors import FoldLoopError, InvalidInput, NotFound
+from store.models import Checkpoint, CollectionRound, Episode, Garment, Lease, Sample, WorkerHeartbeat, utcnow
+from store.rounds import change_round, start_round
+
+bp = Blueprint("operate", __name__, url_prefix="/operate")
+
+# a worker silent for longer than this is shown as stale
+HEARTBEAT_STALE_SECONDS = 60
+MAX_EPISODES_PER_ROUND = 10_000
+ROUNDS_SHOWN = 50
+LIVE = frozenset(s.value for s in (RoundStatus.pending, RoundStatus.running, RoundStatus.paused))
+
+
+def _db() -> Database:
+    return current_app.extensions["foldloop.store"][0]
+
+
+@dataclass(frozen=True)
+class RoundRequest:
+    """A validated "start a round" form."""
+
+    name: str
+    category: GarmentCategory
+    garment_ids: list[int]
+    target_episodes: int
+    pinned_checkpoint_version: int | None
+    exploration_rate: float
+    backend: Backend
+
+
+def _choice(enum_class: type, value: Any, what: str, problems: list[str]) -> Any:
+    try:
+        return enum_class(value)
+    except ValueError:
+        problems.append(f"unknown {what} {value!r}; choose one of {', '.join(m.value for m in enum_class)}")
+        return None
+
+
+def _integer(value: Any, what: str, problems: list[str]) -> int | None:
+    try:
+        number = int(str(value).strip())
+    except ValueError:
+        problems.append(f"{what} must be a whole number, got {value!r}")
+        return None
+    return number
+
+
+def parse_round_request(data: Mapping[str, Any], garment_ids: list[Any], db: Database) -> RoundRequest:
+    """Check every field of the form against the database; InvalidInput lists all problems."""
+    problems: list[str] = []
+    category = _choice(GarmentCategory, data.get("category"), "category", problems)
+    backend = _choice(Backend, data.get("backend", "sim"), "backend", problems)
+    episodes = _integer(data.get("episodes", ""), "episodes", problems)
+    if episodes is not None and not 0 < episodes <= MAX_EPISODES_PER_ROUND:
+        problems.append(f"episodes must be between 1 and {MAX_EPISODES_PER_ROUND}, got {episodes}")
+    try:
+        exploration = float(data.get("exploration_rate", 0.05))
+    except (TypeError, ValueError):
+        exploration = math.nan
+    if not 0.0 <= exploration <= 1.0:  # NaN fails this too
+        problems.append(f"exploration rate must be a fraction within [0, 1] (0.05 is 5 %), got {data.get('exploration_rate')!r}")
+    ids = [number for number in (_integer(g, "a garment id", problems) for g in garment_ids) if number is not None]
+    if not garment_ids:
+        problems.append("choose at least one garment")
+    checkpoint = str(data.get("checkpoint", "latest")).strip() or "latest"
+    pinned = None if checkpoint == "latest" else _integer(checkpoint, 'checkpoint ("latest" or a version)', problems)
+    with db.session() as session:
+        garments = {g.id: g for g in session.scalars(select(Garment).where(Garment.id.in_(ids)))}
+        for garment_id in ids:
+            if garment_id not in garments:
+                problems.append(f"unknown garment {garment_id}")
+            elif category is not None and garments[garment_id].category is not category:
+                problems.append(f"garment {garments[garment_id].name} is {garments[garment_id].category.value}, not {category.value}")
+        if pinned is not None:
+            pinned_row = session.scalar(select(Checkpoint).where(Checkpoint.version == pinned))
+            if pinned_row is None or pinned_row.status is not CheckpointStatus.published:
+                problems.append(f"checkpoint v{pinned} is not a published checkpoint")
+            elif category is not None and pinned_row.category is not category:
+                problems.append(f"checkpoint v{pinned} is for {pinned_row.category.value}, not {category.value}")
+    name = str(data.get("name", "")).strip()
+    if len(name) > 128:
+        problems.append("a round name has at most 128 characters")
+    if problems:
+        raise InvalidInput("; ".join(problems))
+    return RoundRequest(
+        name=name or f"{category.value} {utcnow():%Y-%m-%d %H:%M}",
+        category=category,
+        garment_ids=ids,
+        target_episodes=episodes,
+        pinned_checkpoint_version=pinned,
+        exploration_rate=exploration,
+        backend=backend,
+    )
+
+
+def round_dict(collection_round: CollectionRound, counts: Mapping[str, int]) -> dict[str, Any]:
+    return {
+        "id": collection_round.id,
+        "name": collection_round.name,
+        "category": collection_round.category.value,
+        "status": collection_round.status.value,
+        "target_episodes": collection_round.target_episodes,
+        "episodes": dict(counts),
+        "checkpoint": collection_round.pinned_checkpoint_version or "latest",
+        "exploration_rate": collection_round.exploration_rate,
+        "backend": collection_round.backend.value,
+        "garments": [garment.name for garment in collection_round.garments],
+        "created_at": collection_round.created_at.isoformat(),
+    }
+
+
+def _episode_counts(session: Any, round_ids: list[int]) -> dict[int, dict[str, int]]:
+    counts: dict[int, dict[str, int]] = {round_id: {} for round_id in round_ids}
+    rows = session.execute(
+        select(Episode.round_id, Episode.status, func.count(Episode.id))
+        .where(Episode.round_id.in_(round_ids))
+        .group_by(Episode.round_id, Episode.status)
+    )
+    for round_id, status, count in rows:
+        counts[round_id][status.value] = count
+    return counts
+
+
+def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
+    rows = session.scalars(select(WorkerHeartbeat).order_by(WorkerHeartbeat.worker_id))
+    return [
+        {
+            "worker_id": row.worker_id,
+            "hostname": row.hostname,
+            "state": row.state,
+            "backend": row.backend.value if row.backend else None,
+            "episode_id": row.episode_id,
+            "checkpoint_version": row.checkpoint_version,
+            "age_seconds": round((now - row.last_seen).total_seconds(), 1),
+            "stale": (now - row.last_seen).total_seconds() > HEARTBEAT_STALE_SECONDS,
+        }
+        for row in rows
+    ]
+
+
+def _backlog(session: Any) -> dict[str, int]:
+    """What annotators still have to do: samples waiting and answers still needed (gold
+    samples aside: every annotator answers those once), live leases, gold samples."""
+    waiting = (Sample.is_gold.is_(False)) & (Sample.annotations_done < Sample.annotations_needed)
+    samples, answers = session.execute(
+        select(func.count(Sample.id), func.coalesce(func.sum(Sample.annotations_needed - Sample.annotations_done), 0))
+        .where(waiting)
+    ).one()
+    return {
+        "samples_waiting": samples,
+        "answers_needed": int(answers),
+        "leases_live": session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live)),
+        "gold_samples": session.scalar(select(func.count(Sample.id)).where(Sample.is_gold.is_(True))),
+    }
+
+
+def console_snapshot(db: Database) -> dict[str, Any]:
+    """Everything the console page shows, as plain data."""
+    now = utcnow()
+    with db.session() as session:
+        rounds = list(session.scalars(select(CollectionRound).order_by(CollectionRound.id.desc()).limit(ROUNDS_SHOWN)))
+        counts = _episode_counts(session, [r.id for r in rounds])
+        return {
+            "rounds": [round_dict(r, counts[r.id]) for r in rounds],
+            "workers": _heartbeats(session, now),
+            "backlog": _backlog(session),
+            "garments": [
+                {"id": g.id, "name": g.name, "category": g.category.value, "split": g.split.value}
+                for g in session.scalars(select(Garment).order_by(Garment.category, Garment.name))
+            ],
+            "checkpoints": [
+                {"version": c.version, "category": c.category.value}
+                for c in session.scalars(
+                    select(Checkpoint).where(Checkpoint.status == CheckpointStatus.published).order_by(Checkpoint.version.desc())
+                )
+            ],
+        }
+
+
+def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int = 200):
+    snapshot = console_snapshot(_db())
+    return (
+        render_template("operate/index.html", live=LIVE, form=form, chosen=set(garment_ids),
+                        categories=list(GarmentCategory), backends=list(Backend), **snapshot),
+        status,
+    )
+
+
+@bp.get("/")
+@role_required("operator", "admin")
+def index():
+    if wants_json():
+        return jsonify(console_snapshot(_db()))
+    return _render_console({}, [])
+
+
+@bp.post("/rounds")
+@role_required("operator", "admin")
+def start():
+    data = posted()
+    garment_ids = posted_list(data, "garment_ids")
+    try:
+        wanted = parse_round_request(data, garment_ids, _db())
+        collection_round = start_round(_db(), name=wanted.name, category=wanted.category,
+                                       garment_ids=wanted.garment_ids, target_episodes=wanted.target_episodes,
+                                       backend=wanted.backend, exploration_rate=wanted.exploration_rate,
+                                       pinned_checkpoint_version=wanted.pinned_checkpoint_version, **actor())
+    except FoldLoopError as error:
+        if wants_json():
+            raise
+        flash(str(error), "error")
+        return _render_console(data, [str(g) for g in garment_ids], status=error.http_status)
+    return done(f"Round {collection_round.id} ({collection_round.name}) started with "
+                f"{collection_round.target_episodes} episodes.",
+                url_for("operate.round_page", round_id=collection_round.id), status=201,
+                round={"id": collection_round.id, "name": collection_round.name})
+
+
+@bp.post("/rounds/<int:round_id>/<any(pause, resume, abort):verb>")
+@role_required("operator", "admin")
+def change(round_id: int, verb: str):
+    back = url_for("operate.index")
+    try:
+        collection_round = change_round(_db(), round_id, verb, **actor())
+    except FoldLoopError as error:
+        return refused(error, back)
+    return done(f"Round {round_id} is now {collection_round.status.value}.", back,
+                round={"id": round_id, "status": collection_round.status.value})
+
+
+def round_detail(db: Database, round_id: int) -> dict[str, Any]:
+    """A round with its episodes and, per episode, each step's action and coverage."""
+    with db.session() as session:
+        collection_round = session.get(CollectionRound, round_id)
+        if collection_round is None:
+            raise NotFound(f"no round {round_id}")
+        episodes = list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
+        steps: dict[int, list[dict[str, Any]]] = {episode.id: [] for episode in episodes}
+        rows = session.execute(
+            select(Sample.id, Sample.episode_id, Sample.step, Sample.action_type, Sample.exploratory,
+                   Sample.fallback, Sample.metrics_before, Sample.metrics_after)
+            .join(Episode, Episode.id == Sample.episode_id)
+            .where(Episode.round_id == round_id)
+            .order_by(Sample.episode_id, Sample.step)
+        )
+        for sample_id, episode_id, step, action, exploratory, fallback, before, after in rows:
+            steps[episode_id].append({
+                "sample_id": sample_id, "step": step, "action": action.value if action else None,
+                "exploratory": exploratory, "fallback": fallback,
+                "coverage_before": (before or {}).get("coverage"), "coverage_after": (after or {}).get("coverage"),
+            })
+        counts = _episode_counts(session, [round_id])[round_id]
+        return {
+            "round": round_dict(collection_round, counts),
+            "episodes": [
+                {
+                    "id": e.id, "index": e.index, "garment": e.garment.name, "status": e.status.value,
+                    "worker_id": e.worker_id, "checkpoint_version": e.checkpoint_version,
+                    "success": e.success, "final_coverage": e.final_coverage, "final_iou": e.final_iou,
+                    "steps": steps[e.id],
+                }
+                for e in episodes
+            ],
+        }
+
+
+@bp.get("/rounds/<int:round_id>")
+@role_required("operator", "admin")
+def round_page(round_id: int):
+    detail = round_detail(_db(), round_id)
+    if wants_json():
+        return jsonify(detail)
+    return render_template("operate/round.html", live=LIVE,
+                           **detail)

@@ -1,0 +1,104 @@
+"""Dashboard plots, drawn on the server as SVG with matplotlib, so the browser needs no
+JavaScript and nothing comes from a CDN.
+
+Only matplotlib's object API is used (``Figure``, never ``pyplot``), which keeps no global
+figure state between the web server's threads; a lock serialises drawing because matplotlib's
+font and text caches are not thread-safe. Text stays text in the SVG (``svg.fonttype: none``),
+which keeps files small and lets tests read the labels. A plot with no data still renders,
+and says so.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import threading
+from collections.abc import Mapping, Sequence
+
+import matplotlib
+from matplotlib.figure import Figure
+
+_LOCK = threading.Lock()
+_STYLE = {"svg.fonttype": "none", "svg.hashsalt": "foldloop", "font.size": 9, "axes.spines.top": False,
+          "axes.spines.right": False}
+SIZE = (7.0, 3.0)  # inches
+COLOURS = ("#2f6fde", "#2e8540", "#c77c02", "#8e44ad")
+
+
+def _svg(figure: Figure) -> str:
+    buffer = io.StringIO()
+    figure.savefig(buffer, format="svg", bbox_inches="tight", metadata={"Date": None})
+    return buffer.getvalue()
+
+
+def _draw(draw, title: str) -> str:
+    """Make a figure, let ``draw(axes)`` fill it, and return the SVG text."""
+    with _LOCK, matplotlib.rc_context(_STYLE):
+        figure = Figure(figsize=SIZE)
+        axes = figure.add_subplot()
+        axes.set_title(title, loc="left", fontweight="bold")
+        draw(axes)
+        return _svg(figure)
+
+
+def no_data(title: str, message: str) -> str:
+    """An empty plot that says why it is empty."""
+
+    def draw(axes) -> None:
+        axes.set_axis_off()
+        axes.text(0.5, 0.5, message, ha="center", va="center", color="#667085", transform=axes.transAxes)
+
+    return _draw(draw, title)
+
+
+def grouped_bars(
+    title: str,
+    labels: Sequence[str],
+    series: Mapping[str, Sequence[float | None]],
+    *,
+    ylabel: str,
+    ylim: tuple[float, float] | None = None,
+    notes: Sequence[str] | None = None,
+    empty_message: str = "no data yet",
+) -> str:
+    """Bars per label, one colour per series (a missing value leaves a gap); ``notes`` are
+    written under each label (e.g. how many episodes a bar stands for)."""
+    if not labels:
+        return no_data(title, empty_message)
+    for name, values in series.items():
+        if len(values) != len(labels):
+            raise ValueError(f"series {name!r} has {len(values)} values for {len(labels)} labels")
+    width = 0.8 / max(len(series), 1)
+
+    def draw(axes) -> None:
+        for offset, ((name, values), colour) in enumerate(zip(series.items(), COLOURS)):
+            xs = [i + (offset - (len(series) - 1) / 2) * width for i in range(len(labels))]
+            kept = [(x, v) for x, v in zip(xs, values) if v is not None]
+            axes.bar([x for x, _ in kept], [v for _, v in kept], width=width, color=colour, label=name)
+        axes.set_xticks(range(len(labels)))
+        axes.set_xticklabels([f"{label}\n{note}" for label, note in zip(labels, notes)] if notes else labels)
+        axes.set_ylabel(ylabel)
+        if ylim:
+            axes.set_ylim(*ylim)
+        if len(series) > 1:
+            axes.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+
+    return _draw(draw, title)
+
+
+def hourly_counts(title: str, hours: Sequence[dt.datetime], counts: Sequence[int], *, empty_message: str) -> str:
+    """Bars of a count per hour (``hours`` are the bins' starts, UTC)."""
+    if len(hours) != len(counts):
+        raise ValueError(f"{len(hours)} hours for {len(counts)} counts")
+    if not any(counts):
+        return no_data(title, empty_message)
+
+    def draw(axes) -> None:
+        axes.bar(range(len(hours)), counts, width=0.9, color=COLOURS[0])
+        step = max(1, len(hours) // 12)
+        axes.set_xticks(range(0, len(hours), step))
+        axes.set_xticklabels([hour.strftime("%d %H:00") for hour in hours[::step]], rotation=30, ha="right")
+        axes.set_ylabel("annotations")
+        axes.set_xlabel("hour (UTC)")
+
+    return _draw(draw, title)
