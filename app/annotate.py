@@ -1,0 +1,50 @@
+"""The annotation page: one sample at a time, keyboard first, the 3D view beside the questions.
+
+The page is a thin client of the JSON API (``app.api``): it leases, fetches the sample and its
+questions, heartbeats the lease, submits and skips through the same endpoints scripts use, so
+there is one validation path. The 3D view is the viser client in an iframe (``app.viewer``
+explains how it is bound to this page's user); without a viser server in the process the page
+still works, with the model's points as the only way to answer point questions.
+"""
+
+from __future__ import annotations
+
+from urllib.parse import urlsplit
+
+from flask import Blueprint, current_app, render_template, request, url_for
+from flask_login import current_user
+
+from app.auth import role_required
+from app.pairs import COMPARISONS
+
+bp = Blueprint("annotate", __name__, url_prefix="/annotate")
+
+
+def _page_host() -> str:
+    """The host name the browser used for this page, so the iframe goes to the same host."""
+    hostname = urlsplit(f"//{request.host}").hostname or "127.0.0.1"
+    return f"[{hostname}]" if ":" in hostname else hostname
+
+
+@bp.get("/")
+@role_required("annotator", "admin")
+def index():
+    viewer = current_app.extensions.get("foldloop.viewer")
+    view_id = viewer_url = None
+    if viewer is not None:
+        view_id, token = viewer.open_view(current_user.id)
+        viewer_url = viewer.client_url(_page_host(), token, request.scheme)
+    config = {
+        "view": view_id,
+        "lease_seconds": int(current_app.config["LEASE_SECONDS"]),
+        "comparisons": COMPARISONS,
+        "urls": {
+            "lease": url_for("api.lease"),
+            "sample": url_for("api.sample"),
+            "heartbeat": url_for("api.heartbeat"),
+            "submit": url_for("api.submit"),
+            "skip": url_for("api.skip"),
+            "view": url_for("api.view_state", view_id=view_id) if view_id else None,
+        },
+    }
+    return render_template("annotate/index.html", config=config, viewer_url=viewer_url)

@@ -1,0 +1,342 @@
+"""The JSON API: everything the annotation page does, for scripts and the simulated annotator.
+
+Scripts send ``Authorization: Bearer <token>``; the annotation page calls the same endpoints
+with its session cookie and an ``X-CSRFToken`` header, so people and scripts take exactly one
+path through validation. Every refusal is a 4xx with ``{"error": message}`` (``app.errors``),
+and a refused request writes nothing.
+
+    POST /api/lease       {"view"?}                     -> {"lease": {...} | null, "progress": {...}}
+    POST /api/heartbeat   {"token"}                     -> {"expires_at"}
+    GET  /api/sample      X-Lease-Token, ?arrays=xyz,rgb -> the sample, its prediction, its questions
+    POST /api/submit      {"token", "idempotency_key", "annotation"} -> {"annotation_id", ...}
+    POST /api/skip        {"token"}                     -> {"sample_id"}
+    GET  /api/progress, GET /api/whoami
+    GET|POST /api/view/<view>                           -> the 3D view's picked points (app.viewer)
+
+Arrays travel as base64 of little-endian bytes: xyz as float16 (millimetre-level precision is
+all a person clicking needs, half the bytes of float32), rgb as uint8.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+from typing import Any
+
+import numpy as np
+from flask import Blueprint, current_app, jsonify, request
+from flask_login import current_user
+from sqlalchemy import exists, func, select
+
+from app import pairs, store_of
+from app.auth import role_required
+from store.enums import AnnotationAction
+from store.errors import InvalidInput, LeaseError, NotFound
+from store.leasing import hash_token, lease_next_sample, release_lease, renew_lease, submit_annotation
+from store.models import Annotation, Lease, Sample, utcnow
+from store.payloads import POINT_COUNTS, AnnotationPayload, parse_annotation
+from store.samples import load_arrays
+from store.enums import LeaseStatus
+
+bp = Blueprint("api", __name__, url_prefix="/api")
+
+ANNOTATORS = ("annotator", "admin")
+WIRE_ARRAYS = {"xyz": np.dtype("<f2"), "rgb": np.dtype("u1")}
+# an action point farther than this from every cloud point is not on the garment
+MAX_POINT_OFF_CLOUD_M = 0.05
+# a comparison's xyz must be its candidates' xyz up to float rounding
+CANDIDATE_TOLERANCE_M = 1e-4
+
+
+def _body() -> dict[str, Any]:
+    body = request.get_json(silent=True)
+    if not isinstance(body, dict):
+        raise InvalidInput("send a JSON object with Content-Type: application/json")
+    return body
+
+
+def _text(body: dict[str, Any], key: str) -> str:
+    value = body.get(key)
+    if not isinstance(value, str) or not value:
+        raise InvalidInput(f"{key!r} (a non-empty string) is required")
+    return value
+
+
+def _database():
+    return store_of(current_app)[0]
+
+
+def live_lease(token: str, user_id: int) -> Lease:
+    """The caller's live lease for ``token``, or a LeaseError that says what is wrong with it."""
+    with _database().session() as session:
+        lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+    if lease is None:
+        raise LeaseError("unknown lease token")
+    if lease.user_id != user_id:
+        raise LeaseError("this lease belongs to another annotator")
+    if lease.status is not LeaseStatus.live:
+        raise LeaseError(f"this lease is already {lease.status.value}")
+    if lease.expires_at <= utcnow():
+        raise LeaseError(f"this lease expired at {lease.expires_at.isoformat()}; lease a new sample")
+    return lease
+
+
+def progress(user_id: int) -> dict[str, int]:
+    """What the page shows beside the questions: answers today and samples still waiting."""
+    midnight = dt.datetime.combine(utcnow().date(), dt.time(), tzinfo=dt.timezone.utc)
+    with _database().session() as session:
+        done_today = session.scalar(
+            select(func.count(Annotation.id)).where(Annotation.user_id == user_id, Annotation.created_at >= midnight)
+        )
+        queue = session.scalar(
+            select(func.count(Sample.id)).where(
+                ~Sample.is_gold,
+                Sample.annotations_done + Sample.leases_live < Sample.annotations_needed,
+                ~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id),
+            )
+        )
+    return {"done_today": int(done_today or 0), "queue": int(queue or 0)}
+
+
+@bp.get("/whoami")
+@role_required("annotator", "operator", "admin")
+def whoami():
+    return jsonify(id=current_user.id, username=current_user.username, role=current_user.role.value)
+
+
+@bp.get("/progress")
+@role_required(*ANNOTATORS)
+def progress_view():
+    return jsonify(progress(current_user.id))
+
+
+@bp.post("/lease")
+@role_required(*ANNOTATORS)
+def lease():
+    """The next sample for this annotator in the configured queue order, gold mixed in."""
+    body = request.get_json(silent=True) or {}
+    config = current_app.config
+    grant = lease_next_sample(
+        _database(),
+        current_user.id,
+        order=config["QUEUE_ORDER"],
+        gold_rate=float(config["GOLD_RATE"]),
+        lease_seconds=int(config["LEASE_SECONDS"]),
+    )
+    if grant is None:
+        return jsonify(lease=None, progress=progress(current_user.id))
+    if isinstance(body, dict) and body.get("view"):
+        _show_in_view(str(body["view"]), grant.token)
+    return jsonify(
+        lease={
+            "token": grant.token,
+            "lease_id": grant.lease_id,
+            "sample_id": grant.sample_id,
+            "expires_at": grant.expires_at.isoformat(),
+            "lease_seconds": int(config["LEASE_SECONDS"]),
+        },
+        progress=progress(current_user.id),
+    )
+
+
+@bp.post("/heartbeat")
+@role_required(*ANNOTATORS)
+def heartbeat():
+    expires_at = renew_lease(
+        _database(), _text(_body(), "token"), current_user.id, lease_seconds=int(current_app.config["LEASE_SECONDS"])
+    )
+    return jsonify(expires_at=expires_at.isoformat())
+
+
+@bp.post("/skip")
+@role_required(*ANNOTATORS)
+def skip():
+    sample_id = release_lease(_database(), _text(_body(), "token"), current_user.id)
+    return jsonify(sample_id=sample_id)
+
+
+def _wire(array: np.ndarray, dtype: np.dtype) -> dict[str, Any]:
+    data = np.ascontiguousarray(array, dtype=dtype)
+    return {"dtype": dtype.str, "shape": list(data.shape), "base64": base64.b64encode(data.tobytes()).decode()}
+
+
+def suggested_points(sample: Sample) -> dict[str, list[list[float]]]:
+    """Per action type, the points the "accept the model's points" key fills in: the model's
+    best fling pair and its fold pick/place points (left pick, right pick, left place, right
+    place), and the executed points for the executed action type when the model has none."""
+    prediction = sample.prediction or {}
+    suggestions: dict[str, list[list[float]]] = {}
+    candidates = prediction.get("candidates_xyz") or []
+    best = prediction.get("best_pair")
+    if best is not None and len(candidates) > max(best):
+        suggestions["fling"] = [list(candidates[best[0]]), list(candidates[best[1]])]
+    for fold in ("fold1", "fold2"):
+        step = prediction.get(fold)
+        if step and step.get("pick") and step.get("place"):
+            suggestions[fold] = [list(point) for point in [*step["pick"], *step["place"]]]
+    executed = sample.action_type.value if sample.action_type is not None else None
+    if executed is not None and executed not in suggestions and sample.action_points:
+        if len(sample.action_points) == POINT_COUNTS[AnnotationAction(executed)]:
+            suggestions[executed] = [list(point) for point in sample.action_points]
+    return suggestions
+
+
+def _questions(sample: Sample, lease_id: int) -> list[dict[str, Any]]:
+    prediction = sample.prediction or {}
+    if not prediction.get("candidates_xyz"):
+        return []
+    candidates = pairs.candidates_of(prediction)
+    return [question.to_dict(candidates) for question in pairs.choose_comparisons(prediction, lease_id)]
+
+
+def _wanted_arrays() -> list[str]:
+    wanted = [name for name in request.args.get("arrays", "xyz,rgb").split(",") if name]
+    unknown = sorted(set(wanted) - set(WIRE_ARRAYS))
+    if unknown:
+        raise InvalidInput(f"unknown array {', '.join(unknown)}; choose from {', '.join(WIRE_ARRAYS)}")
+    return wanted
+
+
+@bp.get("/sample")
+@role_required(*ANNOTATORS)
+def sample():
+    """The leased sample: its cloud, the executed action, the model's prediction, the
+    comparisons to judge (same for every call with this lease) and the suggested points."""
+    wanted = _wanted_arrays()
+    lease = live_lease(request.headers.get("X-Lease-Token", ""), current_user.id)
+    database, blobs = store_of(current_app)
+    with database.session() as session:
+        row = session.get(Sample, lease.sample_id)
+        assert row is not None  # the lease's foreign key guarantees it
+        category = row.episode.garment.category.value
+    arrays = load_arrays(blobs, row, wanted) if wanted else {}
+    return jsonify(
+        sample_id=row.id,
+        lease_id=lease.id,
+        episode_id=row.episode_id,
+        step=row.step,
+        category=category,
+        arrays={name: _wire(arrays[name], WIRE_ARRAYS[name]) for name in wanted},
+        executed={
+            "action_type": row.action_type.value if row.action_type is not None else None,
+            "action_points": row.action_points or [],
+            "exploratory": row.exploratory,
+            "fallback": row.fallback,
+        },
+        prediction=row.prediction,
+        comparisons=_questions(row, lease.id),
+        suggested_points=suggested_points(row),
+        point_counts={action.value: count for action, count in POINT_COUNTS.items()},
+        lease_expires_at=lease.expires_at.isoformat(),
+    )
+
+
+def _check_points_on_cloud(answer: AnnotationPayload, row: Sample) -> None:
+    if not answer.action_points:
+        return
+    xyz = load_arrays(store_of(current_app)[1], row, ["xyz"])["xyz"]  # (N, 3) world frame
+    for point in answer.action_points:
+        distance = float(np.min(np.linalg.norm(xyz - np.asarray(point, dtype=np.float32), axis=1)))
+        if distance > MAX_POINT_OFF_CLOUD_M:
+            raise InvalidInput(f"action point {list(point)} is {distance:.2f} m from the garment's cloud")
+
+
+def _check_ranking(answer: AnnotationPayload, row: Sample) -> None:
+    """Ranking comparisons name the model's candidates, with those candidates' coordinates."""
+    ranking = [comparison for comparison in answer.comparisons if comparison.source == "ranking"]
+    if not ranking:
+        return
+    if answer.action is not AnnotationAction.fling:
+        raise InvalidInput("pair comparisons belong to fling answers only")
+    candidates = pairs.candidates_of(row.prediction or {})
+    for comparison in ranking:
+        for pair in (comparison.first, comparison.second):
+            if pair.candidates is None:
+                raise InvalidInput("a ranking comparison names its pairs' candidate indices")
+            if max(pair.candidates) >= len(candidates):
+                raise InvalidInput(f"candidate {max(pair.candidates)} is unknown; this sample has {len(candidates)}")
+            if not np.allclose(pair.xyz, candidates[list(pair.candidates)], atol=CANDIDATE_TOLERANCE_M):
+                raise InvalidInput(f"the coordinates of pair {list(pair.candidates)} are not those candidates'")
+
+
+def with_best_vs_all(answer: AnnotationPayload, row: Sample) -> AnnotationPayload:
+    """The answer with its best-vs-all reply expanded into comparisons (``app.pairs``)."""
+    if any(comparison.source == "best_vs_all" for comparison in answer.comparisons):
+        raise InvalidInput("send best_vs_all as true/false; the server derives its comparisons")
+    if not answer.best_vs_all:
+        return answer
+    extra = pairs.best_vs_all(row.prediction or {}, answer.action_points, True)
+    return answer.model_copy(update={"comparisons": [*answer.comparisons, *extra]})
+
+
+def _earlier(user_id: int, key: str) -> Annotation | None:
+    with _database().session() as session:
+        return session.scalar(select(Annotation).where(Annotation.user_id == user_id, Annotation.idempotency_key == key))
+
+
+@bp.post("/submit")
+@role_required(*ANNOTATORS)
+def submit():
+    """Record the answer for a leased sample; a retry with the same idempotency key returns
+    the first answer and writes nothing."""
+    body = _body()
+    token, key = _text(body, "token"), _text(body, "idempotency_key")
+    answer = parse_annotation(body.get("annotation"))
+    earlier = _earlier(current_user.id, key)
+    if earlier is None:
+        lease = live_lease(token, current_user.id)
+        with _database().session() as session:
+            row = session.get(Sample, lease.sample_id)
+        assert row is not None
+        _check_points_on_cloud(answer, row)
+        _check_ranking(answer, row)
+        answer = with_best_vs_all(answer, row)
+    annotation = earlier or submit_annotation(_database(), token, current_user.id, answer, key)
+    return jsonify(
+        annotation_id=annotation.id,
+        sample_id=annotation.sample_id,
+        comparisons=len(annotation.comparisons),
+        repeated=earlier is not None,
+        progress=progress(current_user.id),
+    )
+
+
+def _viewer():
+    viewer = current_app.extensions.get("foldloop.viewer")
+    if viewer is None:
+        raise NotFound("this web process runs no 3D view")
+    return viewer
+
+
+def _show_in_view(view_id: str, token: str) -> None:
+    """Put the lease's sample in the caller's 3D view (only theirs: the view checks its owner)."""
+    viewer = _viewer()
+    viewer.check_owner(view_id, current_user.id)
+    lease = live_lease(token, current_user.id)
+    if viewer.sample_of(view_id) == lease.sample_id:
+        return
+    database, blobs = store_of(current_app)
+    with database.session() as session:
+        row = session.get(Sample, lease.sample_id)
+    assert row is not None
+    arrays = load_arrays(blobs, row, ["xyz", "rgb"])
+    candidates = np.asarray((row.prediction or {}).get("candidates_xyz") or np.zeros((0, 3)), np.float32)
+    viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates.reshape(-1, 3))
+
+
+@bp.get("/view/<view_id>")
+@role_required(*ANNOTATORS)
+def view_state(view_id: str):
+    return jsonify(_viewer().state(view_id, current_user.id))
+
+
+@bp.post("/view/<view_id>")
+@role_required(*ANNOTATORS)
+def view_update(view_id: str):
+    """Show the lease's sample (when it changed) and what the page is asking about."""
+    from app.viewer import parse_overlay
+
+    body = _body()
+    overlay = parse_overlay(body.get("overlay") or {})
+    _show_in_view(view_id, _text(body, "token"))
+    return jsonify(_viewer().set_overlay(view_id, current_user.id, overlay))

@@ -1,0 +1,335 @@
+// The annotation page: a keyboard-driven walk through one sample at a time.
+// Every call goes through the JSON API (app/api.py); the 3D view is the viser iframe, whose
+// picked points this page polls from /api/view/<view> (app/viewer.py explains the binding).
+"use strict";
+
+(function () {
+  const cfg = JSON.parse(document.getElementById("annotate-config").textContent);
+  const csrf = document.querySelector('meta[name="csrf-token"]').content;
+  const root = document.getElementById("annotate");
+  const $ = (id) => document.getElementById(id);
+
+  const ACTIONS = { f: "fling", 1: "fold1", 2: "fold2", d: "drag", n: "done", x: "invalid" };
+  const POINT_LABELS = {
+    fling: ["left grasp", "right grasp"],
+    drag: ["left grasp", "right grasp"],
+    pick_and_place: ["left pick", "right pick", "left place", "right place"],
+    fold1: ["left pick", "right pick", "left place", "right place"],
+    fold2: ["left pick", "right pick", "left place", "right place"],
+  };
+  const LABELS = { 3: "equal", 4: "cant_tell" };
+
+  let s = null; // the sample being answered, see fresh()
+  let busy = false;
+  let viewVersion = -1;
+  let heartbeat = null;
+
+  function fresh(lease, sample) {
+    return {
+      lease, sample, step: "action", action: null, reason: "", points: [], answers: [],
+      bestVsAll: null, key: crypto.randomUUID(), started: performance.now(),
+    };
+  }
+
+  async function api(url, options = {}) {
+    const response = await fetch(url, {
+      credentials: "same-origin",
+      ...options,
+      headers: { "Content-Type": "application/json", "X-CSRFToken": csrf, ...(options.headers || {}) },
+    });
+    const body = await response.json().catch(() => ({ error: `HTTP ${response.status}` }));
+    if (!response.ok) throw new Error(body.error || `HTTP ${response.status}`);
+    return body;
+  }
+  const post = (url, body) => api(url, { method: "POST", body: JSON.stringify(body) });
+
+  function message(text, isError) {
+    const box = $("message");
+    box.hidden = !text;
+    box.textContent = text || "";
+    box.classList.toggle("error", Boolean(isError));
+  }
+
+  function needed() { return (s && s.action) ? (s.sample.point_counts[s.action] || 0) : 0; }
+  function questions() { return s ? s.sample.comparisons : []; }
+
+  // the steps an answer walks through, given its action type
+  function steps() {
+    const action = s.action;
+    if (action === null) return ["action"];
+    if (action === "invalid") return ["action", "reason", "review"];
+    if (action === "done") return ["action", "review"];
+    const list = ["action", "points"];
+    if (action === "fling") {
+      questions().forEach((_, i) => list.push(`compare${i}`));
+      list.push("best");
+    }
+    list.push("review");
+    return list;
+  }
+  function go(step) { s.step = step; render(); syncView(); }
+  function forward() { const list = steps(); go(list[list.indexOf(s.step) + 1]); }
+  function back() {
+    if (s.step === "action") return;
+    const list = steps();
+    let previous = list[list.indexOf(s.step) - 1];
+    if (previous === "points") s.points.pop();
+    if (previous.startsWith("compare")) s.answers.pop();
+    if (previous === "best") s.bestVsAll = null;
+    if (previous === "action") { s.action = null; s.points = []; s.answers = []; }
+    go(previous);
+  }
+
+  // the pairs of comparison i as shown on screen: A first, B second
+  function shownPairs(i) {
+    const q = questions()[i];
+    const other = q.shown_first === "first" ? "second" : "first";
+    return { q, A: q[q.shown_first], B: q[other] };
+  }
+
+  function overlay() {
+    const empty = { points: [], labels: [], capacity: 0, pairs: [], show_candidates: false };
+    if (!s) return empty;
+    if (s.step === "points") {
+      return { ...empty, points: s.points, labels: POINT_LABELS[s.action] || [], capacity: needed(),
+               show_candidates: s.action === "fling" };
+    }
+    if (s.step.startsWith("compare")) {
+      const { A, B } = shownPairs(Number(s.step.slice(7)));
+      return { ...empty, pairs: [{ name: "A", xyz: A.xyz }, { name: "B", xyz: B.xyz }] };
+    }
+    if (s.step === "best") {
+      return { ...empty, pairs: [{ name: "A", xyz: s.points }], show_candidates: true };
+    }
+    return { ...empty, points: s.points, labels: POINT_LABELS[s.action] || [] };
+  }
+
+  async function syncView() {
+    if (!cfg.view || !s) return;
+    try {
+      const state = await post(cfg.urls.view, { token: s.lease.token, overlay: overlay() });
+      viewVersion = state.version;
+      showViewState(state);
+    } catch (error) { message(`3D view: ${error.message}`, true); }
+  }
+
+  function showViewState(state) {
+    $("view-status").textContent = state.connected ? "3D view: connected" : "3D view: connecting…";
+    $("view-status").dataset.connected = state.connected ? "yes" : "no";
+    $("view-status").dataset.sample = state.sample_id ?? "";
+  }
+
+  async function pollView() {
+    if (cfg.view && s && !busy) {
+      try {
+        const state = await api(cfg.urls.view);
+        showViewState(state);
+        if (state.version !== viewVersion && state.sample_id === s.sample.sample_id && s.step === "points") {
+          viewVersion = state.version;
+          const grew = state.points.length > s.points.length;
+          s.points = state.points;
+          root.focus(); // take the keyboard back from the iframe after a click
+          if (grew && s.points.length === needed()) forward(); else render();
+        }
+      } catch (error) { /* transient: the next poll retries */ }
+    }
+    setTimeout(pollView, s && s.step === "points" ? 200 : 1000);
+  }
+
+  function li(keys, text) { return `<li><kbd>${keys}</kbd> ${text}</li>`; }
+  function pairText(pair) {
+    return pair.candidates ? `candidates ${pair.candidates[0]} → ${pair.candidates[1]}` : "your pair";
+  }
+
+  function render() {
+    root.dataset.step = s ? s.step : "empty";
+    $("reason-form").hidden = !(s && s.step === "reason");
+    if (!s) {
+      $("step-title").textContent = "Nothing to annotate";
+      $("step-body").innerHTML = '<p>The queue is empty. <kbd>r</kbd> looks again.</p>';
+      $("progress-step").textContent = "";
+      $("reference").textContent = "";
+      $("sample-label").textContent = "";
+      return;
+    }
+    const sample = s.sample;
+    $("sample-label").textContent = `sample ${sample.sample_id} · episode ${sample.episode_id} step ${sample.step}`;
+    const predicted = sample.prediction ? sample.prediction.action_type : "none";
+    const probs = sample.prediction && sample.prediction.action_probs
+      ? Object.entries(sample.prediction.action_probs).map(([k, v]) => `${k} ${(100 * v).toFixed(0)} %`).join(", ") : "";
+    $("reference").innerHTML = `Robot executed <b>${sample.executed.action_type || "nothing"}</b>` +
+      `${sample.executed.exploratory ? " (exploration)" : ""}; model predicted <b>${predicted}</b>` +
+      (probs ? ` (${probs})` : "") + ". Answer: " + (s.action ? `<b>${s.action}</b>` : "–");
+    const total = questions().length;
+    let title = "", body = "", stepText = "";
+    const step = s.step;
+    if (step === "action") {
+      title = "1 · Which action is best here?";
+      body = "<ul class='keys'>" + li("f", "fling") + li("1", "fold1") + li("2", "fold2") + li("d", "drag") +
+        li("n", "done (folded)") + li("x", "invalid sample…") + "</ul>";
+      stepText = "action type";
+    } else if (step === "reason") {
+      title = "Why is the sample invalid?";
+      stepText = "reason";
+    } else if (step === "points") {
+      const labels = POINT_LABELS[s.action];
+      const canAccept = Boolean(sample.suggested_points[s.action]);
+      title = `2 · Click the ${labels.length} ${s.action} points`;
+      body = "<ol class='points'>" + labels.map((label, i) =>
+        `<li>${label}: ${i < s.points.length ? "<span class='swatch pick'></span>picked" : (i === s.points.length ? "<b>click it</b>" : "")}</li>`).join("") +
+        "</ol><ul class='keys'>" + (canAccept ? li("a", "accept the model's points") : "") +
+        li("u", "undo the last point") + "</ul>";
+      stepText = `points ${s.points.length}/${labels.length}`;
+    } else if (step.startsWith("compare")) {
+      const i = Number(step.slice(7));
+      const { A, B } = shownPairs(i);
+      title = `3 · Which fling pair is better? (${i + 1}/${total})`;
+      body = `<p class="pair"><span class="swatch A"></span>A: ${pairText(A)}</p>` +
+        `<p class="pair"><span class="swatch B"></span>B: ${pairText(B)}</p><ul class='keys'>` +
+        li("1", "A is better") + li("2", "B is better") + li("3", "equal") + li("4", "can't tell") + "</ul>";
+      stepText = `comparison ${i + 1}/${total}`;
+    } else if (step === "best") {
+      title = "4 · Is your pair better than every predicted pair?";
+      body = "<p><span class='swatch A'></span>your pair, against the white candidates</p><ul class='keys'>" +
+        li("y", "yes, mine beats them all") + li("n", "no") + "</ul>";
+      stepText = "best vs all";
+    } else if (step === "review") {
+      title = "5 · Submit";
+      const counts = s.action === "fling" ? `${s.answers.length} comparisons, best vs all: ${s.bestVsAll ? "yes" : "no"}` : "";
+      body = `<p>${s.action}${s.points.length ? `, ${s.points.length} points` : ""}${counts ? ", " + counts : ""}` +
+        `${s.reason ? ", reason: " + escapeHtml(s.reason) : ""}</p><ul class='keys'>` + li("Enter", "submit and open the next sample") + "</ul>";
+      stepText = "review";
+    }
+    $("step-title").textContent = title;
+    $("step-body").innerHTML = body;
+    $("progress-step").textContent = stepText;
+  }
+
+  function escapeHtml(text) {
+    return text.replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+  }
+
+  function showProgress(progress) {
+    if (!progress) return;
+    $("done-today").textContent = progress.done_today;
+    $("queue").textContent = progress.queue;
+  }
+
+  async function next() {
+    busy = true;
+    clearInterval(heartbeat);
+    s = null;
+    message("");
+    try {
+      const leased = await post(cfg.urls.lease, cfg.view ? { view: cfg.view } : {});
+      showProgress(leased.progress);
+      if (leased.lease) {
+        const sample = await api(`${cfg.urls.sample}?arrays=`, { headers: { "X-Lease-Token": leased.lease.token } });
+        s = fresh(leased.lease, sample);
+        const every = Math.max(5, leased.lease.lease_seconds / 3) * 1000;
+        heartbeat = setInterval(() => post(cfg.urls.heartbeat, { token: s.lease.token })
+          .catch((error) => message(`The lease was lost (${error.message}); press r for a new sample.`, true)), every);
+      }
+    } catch (error) {
+      message(error.message, true);
+    }
+    busy = false;
+    render();
+    syncView();
+    root.focus();
+  }
+
+  async function submit() {
+    if (busy) return;
+    busy = true;
+    const annotation = {
+      action: s.action,
+      action_points: s.points,
+      comparisons: s.answers,
+      seconds_spent: (performance.now() - s.started) / 1000,
+    };
+    if (s.action === "invalid") annotation.invalid_reason = s.reason;
+    if (s.action === "fling") annotation.best_vs_all = s.bestVsAll;
+    try {
+      const result = await post(cfg.urls.submit, { token: s.lease.token, idempotency_key: s.key, annotation });
+      showProgress(result.progress);
+      busy = false;
+      await next();
+    } catch (error) {
+      busy = false;
+      message(`Not saved: ${error.message}`, true);
+    }
+  }
+
+  async function skip() {
+    if (busy || !s) return;
+    busy = true;
+    try { await post(cfg.urls.skip, { token: s.lease.token }); } catch (error) { message(error.message, true); }
+    busy = false;
+    await next();
+  }
+
+  function answer(i, key) {
+    const { q } = shownPairs(i);
+    let label = LABELS[key];
+    if (key === "1" || key === "2") {
+      const aBetter = key === "1";
+      const firstIsA = q.shown_first === "first";
+      label = aBetter === firstIsA ? "first_better" : "second_better";
+    }
+    s.answers.push({ first: q.first, second: q.second, label, shown_first: q.shown_first, source: "ranking" });
+    forward();
+  }
+
+  function onKey(event) {
+    if (event.target && event.target.id === "reason") return; // typing the reason
+    if (event.ctrlKey || event.metaKey || event.altKey) return;
+    const key = event.key;
+    if (!s) { if (key === "r") { event.preventDefault(); next(); } return; }
+    if (busy) return;
+    let handled = true;
+    const step = s.step;
+    if (key === "s") skip();
+    else if (key === "Backspace" || key === "Escape") back();
+    else if (step === "action" && ACTIONS[key]) {
+      s.action = ACTIONS[key];
+      s.points = [];
+      if (s.action === "invalid") { forward(); $("reason").value = s.reason; $("reason").focus(); } else forward();
+    } else if (step === "points" && key === "a" && s.sample.suggested_points[s.action]) {
+      s.points = s.sample.suggested_points[s.action].map((p) => p.slice());
+      forward();
+    } else if (step === "points" && key === "u") {
+      if (s.points.length) { s.points.pop(); render(); syncView(); } else back();
+    } else if (step.startsWith("compare") && ["1", "2", "3", "4"].includes(key)) answer(Number(step.slice(7)), key);
+    else if (step === "best" && (key === "y" || key === "n")) { s.bestVsAll = key === "y"; forward(); }
+    else if (step === "review" && key === "Enter") submit();
+    else handled = false;
+    if (handled) event.preventDefault();
+  }
+
+  $("reason-form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    const reason = $("reason").value.trim();
+    if (!reason) { message("Say why the sample is invalid.", true); return; }
+    s.reason = reason;
+    message("");
+    root.focus();
+    forward();
+  });
+  $("reason").addEventListener("keydown", (event) => {
+    if (event.key === "Escape") { event.preventDefault(); root.focus(); back(); }
+  });
+  document.addEventListener("keydown", onKey);
+  // give the sample back when the page closes; keepalive lets the request outlive the page
+  window.addEventListener("pagehide", () => {
+    if (!s) return;
+    fetch(cfg.urls.skip, {
+      method: "POST", keepalive: true, credentials: "same-origin",
+      headers: { "Content-Type": "application/json", "X-CSRFToken": csrf },
+      body: JSON.stringify({ token: s.lease.token }),
+    });
+  });
+
+  next();
+  pollView();
+})();

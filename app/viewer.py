@@ -1,0 +1,394 @@
+"""The annotation page's 3D view: one viser server in the web process, one view per open page.
+
+How a viser client is bound to a person (viser itself has no authentication):
+
+1. Rendering ``/annotate`` opens a *view* for the logged-in user (``Viewer.open_view``): a
+   random view id plus a bind token, ``{"u": user id, "v": view id}`` signed with the app's
+   SECRET_KEY (itsdangerous, salt ``foldloop.viewer``) and valid for ``BIND_SECONDS``.
+2. The page embeds the viser client in an iframe on the same host, viser's port, and tells
+   that client to open its websocket at ``ws://<host>:<viser port>/?bind=<token>`` (viser's
+   own ``?websocket=`` parameter). The page and viser are different origins (ports), so the
+   token cannot travel through viser's localStorage; it travels in the websocket URL.
+3. When the client connects, the server reads the handshake path of that websocket, checks
+   the signature, the age and that the view still belongs to the signed user, and attaches
+   the client to the view. A client without a valid token gets an empty scene saying so.
+4. Only ``POST /api/view/<view>`` puts a sample into a view, and only after checking that the
+   caller owns the view *and* holds a live lease on the sample. Every node is added to the
+   client's own scene (``client.scene``), never the shared one, so no client ever receives
+   another view's sample.
+
+Clicks: ``client.scene.on_click`` gives a ray, not a hit point, so the server picks the cloud
+point nearest the ray (``nearest_point``). Candidate markers are clickable too (a click on one
+snaps to that candidate), and a click on a marker fires both the marker's and the scene's
+callback, so the second report of the same ray is dropped (``View.click``). The page learns
+about picked points by polling ``GET /api/view/<view>`` (a few hundred bytes) and moves
+focus back to itself, so the keyboard keeps working after a click in the iframe.
+
+Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<k>``,
+``/sample/<id>/overlay/...``.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+from urllib.parse import parse_qs, quote, urlsplit
+
+import numpy as np
+from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from store.errors import Forbidden, InvalidInput, NotFound
+
+if TYPE_CHECKING:
+    import viser
+
+log = logging.getLogger(__name__)
+
+BIND_SALT = "foldloop.viewer"
+BIND_SECONDS = 12 * 3600  # a working day; a page open longer is reloaded
+VIEWS_PER_USER = 4  # older views of the same person are closed (old tabs)
+# the same ray reported twice within this window is one click (marker + scene callbacks)
+DUPLICATE_CLICK_S = 0.5
+# among points this close to the ray (beyond the nearest), the one nearest the camera wins
+RAY_SLACK_M = 0.004
+
+COLOURS = {
+    "A": (255, 140, 0),  # orange: the pair shown first
+    "B": (230, 0, 170),  # magenta: the pair shown second
+    "pick": (40, 210, 70),  # green: the annotator's points
+    "candidate": (245, 245, 245),  # white: the model's candidates
+}
+MARKER_RADIUS_M = 0.012
+MARKER_LIFT_M = 0.012  # markers sit above the cloth so a top view shows them
+
+Point = tuple[float, float, float]
+
+
+class OverlayPair(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: Literal["A", "B"]
+    xyz: tuple[Point, Point]
+
+
+class Overlay(BaseModel):
+    """What the page is asking about: the points picked so far (and how many it wants), and
+    the pairs of the comparison on screen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    points: list[Point] = Field(default_factory=list, max_length=4)
+    labels: list[str] = Field(default_factory=list, max_length=4)
+    capacity: int = Field(default=0, ge=0, le=4)
+    pairs: list[OverlayPair] = Field(default_factory=list, max_length=2)
+    show_candidates: bool = False
+
+    @field_validator("labels")
+    @classmethod
+    def _short(cls, value: list[str]) -> list[str]:
+        return [label[:24] for label in value]
+
+
+def parse_overlay(data: object) -> Overlay:
+    try:
+        return Overlay.model_validate(data)
+    except ValidationError as error:
+        raise InvalidInput(f"invalid overlay: {error.errors()[0]['msg']}") from None
+
+
+def nearest_point(xyz: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> int:
+    """Index of the world-frame cloud point a click ray hits: the point nearest the ray in
+    front of the camera, preferring, among points within RAY_SLACK_M of that distance, the one
+    nearest the camera (the visible surface, not the layer under it).
+
+    xyz (N, 3), origin (3,) and direction (3,) are in the world frame."""
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
+        raise ValueError(f"xyz must be (N, 3) with N > 0, got {xyz.shape}")
+    direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    offset = xyz.astype(np.float64) - np.asarray(origin, np.float64)  # (N, 3)
+    along = offset @ direction  # (N,) distance along the ray
+    across = np.linalg.norm(offset - along[:, None] * direction, axis=1)  # (N,)
+    across[along <= 0] = np.inf
+    near = across <= across.min() + RAY_SLACK_M
+    return int(np.flatnonzero(near)[np.argmin(along[near])])
+
+
+@dataclass
+class View:
+    """One annotation page's 3D view; all fields are guarded by ``lock``."""
+
+    id: str
+    user_id: int
+    created: float = field(default_factory=time.time)
+    client: Any = None  # viser.ClientHandle once the iframe connected
+    sample_id: int | None = None
+    xyz: np.ndarray | None = None  # (N, 3) float32 world frame
+    rgb: np.ndarray | None = None  # (N, 3) uint8
+    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # (K, 3)
+    overlay: Overlay = field(default_factory=Overlay)
+    points: list[Point] = field(default_factory=list)
+    version: int = 0
+    last_click: tuple[tuple[float, ...], float, bool] | None = None  # (ray, time, snapped)
+    nodes: dict[str, Any] = field(default_factory=dict)  # "sample", "overlay" frames
+    candidate_nodes: list[Any] = field(default_factory=list)
+    lock: threading.RLock = field(default_factory=threading.RLock)
+
+    def click(self, ray: tuple[float, ...], point: Point, *, snapped: bool) -> bool:
+        """Add a picked point; False when the click is a duplicate or no point is wanted.
+        A marker's report of a click the scene already reported replaces that point with
+        the marker's exact position."""
+        now = time.time()
+        duplicate = (
+            self.last_click is not None
+            and now - self.last_click[1] < DUPLICATE_CLICK_S
+            and np.allclose(self.last_click[0], ray, atol=1e-9)
+        )
+        if duplicate:
+            if not snapped or self.last_click[2] or not self.points:
+                return False
+            self.points[-1] = point
+        elif len(self.points) < self.overlay.capacity:
+            self.points.append(point)
+        else:
+            return False
+        self.last_click = (ray, now, snapped)
+        self.version += 1
+        return True
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "view": self.id,
+            "version": self.version,
+            "connected": self.client is not None,
+            "sample_id": self.sample_id,
+            "points": [list(point) for point in self.points],
+        }
+
+
+class Viewer:
+    """The views of one web process and the viser server that draws them."""
+
+    def __init__(self, server: viser.ViserServer, secret_key: str, *, bind_seconds: int = BIND_SECONDS) -> None:
+        if not hasattr(server, "_websock_server") or not hasattr(server._websock_server, "_live_connections"):
+            raise RuntimeError("this viser version does not expose websocket handshakes; the 3D view cannot bind clients")
+        self.server = server
+        self._serializer = URLSafeTimedSerializer(secret_key, salt=BIND_SALT)
+        self._bind_seconds = bind_seconds
+        self._views: dict[str, View] = {}
+        self._lock = threading.Lock()
+        server.on_client_connect(self._connected)
+        server.on_client_disconnect(self._disconnected)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    # --- binding -------------------------------------------------------------------------
+
+    def open_view(self, user_id: int) -> tuple[str, str]:
+        """A new view for this user and its bind token; the user's oldest views beyond
+        VIEWS_PER_USER are closed."""
+        view = View(id=secrets.token_urlsafe(12), user_id=user_id)
+        with self._lock:
+            self._views[view.id] = view
+            mine = sorted((v for v in self._views.values() if v.user_id == user_id), key=lambda v: v.created)
+            for old in mine[:-VIEWS_PER_USER]:
+                del self._views[old.id]
+        token = self._serializer.dumps({"u": user_id, "v": view.id})
+        log.info("opened 3D view %s for user %d", view.id, user_id)
+        return view.id, token
+
+    def client_url(self, host: str, token: str, scheme: str = "http") -> str:
+        """The iframe source: viser's page on ``host`` (no port), told to connect with the token."""
+        websocket = f"{'wss' if scheme == 'https' else 'ws'}://{host}:{self.port}/?bind={token}"
+        return f"{scheme}://{host}:{self.port}/?websocket={quote(websocket, safe='')}&hideViserLogo"
+
+    def view_for_token(self, token: str) -> View:
+        """The view a bind token names, if the token is genuine, fresh and still its owner's."""
+        try:
+            claims = self._serializer.loads(token, max_age=self._bind_seconds)
+        except SignatureExpired:
+            raise Forbidden("the 3D view's token expired; reload the annotation page") from None
+        except BadSignature:
+            raise Forbidden("the 3D view's token is not genuine") from None
+        with self._lock:
+            view = self._views.get(claims.get("v"))
+        if view is None or view.user_id != claims.get("u"):
+            raise Forbidden("this 3D view was closed; reload the annotation page")
+        return view
+
+    def _handshake_token(self, client: viser.ClientHandle) -> str:
+        connection = self.server._websock_server._live_connections.get(client.client_id)
+        if connection is None:
+            return ""
+        return parse_qs(urlsplit(connection.request.path).query).get("bind", [""])[0]
+
+    def _connected(self, client: viser.ClientHandle) -> None:
+        client.gui.configure_theme(show_logo=False, show_share_button=False)
+        client.gui.main_panel.minimize()
+        client.scene.set_up_direction("+z")
+        try:
+            view = self.view_for_token(self._handshake_token(client))
+        except Forbidden as error:
+            log.warning("viser client %d refused: %s", client.client_id, error)
+            client.scene.add_label("/refused", str(error), position=(0.0, 0.0, 0.0))
+            return
+        with view.lock:
+            view.client, view.nodes, view.candidate_nodes = client, {}, []
+            client.scene.on_click()(lambda event: self._scene_click(view, event))
+            self._draw_sample(view)
+            self._draw_overlay(view)
+            view.version += 1
+        log.info("viser client %d bound to view %s (user %d)", client.client_id, view.id, view.user_id)
+
+    def _disconnected(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            views = [view for view in self._views.values() if view.client is client]
+        for view in views:
+            with view.lock:
+                view.client = None
+                view.nodes, view.candidate_nodes = {}, []
+                view.version += 1
+
+    # --- what the page asks for ---------------------------------------------------------
+
+    def _own(self, view_id: str, user_id: int) -> View:
+        with self._lock:
+            view = self._views.get(view_id)
+        if view is None:
+            raise NotFound("no such 3D view; reload the annotation page")
+        if view.user_id != user_id:
+            raise Forbidden("this 3D view belongs to someone else")
+        return view
+
+    def check_owner(self, view_id: str, user_id: int) -> None:
+        self._own(view_id, user_id)
+
+    def sample_of(self, view_id: str) -> int | None:
+        with self._lock:
+            view = self._views.get(view_id)
+        return None if view is None else view.sample_id
+
+    def show(self, view_id: str, user_id: int, sample_id: int, xyz: np.ndarray, rgb: np.ndarray,
+             candidates: np.ndarray) -> None:
+        """Put a sample in a view. The caller has checked the user's lease on it.
+        xyz (N, 3) float32 and candidates (K, 3) in the world frame, rgb (N, 3) uint8."""
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or candidates.shape[-1:] != (3,):
+            raise ValueError(f"xyz, rgb must be (N, 3) and candidates (K, 3): {xyz.shape}, {rgb.shape}, {candidates.shape}")
+        view = self._own(view_id, user_id)
+        with view.lock:
+            if "sample" in view.nodes:
+                view.nodes.pop("sample").remove()
+            view.nodes.pop("overlay", None)  # removed with its parent
+            view.sample_id, view.xyz, view.rgb, view.candidates = sample_id, xyz, rgb, candidates
+            view.points, view.overlay, view.last_click = [], Overlay(), None
+            view.version += 1
+            self._draw_sample(view)
+
+    def set_overlay(self, view_id: str, user_id: int, overlay: Overlay) -> dict[str, Any]:
+        """Take the page's points (undo, accepting the model's points) and what to draw."""
+        view = self._own(view_id, user_id)
+        with view.lock:
+            view.overlay = overlay
+            if [list(p) for p in view.points] != [list(p) for p in overlay.points]:
+                view.points = list(overlay.points)
+                view.version += 1
+            self._draw_overlay(view)
+            return view.state()
+
+    def state(self, view_id: str, user_id: int) -> dict[str, Any]:
+        view = self._own(view_id, user_id)
+        with view.lock:
+            return view.state()
+
+    # --- clicks -------------------------------------------------------------------------
+
+    def _scene_click(self, view: View, event: Any) -> None:
+        with view.lock:
+            if view.xyz is None or view.overlay.capacity == 0:
+                return
+            index = nearest_point(view.xyz, np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+            point = tuple(float(value) for value in view.xyz[index])
+            ray = (*event.ray_origin, *event.ray_direction)
+            if view.click(ray, point, snapped=False):
+                self._draw_overlay(view)
+
+    def _candidate_click(self, view: View, k: int, event: Any) -> None:
+        with view.lock:
+            if view.overlay.capacity == 0 or k >= len(view.candidates):
+                return
+            point = tuple(float(value) for value in view.candidates[k])
+            ray = (*event.ray_origin, *event.ray_direction)
+            if view.click(ray, point, snapped=True):
+                self._draw_overlay(view)
+
+    # --- drawing (callers hold view.lock) --------------------------------------------------
+
+    def _draw_sample(self, view: View) -> None:
+        client = view.client
+        if client is None or view.xyz is None:
+            return
+        root = f"/sample/{view.sample_id}"
+        with client.atomic():
+            view.nodes["sample"] = client.scene.add_frame(root, show_axes=False)
+            client.scene.add_point_cloud(f"{root}/cloud", points=view.xyz, colors=view.rgb,
+                                         point_size=0.005, point_shape="circle", precision="float16")
+            view.candidate_nodes = []
+            for k, candidate in enumerate(view.candidates):
+                marker = client.scene.add_icosphere(f"{root}/candidates/{k}", radius=MARKER_RADIUS_M * 0.6,
+                                                    color=COLOURS["candidate"], visible=False,
+                                                    position=tuple(candidate + (0, 0, MARKER_LIFT_M)))
+                marker.on_click(lambda event, k=k: self._candidate_click(view, k, event))
+                view.candidate_nodes.append(marker)
+            centre = view.xyz.mean(axis=0)
+            extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.3 + 1.3 * extent)
+            client.camera.look_at = (float(centre[0]), float(centre[1]), 0.0)
+        client.flush()
+
+    def _draw_overlay(self, view: View) -> None:
+        client = view.client
+        if client is None or view.sample_id is None:
+            return
+        root = f"/sample/{view.sample_id}/overlay"
+        lift = np.array([0.0, 0.0, MARKER_LIFT_M])
+        scene = client.scene
+        with client.atomic():
+            if "overlay" in view.nodes:
+                view.nodes.pop("overlay").remove()
+            view.nodes["overlay"] = scene.add_frame(root, show_axes=False)
+            for i, point in enumerate(view.points):
+                label = view.overlay.labels[i] if i < len(view.overlay.labels) else ""
+                scene.add_icosphere(f"{root}/point{i}", radius=MARKER_RADIUS_M, color=COLOURS["pick"],
+                                    position=tuple(np.asarray(point) + lift))
+                scene.add_label(f"{root}/point{i}/label", f"{i + 1} {label}".strip(), position=(0.0, 0.0, 0.02))
+            for pair in view.overlay.pairs:
+                ends = np.asarray(pair.xyz) + lift  # (2, 3)
+                colour = COLOURS[pair.name]
+                scene.add_line_segments(f"{root}/pair{pair.name}", ends[None], colour,
+                                        thickness=6.0, thickness_units="screen")
+                for side, end in zip(("L", "R"), ends):
+                    scene.add_icosphere(f"{root}/pair{pair.name}/{side}", radius=MARKER_RADIUS_M, color=colour,
+                                        position=tuple(end))
+                    scene.add_label(f"{root}/pair{pair.name}/{side}/label", f"{pair.name} {side}",
+                                    position=(0.0, 0.0, 0.02))
+            for marker in view.candidate_nodes:
+                marker.visible = view.overlay.show_candidates
+        client.flush()
+
+
+def start_viewer(app: Any, host: str, port: int) -> Viewer:
+    """Start the viser server beside the web app and register it as the app's 3D view."""
+    import viser
+
+    server = viser.ViserServer(host=host, port=port, label="FoldLoop", verbose=False)
+    viewer = Viewer(server, app.config["SECRET_KEY"])
+    app.extensions["foldloop.viewer"] = viewer
+    log.info("3D view (viser) on %s:%d", host, viewer.port)
+    return viewer
