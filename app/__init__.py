@@ -19,6 +19,8 @@ from store.config import load_settings
 # module:attribute of every blueprint, one per area of the site
 BLUEPRINTS: tuple[str, ...] = (
     "app.auth:bp",
+    "app.annotate:bp",
+    "app.api:bp",
     "app.operate:bp",
     "app.checkpoints:bp",
     "app.dashboard:bp",
