@@ -22,6 +22,8 @@ COMMANDS: dict[str, str] = {
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
     "web": "app.cli:web",
+    "export": "export.cli:export",
+    "import": "export.cli:import_",
 }
 
 
