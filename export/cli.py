@@ -86,10 +86,12 @@ def import_mcap_command(source: Path) -> None:
     """Rebuild the samples and annotations of an MCAP export in this store (all or nothing)."""
     info = read_info(source)
     db, blobs = open_database(), open_blob_store()
+    phases = ["check"]
     with tqdm(total=2 * info.sample_count, unit="sample", desc="check", disable=None) as bar:
 
         def advance(phase: str) -> None:
-            if bar.desc != phase:
+            if phases[-1] != phase:
+                phases.append(phase)
                 bar.set_description(phase)
             bar.update()
 

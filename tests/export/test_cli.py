@@ -1,0 +1,79 @@
+"""``foldloop export mcap`` and ``foldloop import mcap`` as a user runs them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from sqlalchemy import func, select
+
+from foldloop.cli import main
+from store.migrate import upgrade
+from store.models import Sample
+
+
+def run(args: list[str], db_url: str, blob_dir) -> object:
+    env = {"FOLDLOOP_DATABASE_URL": db_url, "FOLDLOOP_BLOB_DIR": str(blob_dir)}
+    return CliRunner().invoke(main, args, env=env, catch_exceptions=False)
+
+
+def sample_ids(path) -> list[int]:
+    with path.open("rb") as stream:
+        return [json.loads(m.data)["sample_id"] for _, _, m in make_reader(stream).iter_messages(topics=["/sample"])]
+
+
+def test_export_then_import_through_the_cli(exportable, empty_store, tmp_path):
+    out = tmp_path / "nested" / "short.mcap"
+    result = run(["export", "mcap", str(out), "--category", "short_sleeve", "--compression", "lz4"],
+                 exportable.db.url, exportable.blobs.root)
+    assert result.exit_code == 0, result.output
+    assert f"exported 3 samples to {out}" in result.output and "lz4" in result.output
+    assert sample_ids(out) == exportable.short_sleeve_ids
+    assert not list(out.parent.glob("*.partial"))
+
+    target_db, target_blobs = empty_store
+    result = run(["import", "mcap", str(out)], target_db.url, target_blobs.root)
+    assert result.exit_code == 0, result.output
+    assert "imported 3 samples, 3 annotations, 1 episodes in 1 rounds" in result.output
+    with target_db.session() as session:
+        assert session.scalar(select(func.count()).select_from(Sample)) == 3
+
+
+def test_export_time_window_and_annotated_only(exportable, tmp_path):
+    out = tmp_path / "window.mcap"
+    result = run(["export", "mcap", str(out), "--since", "2000-01-01T00:00", "--until", "2999-01-01T00:00+02:00",
+                  "--annotated-only", "--compression", "none"], exportable.db.url, exportable.blobs.root)
+    assert result.exit_code == 0, result.output
+    assert sorted(sample_ids(out)) == exportable.annotated_ids
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["export", "mcap", "{out}", "--since", "yesterday"], "--since 'yesterday' is not an ISO 8601 time"),
+        (["export", "mcap", "{out}", "--since", "2024-02-01", "--until", "2024-01-01"], "must be before --until"),
+        (["import", "mcap", "{bad}"], "is not an MCAP file"),
+        (["import", "mcap", "{missing}"], "does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_1(exportable, tmp_path, args, message):
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not mcap")
+    paths = {"out": tmp_path / "x.mcap", "bad": bad, "missing": tmp_path / "missing.mcap"}
+    result = run([arg.format(**paths) for arg in args], exportable.db.url, exportable.blobs.root)
+    assert result.exit_code == 1
+    assert message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_import_refuses_a_second_time(exportable, tmp_path):
+    target = tmp_path / "target.db"
+    url = f"sqlite:///{target}"
+    upgrade(url)
+    out = tmp_path / "episode.mcap"
+    assert run(["export", "mcap", str(out), "--annotated-only"], exportable.db.url, exportable.blobs.root).exit_code == 0
+    assert run(["import", "mcap", str(out)], url, tmp_path / "blobs").exit_code == 0
+    again = run(["import", "mcap", str(out)], url, tmp_path / "blobs")
+    assert again.exit_code == 1 and "already imported" in again.output
