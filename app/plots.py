@@ -17,12 +17,14 @@ from collections.abc import Mapping, Sequence
 
 import matplotlib
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 _LOCK = threading.Lock()
 _STYLE = {"svg.fonttype": "none", "svg.hashsalt": "foldloop", "font.size": 9, "axes.spines.top": False,
           "axes.spines.right": False}
 SIZE = (7.0, 3.0)  # inches
 COLOURS = ("#2f6fde", "#2e8540", "#c77c02", "#8e44ad")
+MIN_SLOTS = 6  # so one or two bars are not drawn as wide as the whole plot
 
 
 def _svg(figure: Figure) -> str:
@@ -76,10 +78,13 @@ def grouped_bars(
             kept = [(x, v) for x, v in zip(xs, values) if v is not None]
             axes.bar([x for x, _ in kept], [v for _, v in kept], width=width, color=colour, label=name)
         axes.set_xticks(range(len(labels)))
+        axes.set_xlim(-0.6, max(len(labels), MIN_SLOTS) - 0.4)
         axes.set_xticklabels([f"{label}\n{note}" for label, note in zip(labels, notes)] if notes else labels)
         axes.set_ylabel(ylabel)
         if ylim:
             axes.set_ylim(*ylim)
+        else:
+            axes.yaxis.set_major_locator(MaxNLocator(integer=True))
         if len(series) > 1:
             axes.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
 
@@ -98,6 +103,7 @@ def hourly_counts(title: str, hours: Sequence[dt.datetime], counts: Sequence[int
         step = max(1, len(hours) // 12)
         axes.set_xticks(range(0, len(hours), step))
         axes.set_xticklabels([hour.strftime("%d %H:00") for hour in hours[::step]], rotation=30, ha="right")
+        axes.yaxis.set_major_locator(MaxNLocator(integer=True))
         axes.set_ylabel("annotations")
         axes.set_xlabel("hour (UTC)")
 
