@@ -215,7 +215,8 @@ def _current_annotations(db: Database) -> tuple[list[Annotation], dict[int, Anno
         gold = session.execute(
             select(Sample.id, Sample.gold_annotation_id).where(Sample.is_gold.is_(True))
         ).all()
-        references = {sample_id: session.get(Annotation, reference_id) for sample_id, reference_id in gold}
+        reference_rows = {a.id: a for a in session.scalars(select(Annotation).where(Annotation.id.in_([r for _, r in gold])))}
+        references = {sample_id: reference_rows[reference_id] for sample_id, reference_id in gold}
         users = {user.id: user for user in session.scalars(select(User))}
     return annotations, references, users
 
