@@ -63,7 +63,7 @@ COLOURS = {
     "pick": (40, 210, 70),  # green: the annotator's points
     "candidate": (245, 245, 245),  # white: the model's candidates
 }
-MARKER_RADIUS_M = 0.012
+MARKER_RADIUS_M = 0.016
 MARKER_LIFT_M = 0.012  # markers sit above the cloth so a top view shows them
 
 Point = tuple[float, float, float]
@@ -348,7 +348,8 @@ class Viewer:
             centre = view.xyz.mean(axis=0)
             extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
             client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.3 + 1.3 * extent)
+            # straight down from high enough that the garment fills most of viser's 75° view
+            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.1 + 0.8 * extent)
             client.camera.look_at = (float(centre[0]), float(centre[1]), 0.0)
         client.flush()
 
@@ -372,7 +373,7 @@ class Viewer:
                 ends = np.asarray(pair.xyz) + lift  # (2, 3)
                 colour = COLOURS[pair.name]
                 scene.add_line_segments(f"{root}/pair{pair.name}", ends[None], colour,
-                                        thickness=6.0, thickness_units="screen")
+                                        thickness=8.0, thickness_units="screen")
                 for side, end in zip(("L", "R"), ends):
                     scene.add_icosphere(f"{root}/pair{pair.name}/{side}", radius=MARKER_RADIUS_M, color=colour,
                                         position=tuple(end))

@@ -1,0 +1,220 @@
+"""The annotation page in headless Chromium, against a real served app and its viser 3D view:
+what an annotator presses and clicks is what the database holds."""
+
+from __future__ import annotations
+
+import io
+import re
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from factories import PASSWORD, make_accounts, make_samples
+from PIL import Image
+from sqlalchemy import select
+from werkzeug.serving import make_server
+
+from app import create_app, pairs
+from app.viewer import start_viewer
+from store.db import Database
+from store.migrate import upgrade
+from store.models import Annotation, Sample
+from store.samples import load_arrays
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+# key -> what it means on a comparison: A is the pair shown first
+COMPARISON_KEYS = ["1", "2", "3", "4"]
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """The app served on a free port with CSRF on (the real browser path) and its 3D view."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium", pytrace=False)
+    folder = tmp_path_factory.mktemp("browser")
+    url = f"sqlite:///{folder / 'foldloop.db'}"
+    upgrade(url)
+    db = Database(url)
+    app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "browser-secret",
+                      "GOLD_RATE": 0.0})
+    make_accounts(db, annotators=3)
+    make_samples(db, app.extensions["foldloop.store"][1], 12)
+    viewer = start_viewer(app, "127.0.0.1", 0)
+    server = make_server("127.0.0.1", 0, app, threaded=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "folder": folder}
+    server.shutdown()
+    viewer.server.stop()
+    db.dispose()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+def log_in(browser, site, username):
+    context = browser.new_context(viewport={"width": 1400, "height": 900})
+    page = context.new_page()
+    page.goto(f"{site['url']}/auth/login")
+    page.fill("#username", username)
+    page.fill("#password", PASSWORD)
+    page.click("button[type=submit]")
+    page.wait_for_url(re.compile(r".*/annotate/$"))
+    return page
+
+
+def current_sample(page) -> int:
+    page.wait_for_selector("#annotate[data-step=action]")
+    label = page.text_content("#sample-label")
+    return int(re.match(r"sample (\d+)", label).group(1))
+
+
+def wait_for_next(page, previous: int) -> int:
+    page.wait_for_function(
+        "prev => document.querySelector('#annotate').dataset.step === 'action' &&"
+        " !document.querySelector('#sample-label').textContent.startsWith(`sample ${prev} `)", arg=previous)
+    return current_sample(page)
+
+
+def wait_for_view(page, sample_id: int) -> None:
+    page.wait_for_selector(f"#view-status[data-connected=yes][data-sample='{sample_id}']", timeout=30_000)
+
+
+def annotation_of(site, sample_id):
+    with site["db"].session() as session:
+        return session.scalars(select(Annotation).where(Annotation.sample_id == sample_id)).all()
+
+
+def sample_row(site, sample_id) -> Sample:
+    with site["db"].session() as session:
+        return session.get(Sample, sample_id)
+
+
+def test_fling_sample_with_the_keyboard(browser, site):
+    page = log_in(browser, site, "annotator0")
+    sample_id = current_sample(page)
+    page.keyboard.press("f")
+    page.keyboard.press("a")  # the model's pair is right
+    pressed = []
+    for i in range(16):
+        page.wait_for_selector(f"#annotate[data-step=compare{i}]")
+        key = COMPARISON_KEYS[i % 4]
+        pressed.append(key)
+        page.keyboard.press(key)
+    page.keyboard.press("y")
+    page.wait_for_selector("#annotate[data-step=review]")
+    page.keyboard.press("Enter")
+    wait_for_next(page, sample_id)
+
+    [annotation] = annotation_of(site, sample_id)
+    row = sample_row(site, sample_id)
+    best = row.prediction["best_pair"]
+    assert annotation.action.value == "fling"
+    assert annotation.action_points == [row.prediction["candidates_xyz"][i] for i in best]
+    ranking = [c for c in annotation.comparisons if c["source"] == "ranking"]
+    assert len(ranking) == 16
+    for key, comparison in zip(pressed, ranking):
+        a_is_first = comparison["shown_first"] == "first"
+        expected = {"1": "first_better" if a_is_first else "second_better",
+                    "2": "second_better" if a_is_first else "first_better",
+                    "3": "equal", "4": "cant_tell"}[key]
+        assert comparison["label"] == expected
+    assert {c["shown_first"] for c in ranking} == {"first", "second"}
+    wins = [c for c in annotation.comparisons if c["source"] == "best_vs_all"]
+    assert annotation.best_vs_all is True and len(wins) == len(pairs.ranked_pairs(row.prediction))
+    page.context.close()
+
+
+def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
+    page = log_in(browser, site, "annotator1")
+    sample_id = current_sample(page)
+    wait_for_view(page, sample_id)
+    page.keyboard.press("1")  # fold1
+    page.wait_for_selector("#annotate[data-step=points]")
+    box = page.locator("#viewer").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    offsets = [(-70, -40), (70, -40), (-70, 60), (70, 60)]  # left pick, right pick, left place, right place
+    for n, (dx, dy) in enumerate(offsets, start=1):
+        page.mouse.click(cx + dx, cy + dy)
+        page.wait_for_function(f"document.querySelectorAll('#step-body .swatch.pick').length >= {n}"
+                               f" || document.querySelector('#annotate').dataset.step === 'review'")
+    page.wait_for_selector("#annotate[data-step=review]")
+    page.keyboard.press("Enter")
+    wait_for_next(page, sample_id)
+
+    [annotation] = annotation_of(site, sample_id)
+    assert annotation.action.value == "fold1"
+    points = np.asarray(annotation.action_points)  # (4, 3) world frame
+    xyz = load_arrays(site["app"].extensions["foldloop.store"][1], sample_row(site, sample_id), ["xyz"])["xyz"]
+    # every clicked point is a point of the cloud (picked on the server from the click's ray)
+    assert all(np.min(np.linalg.norm(xyz - point, axis=1)) < 1e-6 for point in points)
+    # screen right is world +x and screen down is world -y in the top view
+    assert points[0, 0] < points[1, 0] and points[2, 0] < points[3, 0]
+    assert points[2, 1] < points[0, 1] and points[3, 1] < points[1, 1]
+    # equal pixel offsets are equal distances on a flat garment seen from above
+    across, down = points[1, 0] - points[0, 0], points[0, 1] - points[2, 1]
+    assert across / down == pytest.approx(140 / 100, rel=0.3)
+    page.context.close()
+
+
+def test_annotators_cannot_open_the_operator_console(browser, site):
+    page = log_in(browser, site, "annotator2")
+    response = page.goto(f"{site['url']}/operate/")
+    assert response.status == 403
+    page.context.close()
+
+
+def test_two_browsers_never_see_the_same_sample(browser, site):
+    first, second = log_in(browser, site, "annotator0"), log_in(browser, site, "annotator2")
+    seen = {0: [], 1: []}
+    for _ in range(3):
+        for index, page in enumerate((first, second)):
+            sample_id = current_sample(page)
+            seen[index].append(sample_id)
+            page.keyboard.press("n")  # done
+            page.wait_for_selector("#annotate[data-step=review]")
+            page.keyboard.press("Enter")
+            wait_for_next(page, sample_id)
+    assert not set(seen[0]) & set(seen[1])
+    # each 3D view holds its own browser's sample, never the other's
+    for page in (first, second):
+        wait_for_view(page, current_sample(page))
+    assert current_sample(first) != current_sample(second)
+    first.context.close()
+    second.context.close()
+
+
+def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
+    page = log_in(browser, site, "annotator1")
+    sample_id = current_sample(page)
+    wait_for_view(page, sample_id)
+    page.keyboard.press("f")
+    page.keyboard.press("a")
+    page.wait_for_selector("#annotate[data-step=compare0]")
+    page.wait_for_timeout(1500)  # let the viser client draw the pair markers
+    path = site["folder"] / "annotation_page.png"
+    page.screenshot(path=str(path))
+    box = page.locator("#viewer").bounding_box()
+    image = page.screenshot(clip=box, type="png")
+    pixels = np.asarray(Image.open(io.BytesIO(image)).convert("RGB")).astype(int)  # (H, W, 3)
+
+    def share(colour, tolerance=40):
+        return float((np.abs(pixels - colour).max(axis=-1) < tolerance).mean())
+
+    assert share((40, 90, 200), 45) > 0.02, "the garment cloud is not visible"
+    assert share((255, 140, 0)) > 0.0003, "pair A (orange) is not visible"
+    assert share((230, 0, 170)) > 0.0003, "pair B (magenta) is not visible"
+    print(f"screenshot: {path}")
+    page.context.close()
