@@ -1,0 +1,84 @@
+"""``Policy.predict(observation) -> Prediction``: all the worker sees of UFONet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policy.checkpoint import load_checkpoint
+from policy.config import UFONetConfig
+from policy.preprocess import sample_points
+from policy.types import Observation, Prediction
+from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
+
+
+class Policy:
+    """Wraps a UFONet for inference: preprocessing, one batched forward pass, numpy results."""
+
+    def __init__(self, model: UFONet) -> None:
+        self.model = model.eval()
+        self.config: UFONetConfig = model.config
+
+    @classmethod
+    def from_checkpoint(cls, source: str | Path | bytes, config: UFONetConfig | None = None) -> Policy:
+        return cls(load_checkpoint(source, config).model)
+
+    def predict(self, observation: Observation | list[Observation],
+                seed: int | None = None) -> Prediction | list[Prediction]:
+        """Predict for one observation, or for a list in one batch (returns a list then).
+
+        ``seed`` fixes the point sampling (tests, replay); ``None`` samples afresh.
+        """
+        single = isinstance(observation, Observation)
+        batch = [observation] if single else list(observation)
+        if not batch or not all(isinstance(o, Observation) for o in batch):
+            raise TypeError("predict takes an Observation or a non-empty list of Observations")
+        rng = np.random.default_rng(seed)
+        xyz = np.stack([o.xyz[sample_points(o.xyz, self.config, rng)] for o in batch])  # (B, N, 3)
+        with torch.no_grad():
+            out = self.model({"xyz": torch.from_numpy(xyz)})
+        preds = [self._prediction({k: v[i].numpy() for k, v in out.items()}) for i in range(len(batch))]
+        return preds[0] if single else preds
+
+    def _prediction(self, out: dict[str, np.ndarray]) -> Prediction:
+        cfg = self.config
+        smoothed = float(1.0 / (1.0 + np.exp(-out["smoothed_logit"])))
+        is_smoothed = smoothed > cfg.smoothed_threshold
+        actions, logits = ((FOLDING_ACTIONS, out["fold_logits"]) if is_smoothed
+                           else (UNFOLDING_ACTIONS, out["unfold_logits"]))
+        probs = np.exp(logits - logits.max())
+        probs /= probs.sum()
+        cand = out["candidates_xyz"]  # (K, 3)
+        dist = np.linalg.norm(cand[:, None] - cand[None], axis=-1)  # (K, K)
+        unsafe = dist < cfg.min_pair_distance
+        np.fill_diagonal(unsafe, True)
+        masked = {name: _mask_diagonal(out[name]) for name in ("r_c", "r_a", "r_ca")}
+        best = _best_pair(masked["r_ca"], unsafe, dist)
+        fold = out["fold_points"]  # (fold, pick/place, arm, xyz)
+        return Prediction(
+            action_type=actions[int(np.argmax(probs))].value,
+            action_probabilities={a.value: float(p) for a, p in zip(actions, probs)},
+            smoothed_score=smoothed, is_smoothed=bool(is_smoothed),
+            candidates_xyz=cand, candidates_nocs=out["candidates_nocs"],
+            unsafe=unsafe, best_pair=best, best_pair_xyz=cand[list(best)],
+            fold1_pick=fold[0, 0], fold1_place=fold[0, 1], fold2_pick=fold[1, 0], fold2_place=fold[1, 1],
+            **masked,
+        )
+
+
+def _mask_diagonal(m: np.ndarray) -> np.ndarray:
+    out = m.astype(np.float32, copy=True)
+    np.fill_diagonal(out, np.nan)
+    return out
+
+
+def _best_pair(r_ca: np.ndarray, unsafe: np.ndarray, dist: np.ndarray) -> tuple[int, int]:
+    """Highest-R_CA safe pair (i < j); if none is safe, the widest pair."""
+    upper = np.triu(np.ones_like(unsafe), k=1)
+    score = np.where(upper & ~unsafe, r_ca, -np.inf)
+    if not np.isfinite(score).any():
+        score = np.where(upper, dist, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    return int(i), int(j)

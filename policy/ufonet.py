@@ -1,0 +1,219 @@
+"""UFONet (UniFolding, CoRL 2023): backbone -> point self-attention -> dense/global features -> heads.
+
+``UFONet.forward(batch, targets=None)`` is the one path for training and inference. It returns a dict
+of tensors; when ``targets`` name point pairs to score (simulator rewards, human comparisons), their
+R_C / R_A / R_CA come back too. The loss equations live in ``learner/losses.py`` (policy/ may not
+import learner/), which turns these outputs and the targets into scalars.
+
+Frames: ``xyz`` is the world frame in metres (z up, table at z = 0); NOCS is DESIGN.md §6's
+canonical frame in [0, 1]^3.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policy.backbone import SparseResUNet
+from policy.config import UFONetConfig
+from store.enums import ActionType
+
+# Classification heads: the unfolding stage picks among these, the folding stage among those.
+UNFOLDING_ACTIONS: tuple[ActionType, ...] = (ActionType.fling, ActionType.drag,
+                                             ActionType.pick_and_place)
+FOLDING_ACTIONS: tuple[ActionType, ...] = (ActionType.drag, ActionType.fold1, ActionType.fold2,
+                                           ActionType.done)
+# fold_points axes: (fold1/fold2, pick/place, left/right arm, xyz)
+FOLD_POINTS_SHAPE = (2, 2, 2, 3)
+
+
+def mlp(widths: list[int], *, last_activation: bool = False) -> nn.Sequential:
+    """Linear layers ``widths[0] -> ... -> widths[-1]`` with ReLU between (and after, if asked)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(widths) - 2 or last_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def interpolation_weights(queries: torch.Tensor, points: torch.Tensor, alpha: float) -> torch.Tensor:
+    """exp(-alpha * |q - p|), normalised over points: (B, Q, 3), (B, N, 3) -> (B, Q, N).
+
+    A softmax of -alpha * distance, which is the same normalised weight without underflow."""
+    return torch.softmax(-alpha * torch.cdist(queries, points), dim=-1)
+
+
+class AttentionLayer(nn.Module):
+    """Pre-norm self-attention + feed-forward; keys/values optionally a strided subset of points."""
+
+    def __init__(self, config: UFONetConfig) -> None:
+        super().__init__()
+        d = config.feature_dim
+        self.heads = config.attention_heads
+        self.keys = config.attention_keys
+        self.norm1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.norm2 = nn.LayerNorm(d)
+        self.ff = mlp([d, 2 * d, d])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape  # (B, N, d)
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if self.keys is not None and self.keys < n:
+            stride = n // self.keys
+            k, v = k[:, :, ::stride][:, :, : self.keys], v[:, :, ::stride][:, :, : self.keys]
+        att = F.scaled_dot_product_attention(q, k, v)  # (B, h, N, d/h)
+        x = x + self.proj(att.transpose(1, 2).reshape(b, n, d))
+        return x + self.ff(self.norm2(x))
+
+
+class PointTransformer(nn.Module):
+    """Backbone features + learned xyz positional embedding -> attention layers -> MLP to F_d."""
+
+    def __init__(self, config: UFONetConfig) -> None:
+        super().__init__()
+        d = config.feature_dim
+        self.pos = mlp([3, d, d])
+        self.layers = nn.ModuleList(AttentionLayer(config) for _ in range(config.attention_layers))
+        self.out = mlp([d, *config.dense_channels], last_activation=True)
+
+    def forward(self, feats: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        centred = xyz - xyz.mean(dim=1, keepdim=True)  # (B, N, 3): translation-invariant embedding
+        x = feats + self.pos(centred)
+        for layer in self.layers:
+            x = layer(x)
+        return self.out(x)  # (B, N, F_d)
+
+
+class PairScorer(nn.Module):
+    """R_C, R_A (and beta) of an unordered point pair from interpolated features, xyz and NOCS."""
+
+    def __init__(self, config: UFONetConfig) -> None:
+        super().__init__()
+        width = 2 * (config.dense_channels[-1] + 6)
+        self.embed = mlp([width, *config.pair_channels], last_activation=True)
+        e = config.pair_channels[-1]
+        self.r_c = mlp([e, e, 1])
+        self.r_a = mlp([e, e, 1])
+        self.beta_mlp = mlp([e, e, 1]) if config.learned_beta else None
+        self.beta = config.beta
+        self.alpha = config.feature_alpha
+
+    def forward(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor,
+                pairs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """dense (B, N, F), nocs (B, N, 3), xyz (B, N, 3), pairs (B, P, 2, 3) world frame -> (B, P)."""
+        b, p = pairs.shape[:2]
+        ends = pairs.reshape(b, 2 * p, 3)  # (B, 2P, 3)
+        w = interpolation_weights(ends, xyz, self.alpha)  # (B, 2P, N)
+        point = torch.cat([w @ dense, ends, w @ nocs], dim=-1).view(b, p, 2, -1)  # (B, P, 2, F+6)
+        # both orders, averaged: a pair scores the same whichever arm is listed first
+        e = self.embed(torch.cat([point.flatten(2), point.flip(2).flatten(2)], dim=0))  # (2B, P, E)
+        r_c = self.r_c(e).squeeze(-1).view(2, b, p).mean(0)
+        r_a = self.r_a(e).squeeze(-1).view(2, b, p).mean(0)
+        if self.beta_mlp is None:
+            beta = torch.full_like(r_c, self.beta)
+        else:
+            beta = torch.sigmoid(self.beta_mlp(e).squeeze(-1).view(2, b, p).mean(0))
+        return {"r_c": r_c, "r_a": r_a, "beta": beta, "r_ca": (1 - beta) * r_c + beta * r_a}
+
+
+class UFONet(nn.Module):
+    def __init__(self, config: UFONetConfig) -> None:
+        super().__init__()
+        self.config = config
+        c, h, k = config, config.head_hidden, config.num_candidates
+        fd, fg = config.dense_channels[-1], config.global_channels[-1]
+        self.backbone = SparseResUNet(c)
+        self.transformer = PointTransformer(c)
+        self.global_mlp = mlp([fd, *c.global_channels])
+        self.unfold_cls = mlp([fg, h, len(UNFOLDING_ACTIONS)])
+        self.fold_cls = mlp([fg, h, len(FOLDING_ACTIONS)])
+        self.smoothed_cls = mlp([fg, h, 1])
+        self.nocs_head = mlp([fd, h, 3])
+        # fling voting on [F_d, predicted NOCS]: K attention logits, K offsets (NOCS), K score logits
+        self.fling_head = mlp([fd + 3, h, 5 * k])
+        # fold1/fold2 x pick/place x left/right: 8 points by attention + offset in task space
+        self.fold_head = mlp([fd, h, 4 * 8])
+        self.pair_scorer = PairScorer(c)
+
+    def forward(self, batch: dict[str, torch.Tensor],
+                targets: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Run UFONet on ``batch["xyz"]`` (B, N, 3), world frame.
+
+        Returns tensors: ``dense`` (B, N, F_d), ``global`` (B, F_g), ``unfold_logits`` (B, 3),
+        ``fold_logits`` (B, 4), ``smoothed_logit`` (B,), ``nocs`` (B, N, 3), ``candidates_nocs`` /
+        ``candidates_xyz`` (B, K, 3), ``candidate_logits`` (B, K), ``fold_points`` (B, 2, 2, 2, 3) and
+        the candidate pair matrices ``r_c``, ``r_a``, ``r_ca``, ``beta`` (B, K, K) (diagonal not
+        masked here). With ``targets``: ``sim_r_c`` / ``sim_r_a`` (B, P) for ``targets["sim_pairs"]``
+        and ``pref_r_ca1`` / ``pref_r_ca2`` (B, P) for ``targets["pref_pairs1"/"pref_pairs2"]``
+        (each (B, P, 2, 3)); the preference pairs see detached features unless
+        ``config.preference_reaches_backbone``.
+        """
+        xyz = batch["xyz"]
+        if xyz.ndim != 3 or xyz.shape[-1] != 3:
+            raise ValueError(f"batch['xyz'] must be (B, N, 3) world-frame points, got {tuple(xyz.shape)}")
+        b, n, _ = xyz.shape
+        k = self.config.num_candidates
+        dense = self.transformer(self.backbone(xyz), xyz)  # (B, N, F_d)
+        glob = self.global_mlp(dense).max(dim=1).values  # (B, F_g)
+        nocs = self.nocs_head(dense)  # (B, N, 3)
+        out = {
+            "dense": dense, "global": glob, "nocs": nocs,
+            "unfold_logits": self.unfold_cls(glob), "fold_logits": self.fold_cls(glob),
+            "smoothed_logit": self.smoothed_cls(glob).squeeze(-1),
+        }
+        out.update(self._fling(dense, nocs, xyz))
+        out["fold_points"] = self._fold(dense, xyz)
+        cand = out["candidates_xyz"]  # (B, K, 3)
+        grid = torch.stack([cand[:, :, None].expand(b, k, k, 3), cand[:, None].expand(b, k, k, 3)], dim=3)
+        scores = self.pair_scorer(dense, nocs, xyz, grid.reshape(b, k * k, 2, 3))
+        out.update({name: v.view(b, k, k) for name, v in scores.items()})
+        if targets:
+            out.update(self._target_pairs(dense, nocs, xyz, targets))
+        return out
+
+    def _fling(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor) -> dict[str, torch.Tensor]:
+        """K candidates by attention-weighted offset voting in NOCS space, mapped to task space."""
+        b, n, _ = dense.shape
+        k = self.config.num_candidates
+        c = nocs.detach()  # voting does not train the NOCS head (as the authors)
+        raw = self.fling_head(torch.cat([dense, c], dim=-1))  # (B, N, 5K)
+        att = torch.softmax(raw[..., :k], dim=1)  # (B, N, K), sums to 1 over points
+        offsets = raw[..., k : 4 * k].view(b, n, k, 3)  # (B, N, K, 3)
+        cand_nocs = (att[..., None] * (c[:, :, None] + offsets)).sum(dim=1)  # (B, K, 3)
+        w = interpolation_weights(cand_nocs, c, self.config.nocs_alpha)  # (B, K, N)
+        return {"candidates_nocs": cand_nocs, "candidates_xyz": w @ xyz,
+                "candidate_logits": raw[..., 4 * k :].mean(dim=1)}  # logits (B, K)
+
+    def _fold(self, dense: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """fold1/fold2 pick/place points by attention + offset regression in task space."""
+        b, n, _ = dense.shape
+        raw = self.fold_head(dense)  # (B, N, 32)
+        att = torch.softmax(raw[..., :8], dim=1)  # (B, N, 8)
+        offsets = raw[..., 8:].view(b, n, 8, 3)
+        pts = (att[..., None] * (xyz[:, :, None] + offsets)).sum(dim=1)  # (B, 8, 3)
+        return pts.view(b, *FOLD_POINTS_SHAPE)
+
+    def _target_pairs(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor,
+                      targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out: dict[str, torch.Tensor] = {}
+        if "sim_pairs" in targets:
+            s = self.pair_scorer(dense, nocs.detach(), xyz, _check_pairs(targets["sim_pairs"], xyz))
+            out["sim_r_c"], out["sim_r_a"] = s["r_c"], s["r_a"]
+        if "pref_pairs1" in targets:
+            if not self.config.preference_reaches_backbone:
+                dense = dense.detach()
+            nocs = nocs.detach()
+            for i in (1, 2):
+                pairs = _check_pairs(targets[f"pref_pairs{i}"], xyz)
+                out[f"pref_r_ca{i}"] = self.pair_scorer(dense, nocs, xyz, pairs)["r_ca"]
+        return out
+
+
+def _check_pairs(pairs: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+    if pairs.ndim != 4 or pairs.shape[0] != xyz.shape[0] or pairs.shape[2:] != (2, 3):
+        raise ValueError(f"point pairs must be (B={xyz.shape[0]}, P, 2, 3) world frame, got {tuple(pairs.shape)}")
+    return pairs
