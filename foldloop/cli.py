@@ -21,6 +21,8 @@ COMMANDS: dict[str, str] = {
     "users": "store.cli:users",
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
+    "garments": "store.cli:garments",
+    "rounds": "store.cli:rounds_group",
     "web": "app.cli:web",
     "export": "export.cli:export",
     "import": "export.cli:import_",
@@ -40,6 +42,17 @@ class LazyGroup(click.Group):
             return None
         module_name, attribute = target.split(":")
         return getattr(importlib.import_module(module_name), attribute)
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        """Exit 1 on every kind of bad input, usage errors included (click's default is 2)."""
+        try:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        except click.ClickException as error:
+            error.show()
+            sys.exit(1)
+        except click.Abort:
+            click.echo("Aborted.", err=True)
+            sys.exit(1)
 
     def invoke(self, ctx: click.Context) -> Any:
         from sqlalchemy.exc import OperationalError
@@ -63,3 +76,5 @@ def main(verbose: bool) -> None:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if not verbose:
+        logging.getLogger("alembic").setLevel(logging.WARNING)

@@ -36,6 +36,8 @@ class Settings(BaseSettings):
 
     # web app
     secret_key: str | None = None
+    # werkzeug's method string; the default is deliberately slow, tests choose a fast one
+    password_hash_method: str = "scrypt"
 
     def resolved_database_url(self) -> str:
         """The database URL with a relative SQLite path made absolute against the working dir."""

@@ -1,8 +1,9 @@
 """Engine and sessions. One ``Database`` per process, shared by its threads.
 
 SQLite is configured for several processes at once: WAL journal, foreign keys, a busy timeout,
-and ``BEGIN IMMEDIATE`` so a write transaction takes the write lock when it starts instead of
-failing halfway when it tries to upgrade a read lock.
+and ``BEGIN IMMEDIATE`` for ``transaction()`` so a write transaction takes the write lock when
+it starts instead of failing halfway when it tries to upgrade a read lock. Plain ``session()``
+reads begin deferred and never wait for a writer.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+_SQLITE_BEGIN = "foldloop_sqlite_begin"
 
 
 def make_engine(url: str, **kwargs: Any) -> Engine:
@@ -44,8 +46,10 @@ def _sqlite_engine(url: str, **kwargs: Any) -> Engine:
         cursor.close()
 
     @event.listens_for(engine, "begin")
-    def _begin_immediate(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+    def _begin(connection: Any) -> None:
+        # writes take the lock up front; reads stay deferred so they never wait for writers
+        mode = connection.get_execution_options().get(_SQLITE_BEGIN, "DEFERRED")
+        connection.exec_driver_sql(f"BEGIN {mode}")
 
     return engine
 
@@ -66,6 +70,8 @@ class Database:
     def transaction(self) -> Iterator[Session]:
         """A session whose work commits on success and rolls back on any exception."""
         with self._sessions() as session, session.begin():
+            if self.dialect == "sqlite":
+                session.connection(execution_options={_SQLITE_BEGIN: "IMMEDIATE"})
             yield session
 
     def session(self) -> Session:

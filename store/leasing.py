@@ -22,7 +22,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
-from sqlalchemy import exists, func, or_, select, update
+from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -73,7 +73,8 @@ def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) 
         select(Sample.id)
         .where(
             Sample.is_gold.is_(gold),
-            Sample.is_gold if gold else _has_room(),
+            # the plain comparison lets the database walk the queue's partial index
+            Sample.is_gold if gold else and_(Sample.annotations_done < Sample.annotations_needed, _has_room()),
             ~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id),
             ~exists().where(
                 Lease.sample_id == Sample.id, Lease.user_id == user_id, Lease.status == LeaseStatus.live
@@ -110,7 +111,6 @@ def lease_next_sample(
     if lease_seconds <= 0:
         raise ValueError(f"lease_seconds must be positive, got {lease_seconds}")
     _order_by(order)  # validate before touching the database
-    now = now or utcnow()
     expire_leases(db, now=now)
     want_gold = gold_rate > 0 and (rng or random).random() < gold_rate
     for attempt in range(3):
@@ -123,13 +123,16 @@ def lease_next_sample(
                     sample_id = _take_one(session, user_id, gold=False, order=order)
                 if sample_id is None:
                     return None
+                # read the clock only now that the sample row is ours, so a lease never
+                # appears to start before the one it replaced was closed
+                granted_at = now or utcnow()
                 token = secrets.token_urlsafe(32)
                 lease = Lease(
                     sample_id=sample_id,
                     user_id=user_id,
                     token_hash=hash_token(token),
-                    created_at=now,
-                    expires_at=now + dt.timedelta(seconds=lease_seconds),
+                    created_at=granted_at,
+                    expires_at=granted_at + dt.timedelta(seconds=lease_seconds),
                 )
                 session.add(lease)
                 session.flush()
@@ -145,6 +148,10 @@ def expire_leases(db: Database, *, now: dt.datetime | None = None) -> int:
     """Return the room of every lease past its expiry to the pool; the number released.
     Rows are locked in id order with SKIP LOCKED so concurrent callers never deadlock."""
     now = now or utcnow()
+    expired_exists = exists().where(Lease.status == LeaseStatus.live, Lease.expires_at <= now)
+    with db.session() as session:  # a read first, so the common case takes no write lock
+        if not session.scalar(select(expired_exists)):
+            return 0
     with db.transaction() as session:
         expired = session.execute(
             select(Lease.id, Lease.sample_id)

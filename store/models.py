@@ -99,7 +99,9 @@ class User(Base):
     def set_password(self, password: str) -> None:
         if len(password) < 8:
             raise ValueError("a password needs at least 8 characters")
-        self.password_hash = generate_password_hash(password)
+        from store.config import load_settings
+
+        self.password_hash = generate_password_hash(password, method=load_settings().password_hash_method)
 
     def check_password(self, password: str) -> bool:
         return check_password_hash(self.password_hash, password)
@@ -202,6 +204,10 @@ class Episode(Base):
     samples: Mapped[list[Sample]] = relationship(back_populates="episode", order_by="Sample.step")
 
 
+# a sample that still needs answers; the queue's partial indexes cover only these rows
+_OPEN = text("annotations_done < annotations_needed")
+
+
 class Sample(Base):
     """One step of an episode: what was seen, predicted and done, and how much annotation it
     still needs. ``leases_live`` and ``annotations_done`` are kept on the row (not counted
@@ -212,7 +218,9 @@ class Sample(Base):
     __table_args__ = (
         UniqueConstraint("episode_id", "step"),
         CheckConstraint("leases_live >= 0", name="leases_live_nonnegative"),
-        Index("ix_samples_queue", "annotations_needed", "annotations_done", "leases_live"),
+        # the annotation queue walks samples still open for answers in one of these orders
+        Index("ix_samples_open_newest", "created_at", "id", sqlite_where=_OPEN, postgresql_where=_OPEN),
+        Index("ix_samples_open_uncertain", "uncertainty", "id", sqlite_where=_OPEN, postgresql_where=_OPEN),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -277,10 +285,14 @@ class Annotation(Base):
     """Append-only: an edit is a new row whose ``supersedes_id`` names the row it replaces."""
 
     __tablename__ = "annotations"
-    __table_args__ = (UniqueConstraint("user_id", "idempotency_key"),)
+    __table_args__ = (
+        UniqueConstraint("user_id", "idempotency_key"),
+        # "has this annotator answered this sample?" is asked for every queue candidate
+        Index("ix_annotations_sample_user", "sample_id", "user_id"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id", ondelete="CASCADE"), index=True)
+    sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id", ondelete="CASCADE"))
     user_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
     lease_id: Mapped[Optional[int]] = mapped_column(ForeignKey("leases.id"))
     action: Mapped[AnnotationAction] = mapped_column(_enum(AnnotationAction))

@@ -8,6 +8,7 @@ the server)."""
 from __future__ import annotations
 
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +19,10 @@ from sqlalchemy import create_engine, text
 from store.blobs import LocalBlobStore
 from store.db import Database
 from store.migrate import upgrade
+from store.models import Base
+
+# strong password hashing costs ~0.25 s a call; tests create and log in many accounts
+os.environ.setdefault("FOLDLOOP_PASSWORD_HASH_METHOD", "pbkdf2:sha256:1000")
 
 POSTGRES_ADMIN_URL = os.environ.get(
     "FOLDLOOP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
@@ -30,7 +35,7 @@ def _postgres_url(database: str) -> str:
 
 @pytest.fixture(scope="session")
 def postgres_server() -> Iterator[str]:
-    """A throwaway PostgreSQL database for this test run; its URL."""
+    """A throwaway PostgreSQL database for this test run, migrated once; its URL."""
     name = f"foldloop_test_{uuid.uuid4().hex[:10]}"
     admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
     try:
@@ -38,28 +43,40 @@ def postgres_server() -> Iterator[str]:
             connection.execute(text(f'CREATE DATABASE "{name}"'))
     except Exception as error:  # noqa: BLE001 - any failure here means no server
         pytest.fail(f"PostgreSQL is expected at {POSTGRES_ADMIN_URL} and is unreachable: {error}", pytrace=False)
-    yield _postgres_url(name)
+    url = _postgres_url(name)
+    upgrade(url)
+    yield url
     with admin.connect() as connection:
         connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
 
 
-def _reset_postgres(url: str) -> None:
-    engine = create_engine(url, isolation_level="AUTOCOMMIT")
-    with engine.connect() as connection:
-        connection.execute(text("DROP SCHEMA public CASCADE"))
-        connection.execute(text("CREATE SCHEMA public"))
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated SQLite file that each test copies instead of migrating again."""
+    path = tmp_path_factory.mktemp("template") / "foldloop.db"
+    upgrade(f"sqlite:///{path}")
+    return path
+
+
+def _empty_postgres(url: str) -> None:
+    """Remove every row (the schema stays migrated) so a test starts from an empty store."""
+    engine = create_engine(url)
+    with engine.begin() as connection:
+        tables = ", ".join(f'"{table.name}"' for table in Base.metadata.sorted_tables)
+        connection.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
     engine.dispose()
 
 
 def make_database(kind: str, tmp_path: Path, request: pytest.FixtureRequest) -> Database:
     """A migrated, empty database of ``kind`` ("sqlite" or "postgresql")."""
     if kind == "sqlite":
-        url = f"sqlite:///{tmp_path / 'foldloop.db'}"
+        path = tmp_path / "foldloop.db"
+        shutil.copyfile(request.getfixturevalue("sqlite_template"), path)
+        url = f"sqlite:///{path}"
     else:
         url = request.getfixturevalue("postgres_server")
-        _reset_postgres(url)
-    upgrade(url)
+        _empty_postgres(url)
     return Database(url)
 
 

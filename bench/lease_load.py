@@ -1,0 +1,89 @@
+"""Annotators hammering the store: each client process leases and submits in a loop, as the
+web app does for people. Shared by ``bench/store_throughput.py`` (speed) and the store's
+concurrency tests (correctness), so both measure the same thing."""
+
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass, field
+
+from sqlalchemy import insert
+
+from store.accounts import create_user
+from store.db import Database
+from store.enums import Backend, GarmentCategory, Role, Split
+from store.leasing import lease_next_sample, release_lease, submit_annotation
+from store.models import Garment, Sample
+from store.rounds import claim_next_episode, start_round
+
+ANSWER = {"action": "fling", "action_points": [[0.1, 0.2, 0.0], [0.4, 0.2, 0.0]], "best_vs_all": False}
+
+
+@dataclass
+class ClientResult:
+    user_id: int
+    latencies: list[float] = field(default_factory=list)  # seconds per lease+submit cycle
+    annotations: list[tuple[int, int]] = field(default_factory=list)  # (sample id, annotation id)
+    retried_same: int = 0  # resubmissions with the same key that returned the same annotation
+    skipped: int = 0
+    ran_dry: bool = False
+
+
+def seed_pool(db: Database, samples: int, annotators: int, *, needed: int = 1) -> list[int]:
+    """A round with one episode of ``samples`` bare samples (no arrays: this is about
+    leasing) and ``annotators`` accounts; their user ids."""
+    with db.transaction() as session:
+        garment = Garment(name="load", category=GarmentCategory.long_sleeve, split=Split.train, width_m=0.7, length_m=0.8)
+        session.add(garment)
+    start_round(db, name="load", category=garment.category, garment_ids=[garment.id], target_episodes=1,
+                backend=Backend.sim, actor="bench")
+    episode = claim_next_episode(db, "bench")
+    with db.transaction() as session:
+        session.execute(
+            insert(Sample),
+            [{"episode_id": episode.id, "step": step, "blobs": {}, "annotations_needed": needed,
+              "uncertainty": random.random()} for step in range(samples)],
+        )
+    users = [create_user(db, f"load{i}", f"password-{i}", Role.annotator) for i in range(annotators)]
+    return [user.id for user in users]
+
+
+def run_client(url: str, user_id: int, cycles: int, seed: int, skip_rate: float = 0.05,
+               retry_rate: float = 0.1) -> ClientResult:
+    """One annotator: ``cycles`` times lease, sometimes skip first, submit, sometimes submit
+    again with the same idempotency key (a double click)."""
+    db = Database(url)
+    rng = random.Random(seed)
+    result = ClientResult(user_id)
+    try:
+        for cycle in range(cycles):
+            started = time.perf_counter()
+            grant = lease_next_sample(db, user_id)
+            while grant is not None and rng.random() < skip_rate:
+                release_lease(db, grant.token, user_id)
+                result.skipped += 1
+                grant = lease_next_sample(db, user_id)
+            if grant is None:
+                result.ran_dry = True
+                break
+            key = f"u{user_id}-c{cycle}"
+            annotation = submit_annotation(db, grant.token, user_id, ANSWER, key)
+            result.latencies.append(time.perf_counter() - started)
+            result.annotations.append((grant.sample_id, annotation.id))
+            if rng.random() < retry_rate:
+                again = submit_annotation(db, grant.token, user_id, ANSWER, key)
+                result.retried_same += again.id == annotation.id
+    finally:
+        db.dispose()
+    return result
+
+
+def run_clients(url: str, user_ids: list[int], cycles: int) -> list[ClientResult]:
+    """One process per client (not threads: separate connections, pools and GILs, as in
+    production), started together."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(len(user_ids)) as pool:
+        return pool.starmap(run_client, [(url, user_id, cycles, index) for index, user_id in enumerate(user_ids)])
