@@ -28,6 +28,8 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 # key -> what it means on a comparison: A is the pair shown first
+# fewer points than a real cloud (20k): Chromium renders WebGL in software here
+POINTS = 5000
 COMPARISON_KEYS = ["1", "2", "3", "4"]
 
 
@@ -43,23 +45,27 @@ def site(tmp_path_factory):
     app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "browser-secret",
                       "GOLD_RATE": 0.0})
     make_accounts(db, annotators=3)
-    make_samples(db, app.extensions["foldloop.store"][1], 12)
+    make_samples(db, app.extensions["foldloop.store"][1], 12, points=POINTS)
     viewer = start_viewer(app, "127.0.0.1", 0)
     server = make_server("127.0.0.1", 0, app, threaded=True)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "folder": folder}
+    yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "folder": folder,
+           "viser": f"http://127.0.0.1:{viewer.port}"}
     server.shutdown()
     viewer.server.stop()
     db.dispose()
 
 
 @pytest.fixture(scope="module")
-def browser():
+def browser(site):
     from playwright.sync_api import sync_playwright
 
+    # Software WebGL (no GPU here) makes every viser frame slow; in its own renderer process
+    # the 3D view no longer holds up the page's keyboard handling.
+    isolate = f"--isolate-origins={site['viser']}"
     with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=[*CHROMIUM_ARGS, isolate])
         yield chromium
         chromium.close()
 
@@ -108,8 +114,8 @@ def test_fling_sample_with_the_keyboard(browser, site):
     page.keyboard.press("f")
     page.keyboard.press("a")  # the model's pair is right
     pressed = []
-    for i in range(16):
-        page.wait_for_selector(f"#annotate[data-step=compare{i}]")
+    page.wait_for_selector("#annotate[data-step=compare0]")
+    for i in range(16):  # the page handles keys in order, so no need to wait between them
         key = COMPARISON_KEYS[i % 4]
         pressed.append(key)
         page.keyboard.press(key)
