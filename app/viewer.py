@@ -349,7 +349,7 @@ class Viewer:
             extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
             client.camera.up_direction = (0.0, 0.0, 1.0)
             # straight down from high enough that the garment fills most of viser's 75° view
-            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.1 + 0.8 * extent)
+            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.1 + 0.6 * extent)
             client.camera.look_at = (float(centre[0]), float(centre[1]), 0.0)
         client.flush()
 

@@ -4,6 +4,7 @@ what an annotator presses and clicks is what the database holds."""
 from __future__ import annotations
 
 import io
+import os
 import re
 import threading
 from pathlib import Path
@@ -210,7 +211,10 @@ def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
     page.keyboard.press("a")
     page.wait_for_selector("#annotate[data-step=compare0]")
     page.wait_for_timeout(1500)  # let the viser client draw the pair markers
-    path = site["folder"] / "annotation_page.png"
+    # FOLDLOOP_SCREENSHOT_DIR keeps the picture somewhere a person will look at it
+    folder = Path(os.environ.get("FOLDLOOP_SCREENSHOT_DIR", site["folder"]))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "annotation_page.png"
     page.screenshot(path=str(path))
     box = page.locator("#viewer").bounding_box()
     image = page.screenshot(clip=box, type="png")

@@ -1,0 +1,123 @@
+"""The annotation page and its 3D view's binding, without a browser."""
+
+import json
+import re
+import time
+
+import numpy as np
+import pytest
+from factories import PASSWORD, make_samples
+
+from app import create_app
+from app.viewer import Overlay, View, Viewer, nearest_point
+from store.errors import Forbidden
+
+
+@pytest.fixture(scope="module")
+def viser_server():
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+def page_config(html: bytes) -> dict:
+    match = re.search(rb'<script type="application/json" id="annotate-config">(.*?)</script>', html, re.S)
+    return json.loads(match.group(1))
+
+
+def test_annotators_get_the_page_and_operators_do_not(client, auth, accounts):
+    auth.login("operator")
+    assert client.get("/annotate/").status_code == 403
+    auth.logout()
+    auth.login("annotator0")
+    response = client.get("/annotate/")
+    assert response.status_code == 200
+    config = page_config(response.data)
+    assert config["view"] is None and config["urls"]["lease"] == "/api/lease"
+    assert b"No 3D view runs in this web process" in response.data
+
+
+def test_the_page_drives_the_api_with_its_session_and_csrf_token(db, tmp_path, accounts, viser_server):
+    app = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path / "blobs"),
+                      "SECRET_KEY": "csrf-secret"})
+    viewer = Viewer(viser_server, "csrf-secret")
+    app.extensions["foldloop.viewer"] = viewer
+    make_samples(db, app.extensions["foldloop.store"][1], 1, points=2000)
+    client = app.test_client()
+    login_page = client.get("/auth/login").data.decode()
+    csrf = re.search(r'name="csrf_token" type="hidden" value="([^"]+)"', login_page).group(1)
+    client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD, "csrf_token": csrf})
+    html = client.get("/annotate/").data
+    config = page_config(html)
+    token = re.search(rb'<meta name="csrf-token" content="([^"]+)"', html).group(1).decode()
+    # the iframe goes to viser on the page's host, carrying a bind token for this user's view
+    src = re.search(rb'<iframe id="viewer" src="([^"]+)"', html).group(1).decode().replace("&amp;", "&")
+    assert src.startswith(f"http://localhost:{viewer.port}/?websocket=ws%3A%2F%2Flocalhost%3A{viewer.port}")
+    bind = re.search(r"bind%3D([^&]+)", src).group(1)
+    assert viewer.view_for_token(bind).id == config["view"]
+
+    assert client.post("/api/lease", json={"view": config["view"]}).status_code == 400  # no CSRF header
+    response = client.post("/api/lease", json={"view": config["view"]}, headers={"X-CSRFToken": token})
+    assert response.status_code == 200
+    grant = response.get_json()["lease"]
+    assert viewer.state(config["view"], accounts.annotators[0].id)["sample_id"] == grant["sample_id"]
+    overlay = {"points": [], "capacity": 2, "labels": ["left grasp", "right grasp"]}
+    response = client.post(config["urls"]["view"], json={"token": grant["token"], "overlay": overlay},
+                           headers={"X-CSRFToken": token})
+    assert response.status_code == 200 and response.get_json()["points"] == []
+
+
+def test_bind_tokens_are_signed_expire_and_name_a_live_view(viser_server):
+    viewer = Viewer(viser_server, "secret-a")
+    view_id, token = viewer.open_view(user_id=1)
+    assert viewer.view_for_token(token).id == view_id
+    with pytest.raises(Forbidden, match="not genuine"):
+        Viewer(viser_server, "secret-b").view_for_token(token)
+    with pytest.raises(Forbidden, match="not genuine"):
+        viewer.view_for_token(token[:-2] + "xx")
+    time.sleep(1.1)
+    with pytest.raises(Forbidden, match="expired"):
+        Viewer(viser_server, "secret-a", bind_seconds=0).view_for_token(token)
+    # a user's oldest views close when they open more (old tabs), and their tokens die with them
+    for _ in range(4):
+        viewer.open_view(user_id=1)
+    with pytest.raises(Forbidden, match="closed"):
+        viewer.view_for_token(token)
+
+
+def test_a_view_refuses_everyone_but_its_owner(viser_server):
+    viewer = Viewer(viser_server, "secret")
+    view_id, _ = viewer.open_view(user_id=1)
+    with pytest.raises(Forbidden):
+        viewer.state(view_id, user_id=2)
+    with pytest.raises(Forbidden):
+        viewer.show(view_id, 2, 5, np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.zeros((0, 3)))
+
+
+def test_a_click_ray_picks_the_visible_point_nearest_it():
+    grid = np.stack(np.meshgrid(np.linspace(-0.3, 0.3, 61), np.linspace(-0.3, 0.3, 61)), -1).reshape(-1, 2)
+    top = np.column_stack([grid, np.full(len(grid), 0.05)])
+    under = np.column_stack([grid, np.zeros(len(grid))])
+    xyz = np.concatenate([under, top]).astype(np.float32)  # (2N, 3): a folded layer over another
+    origin = np.array([0.0, -0.2, 1.0])
+    target = np.array([0.101, 0.099, 0.05])
+    index = nearest_point(xyz, origin, target - origin)
+    assert np.allclose(xyz[index], [0.1, 0.1, 0.05])
+    with pytest.raises(ValueError):
+        nearest_point(np.zeros((0, 3)), origin, target)
+
+
+def test_a_marker_click_and_its_scene_echo_add_one_point():
+    view = View(id="v", user_id=1, overlay=Overlay(capacity=2))
+    ray = (0.0, 0.0, 1.0, 0.0, 0.0, -1.0)
+    assert view.click(ray, (0.01, 0.0, 0.0), snapped=False)  # the scene's report
+    assert view.click(ray, (0.0, 0.0, 0.0), snapped=True)  # the marker's report of the same click
+    assert view.points == [(0.0, 0.0, 0.0)]
+    assert not view.click(ray, (0.01, 0.0, 0.0), snapped=False)  # the scene's echo after the marker
+    assert view.points == [(0.0, 0.0, 0.0)]
+    other = (0.1, 0.0, 1.0, 0.0, 0.0, -1.0)
+    assert view.click(other, (0.1, 0.0, 0.0), snapped=False)
+    assert not view.click((0.2, 0.0, 1.0, 0.0, 0.0, -1.0), (0.2, 0.0, 0.0), snapped=False)  # capacity reached
+    assert view.points == [(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)]
