@@ -47,9 +47,6 @@ _NUMPY_OF_FIELD = {
     PackedElementField.NumericType.FLOAT32: "<f4",
     PackedElementField.NumericType.FLOAT64: "<f8",
 }
-# (x, y, z float32, r, g, b, a uint8): 16 bytes a point
-_XYZRGBA = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1"), ("a", "u1")])
-_XYZ = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
 # RawImage encoding -> (numpy dtype, channels)
 _RAW_ENCODINGS: dict[str, tuple[str, int]] = {"rgb8": ("u1", 3), "32FC1": ("<f4", 1), "mono8": ("u1", 1), "16UC1": ("<u2", 1)}
 
@@ -80,17 +77,17 @@ def point_cloud(xyz: np.ndarray, rgb: np.ndarray | None, stamp_ns: int) -> Point
         raise ValueError(f"xyz must be (N, 3) float32, got {xyz.shape} {xyz.dtype}")
     if rgb is not None and (rgb.dtype != np.uint8 or rgb.shape != xyz.shape):
         raise ValueError(f"rgb must be {xyz.shape} uint8 like xyz, got {rgb.shape} {rgb.dtype}")
-    points = np.empty(len(xyz), _XYZRGBA if rgb is not None else _XYZ)  # (N,) records
-    points["x"], points["y"], points["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    columns = [np.ascontiguousarray(xyz, dtype="<f4").view(np.uint8)]  # (N, 12) bytes of x, y, z
     fields = [PackedElementField(name=name, offset=4 * i, type=_FLOAT32) for i, name in enumerate("xyz")]
     if rgb is not None:
-        points["r"], points["g"], points["b"], points["a"] = rgb[:, 0], rgb[:, 1], rgb[:, 2], 255
+        columns += [rgb, np.full((len(xyz), 1), 255, np.uint8)]  # (N, 3) colour, (N, 1) alpha
         fields += [PackedElementField(name=name, offset=12 + i, type=_UINT8) for i, name in enumerate("rgba")]
+    points = np.hstack(columns)  # (N, 12) or (N, 16) little-endian records
     return PointCloud(
         timestamp=timestamp(stamp_ns),
         frame_id=WORLD_FRAME,
         pose=_identity_pose(),
-        point_stride=points.dtype.itemsize,
+        point_stride=points.shape[1],
         fields=fields,
         data=points.tobytes(),
     )
@@ -136,7 +133,7 @@ def raw_image(array: np.ndarray, encoding: str, stamp_ns: int) -> RawImage:
         height=height,
         encoding=encoding,
         step=width * channels * np.dtype(dtype).itemsize,
-        data=np.ascontiguousarray(array).tobytes(),
+        data=array.tobytes(),  # C order whatever the layout
     )
 
 
@@ -156,7 +153,7 @@ def mask_image(mask: np.ndarray, stamp_ns: int) -> RawImage:
     """A (H, W) bool mask as mono8, 0 and 255, so it is visible as it is and exact to read."""
     if mask.dtype != np.bool_ or mask.ndim != 2:
         raise ValueError(f"mask must be (H, W) bool, got {mask.shape} {mask.dtype}")
-    return raw_image(mask.astype(np.uint8) * np.uint8(255), "mono8", stamp_ns)
+    return raw_image(mask.view(np.uint8) * np.uint8(255), "mono8", stamp_ns)
 
 
 def read_mask(message: RawImage) -> np.ndarray:
@@ -169,8 +166,11 @@ def depth_millimetres(depth: np.ndarray, stamp_ns: int) -> RawImage:
     """A (H, W) float32 depth in metres as 16UC1 millimetres for viewing (0 where unknown)."""
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
-    millimetres = np.nan_to_num(depth.astype(np.float64) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
-    return raw_image(np.clip(np.rint(millimetres), 0, 65535).astype("<u2"), "16UC1", stamp_ns)
+    millimetres = depth * np.float32(1000.0)  # (H, W) float32, a new array worked on in place
+    np.rint(millimetres, out=millimetres)
+    millimetres[~np.isfinite(millimetres)] = 0.0
+    np.clip(millimetres, 0.0, 65535.0, out=millimetres)
+    return raw_image(millimetres.astype("<u2"), "16UC1", stamp_ns)
 
 
 def jpeg_image(image: np.ndarray, stamp_ns: int) -> CompressedImage:

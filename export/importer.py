@@ -196,7 +196,6 @@ def _import_sample(session: Session, blobs: BlobStore, ids: _Ids, exported: Expo
         sample.gold_annotation_id = annotation_ids[record["gold_annotation_id"]]
         session.flush()
     ids.annotations += len(exported.annotations)
-    session.expunge_all()  # nothing is read back; keep memory flat
 
 
 def _refuse_second_import(db: Database, export_id: str) -> None:

@@ -131,6 +131,8 @@ def read_info(path: str | Path) -> ExportInfo:
                 raise InvalidExport(f"{path} is truncated or damaged: its MCAP footer and summary cannot be read") from None
     except FileNotFoundError:
         raise InvalidExport(f"{path} does not exist") from None
+    except OSError as error:
+        raise InvalidExport(f"{path} cannot be read: {error.strerror}") from None
     if summary is None or summary.statistics is None:
         raise InvalidExport(f"{path} has no MCAP summary section, so it is not a complete FoldLoop export")
     if not metadata:

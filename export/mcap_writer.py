@@ -148,7 +148,7 @@ class _Sink:
         self._position = 0
 
     def write(self, data: bytes) -> int:
-        self._pieces.append(bytes(data))
+        self._pieces.append(bytes(data))  # no copy when given bytes, as the mcap writer does
         self._position += len(data)
         return len(data)
 
@@ -158,10 +158,10 @@ class _Sink:
     def flush(self) -> None:
         """Nothing to do: ``take`` is the flush."""
 
-    def take(self) -> bytes:
-        data = b"".join(self._pieces)
-        self._pieces.clear()
-        return data
+    def take(self) -> list[bytes]:
+        """What was written since the last call, as written (no copy)."""
+        pieces, self._pieces = self._pieces, []
+        return pieces
 
 
 class _TopicWriter:
@@ -448,9 +448,10 @@ def iter_export(
     compression: Compression = "zstd",
     on_sample: Callable[[], None] | None = None,
 ) -> Iterator[bytes]:
-    """The bytes of an MCAP export of the samples ``filters`` selects, in order, a piece at a
-    time (one per sample, plus the header and the summary). ``on_sample`` is called after
-    each sample is written, for a progress bar."""
+    """The bytes of an MCAP export of the samples ``filters`` selects, in order, a few pieces
+    at a time (those of a sample once it is written, then the summary). ``on_sample`` is called after
+    each sample is written, for a progress bar. The session's identity map holds rows weakly,
+    so each batch is freed once written."""
     sink = _Sink()
     writer = _TopicWriter(sink, compression)
     writer.mcap.add_metadata(
@@ -464,7 +465,7 @@ def iter_export(
             "compression": compression,
         },
     )
-    yield sink.take()
+    yield from sink.take()
     statement = _where(select(Sample), filters).order_by(CollectionRound.id, Episode.index, Sample.step)
     with db.session() as session:
         last_episode: int | None = None
@@ -480,12 +481,9 @@ def iter_export(
                 _write_sample(writer, blobs, sample, annotations.get(sample.id, []))
                 if on_sample is not None:
                     on_sample()
-                piece = sink.take()
-                if piece:
-                    yield piece
-            session.expunge_all()  # keep the identity map at one batch
+                yield from sink.take()
     writer.mcap.finish()
-    yield sink.take()
+    yield from sink.take()
 
 
 def write_export(

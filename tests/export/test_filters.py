@@ -9,6 +9,7 @@ import pytest
 from mcap.reader import make_reader
 from sqlalchemy import select
 
+from export import mcap_writer
 from export.mcap_writer import ExportFilters, count_samples, iter_export
 from store.enums import GarmentCategory
 from store.errors import InvalidInput
@@ -62,7 +63,8 @@ def test_filters_select_exactly_what_they_say(exportable, tmp_path, case):
     assert count_samples(exportable.db, filters) == len(wanted)
 
 
-def test_samples_come_in_episode_and_step_order(exportable, tmp_path):
+def test_samples_come_in_episode_and_step_order_across_batches(exportable, tmp_path, monkeypatch):
+    monkeypatch.setattr(mcap_writer, "ROWS_PER_BATCH", 2)
     assert exported_ids(exportable, ExportFilters(), tmp_path) == exportable.long_sleeve_ids + exportable.short_sleeve_ids
 
 
