@@ -65,7 +65,8 @@ def variety_loss(candidates: torch.Tensor, targets: torch.Tensor,
     if candidates.ndim != 3 or targets.shape != (candidates.shape[0], 2, candidates.shape[2]):
         raise ValueError(f"variety_loss wants (B, K, 3) and (B, 2, 3), got "
                          f"{tuple(candidates.shape)} and {tuple(targets.shape)}")
-    d = _huber(candidates[:, None], targets[:, :, None])  # (B, 2, K)
+    b, k, _ = candidates.shape
+    d = _huber(candidates[:, None].expand(b, 2, k, -1), targets[:, :, None].expand(b, 2, k, -1))  # (B, 2, K)
     best, winners = d.min(dim=2)  # (B, 2)
     return _masked_mean(best.mean(dim=1), weights), winners
 

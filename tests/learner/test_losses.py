@@ -1,0 +1,135 @@
+"""Each loss against a direct, loop-by-loop computation of its equation on hand-made tensors."""
+
+import math
+
+import pytest
+import torch
+
+from learner.losses import (
+    ACTION_CODES, COMPARISON_CODES, candidate_bce_loss, classification_loss, encode_comparisons,
+    point_regression_loss, preference_loss, reward_regression_loss, symmetric_nocs_loss,
+    ufonet_losses, variety_loss,
+)
+from store.enums import ActionType, ComparisonLabel
+
+
+def huber(a: float, b: float, delta: float = 0.1) -> float:
+    d = abs(a - b)
+    return 0.5 * d * d if d <= delta else delta * (d - 0.5 * delta)
+
+
+def dist(p, q) -> float:
+    return sum(huber(a, b) for a, b in zip(p, q)) / 3
+
+
+def test_variety_loss_is_min_over_k_and_winner_changes():
+    cand = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.5, 0.5]]])
+    targets = torch.tensor([[[0.9, 1.0, 1.0], [0.1, 0.0, 0.0]]])
+    loss, winners = variety_loss(cand, targets)
+    expect = (min(dist(c, targets[0, 0].tolist()) for c in cand[0].tolist())
+              + min(dist(c, targets[0, 1].tolist()) for c in cand[0].tolist())) / 2
+    assert loss.item() == pytest.approx(expect, rel=1e-6)
+    assert winners.tolist() == [[1, 0]]
+    # move the left target next to candidate 2: the minimum switches winner and value
+    targets2 = torch.tensor([[[0.5, 0.5, 0.45], [0.1, 0.0, 0.0]]])
+    loss2, winners2 = variety_loss(cand, targets2)
+    assert winners2.tolist() == [[2, 0]]
+    assert loss2.item() == pytest.approx((dist([0.5] * 3, [0.5, 0.5, 0.45]) + dist([0.0] * 3, [0.1, 0, 0])) / 2)
+
+
+def test_variety_loss_gradient_reaches_only_winners_and_mask_drops_samples():
+    cand = torch.rand(2, 4, 3, requires_grad=True)
+    targets = torch.rand(2, 2, 3)
+    loss, winners = variety_loss(cand, targets, torch.tensor([1.0, 0.0]))
+    loss.backward()
+    touched = (cand.grad.abs().sum(-1) > 0)
+    assert not touched[1].any()
+    assert set(touched[0].nonzero().flatten().tolist()) == set(winners[0].tolist())
+
+
+def test_candidate_bce_winners_are_positives():
+    logits = torch.tensor([[2.0, -1.0, 0.5]])
+    winners = torch.tensor([[0, 0]])
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    expect = -(math.log(sig(2.0)) + math.log(1 - sig(-1.0)) + math.log(1 - sig(0.5))) / 3
+    assert candidate_bce_loss(logits, winners).item() == pytest.approx(expect, rel=1e-6)
+
+
+def test_symmetric_nocs_loss_mirrored_target_gives_zero():
+    target = torch.rand(2, 50, 3)
+    mirrored = torch.stack([1 - target[..., 0], target[..., 1], 1 - target[..., 2]], dim=-1)
+    assert symmetric_nocs_loss(mirrored, target).item() == pytest.approx(0.0, abs=1e-7)
+    assert symmetric_nocs_loss(target, target).item() == pytest.approx(0.0, abs=1e-7)
+    # a y-flip is not a symmetry of the garment
+    assert symmetric_nocs_loss(torch.stack([target[..., 0], 1 - target[..., 1], target[..., 2]], -1),
+                               target).item() > 1e-3
+
+
+def test_symmetric_nocs_loss_matches_direct_per_sample_min():
+    pred, target = torch.rand(3, 7, 3), torch.rand(3, 7, 3)
+    total = 0.0
+    for b in range(3):
+        direct = sum(dist(pred[b, n].tolist(), target[b, n].tolist()) for n in range(7)) / 7
+        sym = [[1 - t[0], t[1], 1 - t[2]] for t in target[b].tolist()]
+        mirrored = sum(dist(pred[b, n].tolist(), sym[n]) for n in range(7)) / 7
+        total += min(direct, mirrored)
+    assert symmetric_nocs_loss(pred, target).item() == pytest.approx(total / 3, rel=1e-5)
+
+
+def test_point_and_reward_regression_are_smooth_l1():
+    pred, target = torch.tensor([[0.0, 2.0, 0.5]]), torch.tensor([[0.5, 0.0, 0.5]])
+    expect = (0.5 * 0.25 + 1.5 + 0.0) / 3
+    assert point_regression_loss(pred, target).item() == pytest.approx(expect)
+    assert reward_regression_loss(pred, target).item() == pytest.approx(expect)
+    assert point_regression_loss(pred, target, torch.tensor([0.0])).item() == 0.0
+
+
+def test_classification_uses_the_stage_head():
+    unfold = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    fold = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
+    smoothed_logit = torch.tensor([-1.0, 2.0])
+    action = torch.tensor([ACTION_CODES[ActionType.fling], ACTION_CODES[ActionType.fold1]])
+    smoothed = torch.tensor([0.0, 1.0])
+    ce0 = -math.log(math.exp(2) / (math.exp(2) + 2))
+    ce1 = -math.log(math.exp(3) / (math.exp(3) + 3))
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    bce = -(math.log(1 - sig(-1.0)) + math.log(sig(2.0))) / 2
+    got = classification_loss(unfold, fold, smoothed_logit, action, smoothed)
+    assert got.item() == pytest.approx((ce0 + ce1) / 2 + bce, rel=1e-6)
+    with pytest.raises(ValueError, match="not in their stage"):
+        classification_loss(unfold, fold, smoothed_logit, action, torch.tensor([1.0, 1.0]))
+
+
+def pref_direct(r1, r2, labels):
+    soft = {0: (0.85, 0.15), 1: (0.15, 0.85), 2: (0.5, 0.5)}
+    terms = []
+    for a, b, lab in zip(r1, r2, labels):
+        if lab == 3:
+            continue
+        p1 = math.exp(a) / (math.exp(a) + math.exp(b))
+        terms.append(-(soft[lab][0] * math.log(p1) + soft[lab][1] * math.log(1 - p1)))
+    return sum(terms) / len(terms)
+
+
+def test_preference_loss_matches_equation_and_cant_tell_changes_nothing():
+    r1, r2 = [0.3, -1.0, 2.0], [0.1, 0.5, 2.0]
+    labels = [0, 1, 2]
+    got = preference_loss(torch.tensor(r1), torch.tensor(r2), torch.tensor(labels))
+    assert got.item() == pytest.approx(pref_direct(r1, r2, labels), rel=1e-6)
+    with_cant = preference_loss(torch.tensor(r1 + [5.0, -3.0]), torch.tensor(r2 + [-5.0, 9.0]),
+                                torch.tensor(labels + [3, 3]))
+    assert with_cant.item() == pytest.approx(got.item(), rel=1e-6)
+    only_cant = preference_loss(torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([3]))
+    assert only_cant.item() == 0.0
+
+
+def test_comparison_encoding():
+    assert encode_comparisons(["first_better", ComparisonLabel.cant_tell, "equal"]).tolist() == [0, 3, 2]
+    assert COMPARISON_CODES[ComparisonLabel.second_better] == 1
+    with pytest.raises(ValueError, match="comparison codes"):
+        preference_loss(torch.zeros(1), torch.zeros(1), torch.tensor([7]))
+
+
+def test_ufonet_losses_needs_some_target():
+    with pytest.raises(ValueError, match="no loss applies"):
+        ufonet_losses({}, {})

@@ -1,0 +1,56 @@
+import dataclasses
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from policy.backbone import SparseResUNet, kernel_map, voxelise
+from policy.config import TINY
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+
+def test_kernel_map_matches_brute_force():
+    rng = np.random.default_rng(0)
+    coords = np.unique(np.concatenate([rng.integers(0, 2, (60, 1)), rng.integers(0, 6, (60, 3))], 1), axis=0)
+    km = kernel_map(coords, 3)
+    got = {(int(i), int(o)) for i, o in zip(km.inputs.flatten(), km.outputs.flatten()) if o < len(coords)}
+    want = {(i, o) for o in range(len(coords)) for i in range(len(coords)) if i != o
+            and coords[i, 0] == coords[o, 0] and np.abs(coords[i, 1:] - coords[o, 1:]).max() <= 1}
+    assert got == want
+
+
+def test_voxelise_maps_every_point_to_its_voxel():
+    xyz = torch.tensor([[[0.0, 0.0, 0.0], [0.0005, 0.0, 0.0], [0.01, 0.0, 0.0]]])
+    coords, point_voxel = voxelise(xyz, 0.002)
+    assert len(coords) == 2 and point_voxel[0] == point_voxel[1] != point_voxel[2]
+
+
+@pytest.mark.parametrize("backend", ["torch", "spconv"])
+def test_both_backends_give_unit_features_per_point_and_train(backend):
+    torch.manual_seed(0)
+    net = SparseResUNet(dataclasses.replace(TINY, backbone=backend))
+    xyz = torch.rand(2, 800, 3) * torch.tensor([0.3, 0.3, 0.02])
+    out = net(xyz)  # train mode: includes the inverse convolutions' backward below
+    assert out.shape == (2, 800, TINY.feature_dim)
+    assert torch.allclose(out.norm(dim=-1), torch.ones(2, 800), atol=1e-5)
+    out.square().sum().backward()
+    assert all(p.grad is not None for p in net.parameters())
+
+
+def test_spconv_cpu_patch_is_still_needed():
+    """If this fails, spconv's inverse-conv backward works on CPU unpatched: delete
+    policy.backbone.patch_spconv_for_cpu and this test."""
+    script = textwrap.dedent("""
+        import torch, spconv.pytorch as sp
+        x = sp.SparseConvTensor(torch.randn(8, 4, requires_grad=True),
+                                torch.tensor([[0, i, i, 0] for i in range(8)], dtype=torch.int32), [16, 16, 4], 1)
+        down = sp.SparseConv3d(4, 4, 2, stride=2, bias=False, indice_key="d")
+        up = sp.SparseInverseConv3d(4, 4, 2, bias=False, indice_key="d")
+        up(down(x)).features.sum().backward()
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0 and "cuda" in run.stderr.lower(), run.stderr[-2000:]

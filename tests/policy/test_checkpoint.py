@@ -1,0 +1,44 @@
+import dataclasses
+import hashlib
+
+import numpy as np
+import pytest
+
+from policy.checkpoint import checkpoint_bytes, load_checkpoint, read_header, save_checkpoint
+from policy.config import PAPER, TINY
+from policy.policy import Policy
+from policy.types import Observation
+from store.errors import InvalidInput
+
+
+def test_file_and_bytes_round_trip_give_the_same_predictions(tiny_model, cloud, tmp_path):
+    path = tmp_path / "ckpt.bin"
+    digest = save_checkpoint(tiny_model, path, metadata={"steps": 12})
+    assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
+    data = checkpoint_bytes(tiny_model, metadata={"steps": 12})
+    header = read_header(data)
+    assert header["config"] == TINY.to_dict() and header["code_version"] and header["metadata"] == {"steps": 12}
+    before = Policy(tiny_model).predict(Observation(cloud), seed=1)
+    for source in (path, data):
+        ckpt = load_checkpoint(source, TINY)
+        assert ckpt.metadata == {"steps": 12} and ckpt.config == TINY
+        after = Policy(ckpt.model).predict(Observation(cloud), seed=1)
+        assert np.array_equal(before.r_ca, after.r_ca, equal_nan=True)
+        assert np.array_equal(before.candidates_xyz, after.candidates_xyz)
+
+
+def test_other_configuration_is_refused_by_name(tiny_model):
+    data = checkpoint_bytes(tiny_model)
+    with pytest.raises(InvalidInput, match="different UFONet configuration.*encoder_channels"):
+        load_checkpoint(data, PAPER)
+    with pytest.raises(InvalidInput, match="beta: checkpoint 0.7 vs requested 0.5"):
+        load_checkpoint(data, dataclasses.replace(TINY, beta=0.5))
+
+
+def test_corrupt_or_foreign_bytes_are_refused(tiny_model):
+    data = bytearray(checkpoint_bytes(tiny_model))
+    data[-10] ^= 0xFF
+    with pytest.raises(InvalidInput, match="corrupt"):
+        load_checkpoint(bytes(data))
+    with pytest.raises(InvalidInput, match="bad magic"):
+        load_checkpoint(b"PK\x03\x04 a zip file")
