@@ -30,13 +30,12 @@ from sqlalchemy import exists, func, select
 
 from app import pairs, store_of
 from app.auth import role_required
-from store.enums import AnnotationAction
+from store.enums import AnnotationAction, LeaseStatus
 from store.errors import InvalidInput, LeaseError, NotFound
 from store.leasing import hash_token, lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import POINT_COUNTS, AnnotationPayload, parse_annotation
 from store.samples import load_arrays
-from store.enums import LeaseStatus
 
 bp = Blueprint("api", __name__, url_prefix="/api")
 
