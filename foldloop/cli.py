@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "users": "store.cli:users",
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
+    "sim": "robot_worker.sim.cli:sim",
     "garments": "store.cli:garments",
     "rounds": "store.cli:rounds_group",
     "web": "app.cli:web",

@@ -1,0 +1,97 @@
+"""Time the garment simulator and measure the scripted expert (issue 3).
+
+    .venv/bin/python bench/sim_speed.py --episodes 50
+
+Prints wall seconds per crumple, fling, pick-and-place, render and whole expert episode for
+both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
+RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
+coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from robot_worker.sim.camera import render
+from robot_worker.sim.expert import run_expert_episode
+from robot_worker.sim.garment import garment_set
+from robot_worker.sim.rig import SimRig
+from store.enums import ActionType
+
+
+def open3d_render_seconds(rig: SimRig, repeats: int = 5) -> float:
+    import open3d as o3d
+
+    cam = rig.camera
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(rig.positions.astype(np.float32)),
+                        o3d.core.Tensor(rig.mesh.faces.astype(np.uint32)))
+    v, u = np.mgrid[0:cam.height_px, 0:cam.width]
+    k = cam.intrinsics
+    dirs = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0], (v + 0.5 - k[1, 2]) / k[1, 1], np.ones(u.shape)], -1)
+    dirs = dirs @ cam.extrinsics[:3, :3].T
+    rays = o3d.core.Tensor(np.concatenate([np.broadcast_to(cam.extrinsics[:3, 3], dirs.shape), dirs], -1)
+                           .reshape(-1, 6).astype(np.float32))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        scene.cast_rays(rays)
+    return (time.perf_counter() - start) / repeats
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per category")
+    args = parser.parse_args()
+    for category in ("short_sleeve", "long_sleeve"):
+        garments = garment_set(category, "train", args.episodes)
+        times, sim_seconds = defaultdict(list), defaultdict(list)
+        smoothed, folded = 0, 0
+        coverage_after = defaultdict(list)
+        for seed, template in enumerate(garments):
+            rig = SimRig(template, seed)
+            start = time.perf_counter()
+            recipe, outcome = rig.reset()
+            times[f"crumple ({recipe})"].append(outcome.wall_seconds)
+            sim_seconds["crumple"].append(outcome.sim_seconds)
+            t0 = time.perf_counter()
+            render(rig.positions, rig.mesh.faces, rig.camera)
+            times["render"].append(time.perf_counter() - t0)
+            records = run_expert_episode(rig)
+            times["expert episode (crumple included)"].append(time.perf_counter() - start)
+            flings, reached = 0, False
+            for step, record in enumerate(records):
+                kind = record.action.action_type
+                coverage_after[step].append(record.after.coverage)
+                if record.outcome is not None:
+                    name = "fling" if kind is ActionType.fling else "drag" if kind is ActionType.drag else "pick-and-place"
+                    times[name].append(record.outcome.wall_seconds)
+                    sim_seconds[name].append(record.outcome.sim_seconds)
+                if kind is ActionType.fling:
+                    flings += 1
+                    reached |= flings <= 5 and record.after.coverage >= 0.8
+            reached |= records[0].before.coverage >= 0.8
+            smoothed += reached
+            fold1 = any(r.action.action_type is ActionType.fold1 and r.after.fold1 for r in records)
+            fold2 = any(r.action.action_type is ActionType.fold2 and r.after.fold2 for r in records)
+            folded += fold1 and fold2
+        print(f"== {category}: {args.episodes} episodes")
+        for name, values in sorted(times.items()):
+            print(f"  {name:36s} wall {np.mean(values):7.3f} s (max {np.max(values):.3f}, n={len(values)})")
+        for name, values in sorted(sim_seconds.items()):
+            wall = times.get(name) or [w for k, v in times.items() if k.startswith(name) for w in v]
+            print(f"  real-time factor {name:19s} {np.sum(values) / np.sum(wall):.2f} (simulated s / wall s)")
+        o3d_seconds = open3d_render_seconds(rig)
+        print(f"  render: ours {np.mean(times['render']) * 1e3:.2f} ms vs open3d RaycastingScene "
+              f"{o3d_seconds * 1e3:.2f} ms (ratio {o3d_seconds / np.mean(times['render']):.1f}x)")
+        print(f"  coverage >= 0.8 within 5 flings: {smoothed / args.episodes:.2f}")
+        print(f"  fold1 + fold2 success rate:      {folded / args.episodes:.2f}")
+        print("  mean coverage after step: " + ", ".join(
+            f"{step + 1}: {np.mean(v):.2f} (n={len(v)})" for step, v in sorted(coverage_after.items())))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""A scripted expert that acts from ground truth, as a careful person would.
+
+Unfolding: fling the two visible points nearest (in NOCS) to the shoulders, or to another
+semantic pair when the shoulders are hidden. Once smoothed (coverage >= 0.8): fold1 (both
+sleeves onto the body) and fold2 (fold in half) per the paper's folding rules. When a point is
+out of reach it drags the garment towards the robots first, along the lines from the points to
+the arm bases. Its records are stage-1 demonstrations; ``fling_pair_score`` is the simulated
+annotator's oracle for comparing two fling pairs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_worker.sim.garment import GarmentMesh, GarmentTemplate, template_to_world
+from robot_worker.sim.metrics import Metrics, _fixed_half, robust_rigid
+from robot_worker.sim.rig import ARM_BASES, REACH, Observation, Outcome, SimRig
+from store.enums import ActionType, GarmentCategory
+
+SMOOTH_COVERAGE = 0.8
+MAX_UNFOLD_STEPS = 8
+FLING_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"))
+SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
+
+
+@dataclass(frozen=True)
+class ExpertAction:
+    """``points`` (K, 3) world frame: fling [p1, p2]; pick_and_place, fold1, fold2 and drag
+    [p1, q1, p2, q2]; done: empty. ``pick_nocs`` (P, 3) ground-truth NOCS of the pick points."""
+
+    action_type: ActionType
+    points: np.ndarray
+    pick_nocs: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    observation: Observation
+    action: ExpertAction
+    outcome: Outcome | None  # None for done
+    before: Metrics
+    after: Metrics
+
+
+def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) -> float:
+    """Oracle quality of a fling pair: minus the summed NOCS (x, y) distance of the two grasp
+    points to the two shoulders, best assignment. Higher is better; 0 is exactly the shoulders."""
+    right = mesh.nocs[mesh.keypoints["right_shoulder"], :2]
+    left = mesh.nocs[mesh.keypoints["left_shoulder"], :2]
+    a, b = np.asarray(nocs_1)[:2], np.asarray(nocs_2)[:2]
+    return -float(min(np.linalg.norm(a - right) + np.linalg.norm(b - left),
+                      np.linalg.norm(a - left) + np.linalg.norm(b - right)))
+
+
+def _nearest_visible(obs: Observation, nocs_xy: np.ndarray) -> int:
+    """Index of the observed point whose NOCS (x, y) is nearest to ``nocs_xy``."""
+    return int(np.argmin(np.linalg.norm(obs.points_nocs[:, :2] - nocs_xy, axis=1)))
+
+
+def _pick(obs: Observation, targets_nocs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    idx = [_nearest_visible(obs, t) for t in targets_nocs]
+    return obs.points_xyz[idx].astype(np.float64), obs.points_nocs[idx]
+
+
+def _template_nocs(template: GarmentTemplate, point_2d: np.ndarray) -> np.ndarray:
+    mins, maxs = template.outline.min(axis=0), template.outline.max(axis=0)
+    return (np.asarray(point_2d) - mins) / (maxs - mins)
+
+
+def _fling(rig: SimRig, obs: Observation) -> ExpertAction:
+    kp = rig.mesh.keypoints
+    best = None
+    for names in FLING_PAIRS:
+        targets = [rig.mesh.nocs[kp[n], :2] for n in names]
+        idx = [_nearest_visible(obs, t) for t in targets]
+        error = sum(np.linalg.norm(obs.points_nocs[i, :2] - t) for i, t in zip(idx, targets))
+        far_enough = np.linalg.norm(obs.points_xyz[idx[0]] - obs.points_xyz[idx[1]]) > 0.1
+        if far_enough and (best is None or error < best[0]):
+            best = (error, idx)
+        if far_enough and names == FLING_PAIRS[0] and error < 2 * SHOULDER_NOCS_TOLERANCE:
+            break  # shoulders visible: a person would take them
+    if best is None:
+        idx = [int(np.argmin(obs.points_xyz[:, 0])), int(np.argmax(obs.points_xyz[:, 0]))]
+    else:
+        idx = best[1]
+    return ExpertAction(ActionType.fling, obs.points_xyz[idx].astype(np.float64), obs.points_nocs[idx])
+
+
+def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np.ndarray]:
+    """Pick spots as NOCS (x, y) and place points in the world for fold1 or fold2."""
+    t, mesh = rig.template, rig.mesh
+    w, length = t.body_width, t.body_length
+    if action is ActionType.fold1:
+        cuffs = [mesh.rest_2d[mesh.keypoints[n]] for n in ("right_cuff", "left_cuff")]
+        picks = [_template_nocs(t, c) for c in cuffs]
+        if t.category is GarmentCategory.short_sleeve:
+            line = 0.3 * w  # fold lines at 30 % of the width from the centre
+            places = [np.array([np.sign(c[0]) * (2 * line - abs(c[0])), c[1]]) for c in cuffs]
+        else:
+            places = [np.array([np.sign(c[0]) * 0.25 * w, 0.3 * length]) for c in cuffs]
+    else:
+        inset = 0.04
+        y_pick = inset if t.category is GarmentCategory.short_sleeve else length - t.shoulder_drop - inset
+        spots = [np.array([s * (w / 2 - inset), y_pick]) for s in (-1.0, 1.0)]
+        picks = [_template_nocs(t, s) for s in spots]
+        places = [np.array([s[0], length - s[1]]) for s in spots]
+    # canonical world -> current world through the rigid fit of the half that stays
+    # (a garment lying back up fits its mirror image better: then left and right swap)
+    anchor = _fixed_half(mesh)
+    scale = float(np.sqrt(mesh.area))
+    places = np.array(places)
+    fits = []
+    for source, flip in ((mesh.canonical[anchor, :2], 1.0), (mesh.canonical[mesh.mirror[anchor], :2], -1.0)):
+        rot, trans = robust_rigid(source, rig.positions[anchor, :2], scale)
+        residual = np.linalg.norm(source @ rot.T + trans - rig.positions[anchor, :2], axis=1).mean()
+        fits.append((residual, rot, trans, flip))
+    _, rot, trans, flip = min(fits, key=lambda fit: fit[0])
+    places[:, 0] *= flip
+    world = template_to_world(places, t) @ rot.T + trans
+    return picks, np.column_stack([world, np.full(len(world), 0.02)])
+
+
+def _fold(rig: SimRig, obs: Observation, action: ActionType) -> ExpertAction:
+    pick_nocs, places = _fold_targets(rig, action)
+    picks, nocs = _pick(obs, pick_nocs)
+    points = np.array([picks[0], places[0], picks[1], places[1]])
+    return ExpertAction(action, points, nocs)
+
+
+def _drag_if_needed(rig: SimRig, obs: Observation, action: ExpertAction) -> ExpertAction:
+    """Replace an action whose points are out of reach by a drag towards the robots."""
+    points = action.points
+    shortfall = max(float(np.min(np.linalg.norm(ARM_BASES[:, :2] - p[:2], axis=1))) - REACH for p in points)
+    if shortfall <= 0:
+        return action
+    picks = points[:2] if action.action_type is ActionType.fling else points[[0, 2]]
+    shift = min(shortfall + 0.1, 0.5)
+    drag_points, drag_nocs = [], []
+    for pick in picks:
+        base = ARM_BASES[int(np.argmin(np.linalg.norm(ARM_BASES[:, :2] - pick[:2], axis=1)))]
+        direction = (base - pick)[:2] / np.linalg.norm((base - pick)[:2])
+        # grasp on the line to the base, where the arm can reach
+        reach_gap = max(np.linalg.norm((base - pick)[:2]) - (REACH - 0.05), 0.0)
+        spot = pick[:2] + direction * reach_gap
+        i = int(np.argmin(np.linalg.norm(obs.points_xyz[:, :2] - spot, axis=1)))
+        start = obs.points_xyz[i].astype(np.float64)
+        drag_points += [start, np.array([*(start[:2] + direction * shift), 0.02])]
+        drag_nocs.append(obs.points_nocs[i])
+    return ExpertAction(ActionType.drag, np.array(drag_points), np.array(drag_nocs))
+
+
+def expert_action(rig: SimRig, obs: Observation, folds_done: int) -> ExpertAction:
+    """The expert's next action given how many folds (0, 1, 2) are already done."""
+    if folds_done >= 2:
+        return ExpertAction(ActionType.done, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.float32))
+    if folds_done == 1:
+        return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold2))
+    if rig.metrics().coverage >= SMOOTH_COVERAGE:
+        return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
+    return _drag_if_needed(rig, obs, _fling(rig, obs))
+
+
+def execute(rig: SimRig, action: ExpertAction) -> Outcome | None:
+    """Run an expert action on the rig (done runs nothing)."""
+    p = action.points
+    if action.action_type is ActionType.fling:
+        return rig.fling(p[0], p[1])
+    if action.action_type is ActionType.drag:
+        return rig.drag(*p)
+    if action.action_type in (ActionType.fold1, ActionType.fold2, ActionType.pick_and_place):
+        return rig.pick_and_place(*p)
+    return None
+
+
+def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UNFOLD_STEPS) -> list[StepRecord]:
+    """From the rig's current state, act until done or ``max_steps``; after ``smooth_by``
+    unfolding steps the expert folds whatever the coverage (a person would not fling forever)."""
+    records: list[StepRecord] = []
+    folds_done, unfold_steps = 0, 0
+    for _ in range(max_steps):
+        obs = rig.observe()
+        before = rig.metrics()
+        action = expert_action(rig, obs, folds_done)
+        if folds_done == 0 and unfold_steps >= smooth_by and action.action_type in (ActionType.fling, ActionType.drag):
+            action = _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
+        outcome = execute(rig, action)
+        after = rig.metrics() if outcome is not None else before
+        records.append(StepRecord(obs, action, outcome, before, after))
+        if action.action_type is ActionType.done:
+            break
+        if action.action_type in (ActionType.fold1, ActionType.fold2) and outcome is not None and outcome.ok:
+            folds_done += 1
+        elif action.action_type in (ActionType.fling, ActionType.drag):
+            unfold_steps += 1
+    return records

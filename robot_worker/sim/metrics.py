@@ -1,0 +1,151 @@
+"""Ground-truth metrics of a garment state (ClothFunnels' definitions, UniFolding's rewards).
+
+All positions are world frame (V, 3); "projected on the table" means their xy. Distances are
+normalised by sqrt(flat area) so garments of any size compare.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_worker.sim.garment import BODY, SLEEVE, GarmentMesh
+
+REWARD_SCALE = 0.072  # R_C = (d_before - d_after) / 0.072, as in ClothFunnels
+INLIER_ROUNDS = 5
+INLIER_FRACTION = 0.3  # inlier threshold is 0.3 * sqrt(area)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    coverage: float
+    iou: float
+    canonicalisation: float
+    alignment: float
+    fold1: bool  # both sleeves lie on the body
+    fold2: bool  # the body is folded in half
+
+    def as_dict(self) -> dict[str, float | bool]:
+        return dict(self.__dict__)
+
+
+def coverage(mask: np.ndarray, canonical_mask: np.ndarray) -> float:
+    """Garment pixels / canonical flat garment pixels (same camera)."""
+    return float(mask.sum()) / float(max(canonical_mask.sum(), 1))
+
+
+def iou(mask: np.ndarray, canonical_mask: np.ndarray) -> float:
+    """Intersection over union of the garment mask and the canonical flat mask."""
+    union = np.logical_or(mask, canonical_mask).sum()
+    return float(np.logical_and(mask, canonical_mask).sum()) / float(max(union, 1))
+
+
+def kabsch_2d(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (2, 2) and translation (2,) minimising |R source + t - target|^2 over (N, 2)."""
+    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 2:
+        raise ValueError(f"need two (N, 2) arrays, got {source.shape} and {target.shape}")
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    cov = (source - mu_s).T @ (target - mu_t)
+    u, _, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1.0, d]) @ u.T
+    return rot, mu_t - rot @ mu_s
+
+
+def robust_rigid(source: np.ndarray, target: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch, then ``INLIER_ROUNDS`` refits on the pairs whose residual is under
+    ``INLIER_FRACTION * scale`` (keeps a folded sleeve from dragging the fit)."""
+    rot, trans = kabsch_2d(source, target)
+    for _ in range(INLIER_ROUNDS):
+        residual = np.linalg.norm(source @ rot.T + trans - target, axis=1)
+        inliers = residual < INLIER_FRACTION * scale
+        if inliers.sum() < 3:
+            break
+        rot, trans = kabsch_2d(source[inliers], target[inliers])
+    return rot, trans
+
+
+def _distance_pair(current: np.ndarray, canonical: np.ndarray, scale: float) -> tuple[float, float]:
+    """(canonicalisation, alignment) for one vertex correspondence."""
+    rot, trans = robust_rigid(current, canonical, scale)
+    d_canon = np.linalg.norm(current @ rot.T + trans - canonical, axis=1).mean() / scale
+    rot_a, trans_a = robust_rigid(canonical, current, scale)
+    d_align = np.linalg.norm(canonical @ rot_a.T + trans_a - canonical, axis=1).mean() / scale
+    return float(d_canon), float(d_align)
+
+
+def canonical_distances(positions: np.ndarray, mesh: GarmentMesh) -> tuple[float, float]:
+    """(canonicalisation distance, alignment distance), each the minimum over the garment and
+    its bilateral mirror image (a shirt turned over is as good as one front up).
+
+    Canonicalisation aligns the current vertices rigidly to the canonical ones and measures what
+    is left (deformation); alignment aligns the canonical to the current and measures how far
+    that moved them (the pose error)."""
+    if positions.shape != mesh.canonical.shape:
+        raise ValueError(f"positions must be {mesh.canonical.shape} world frame, got {positions.shape}")
+    scale = float(np.sqrt(mesh.area))
+    current = positions[:, :2]
+    canonical = mesh.canonical[:, :2]
+    plain = _distance_pair(current, canonical, scale)
+    mirrored = _distance_pair(current, canonical[mesh.mirror], scale)
+    return min(plain[0], mirrored[0]), min(plain[1], mirrored[1])
+
+
+def rewards(before: Metrics, after: Metrics) -> tuple[float, float]:
+    """(R_C, R_A): how much an action reduced the canonicalisation and alignment distances."""
+    return ((before.canonicalisation - after.canonicalisation) / REWARD_SCALE,
+            (before.alignment - after.alignment) / REWARD_SCALE)
+
+
+def body_frame(positions: np.ndarray, mesh: GarmentMesh) -> np.ndarray:
+    """(V, 2) current vertices mapped into the canonical frame by the rigid fit of the body's
+    vertices that a fold leaves in place (the half near the collar and the shoulders)."""
+    scale = float(np.sqrt(mesh.area))
+    anchor = _fixed_half(mesh)
+    rot, trans = robust_rigid(positions[anchor, :2], mesh.canonical[anchor, :2], scale)
+    return positions[:, :2] @ rot.T + trans
+
+
+def _fixed_half(mesh: GarmentMesh) -> np.ndarray:
+    """Body vertices on the half that fold2 does not move (collar half for short sleeves,
+    hem half for long sleeves, whose fold2 goes the other way)."""
+    y = mesh.rest_2d[:, 1]
+    mid = 0.5 * mesh.template.body_length
+    top = y > mid if mesh.template.category.value == "short_sleeve" else y < mid
+    return np.flatnonzero((mesh.part == BODY) & top)
+
+
+def fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
+    """(fold1, fold2) of the garment or of its mirror image (a shirt lying back up folds the
+    same way), see ``_fold_states``."""
+    plain = _fold_states(positions, mesh)
+    mirrored = _fold_states(positions[mesh.mirror], mesh)
+    return plain[0] or mirrored[0], plain[1] or mirrored[1]
+
+
+def _fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
+    """(fold1, fold2) judged from vertex positions in the body frame.
+
+    fold1: the half of the body that folds leave in place is flat (mean residual under
+    0.1 * sqrt(area)) and at least 90 % of sleeve vertices lie within the body's outline (with a margin of
+    10 % of the body width). fold2: the moving half's body vertices lie, on average, within
+    0.12 * sqrt(area) of their mirror images across the body's middle line."""
+    t = mesh.template
+    aligned = body_frame(positions, mesh)  # canonical world frame, (V, 2)
+    local = np.column_stack([-aligned[:, 0], 0.0 - aligned[:, 1]])  # undo the 180 degree turn
+    ys = t.outline[:, 1]
+    local[:, 1] += 0.5 * (ys.min() + ys.max())
+    margin = 0.1 * t.body_width
+    sleeves = mesh.part == SLEEVE
+    inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
+              & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
+    anchor = _fixed_half(mesh)
+    body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < 0.1 * np.sqrt(mesh.area)
+    fold1 = bool(body_flat and inside[sleeves].mean() >= 0.9)
+    mid = 0.5 * t.body_length
+    moving = np.setdiff1d(np.flatnonzero(mesh.part == BODY), _fixed_half(mesh))
+    target_y = 2 * mid - mesh.rest_2d[moving, 1]
+    error = np.linalg.norm(local[moving] - np.column_stack([mesh.rest_2d[moving, 0], target_y]), axis=1)
+    fold2 = bool(error.mean() < 0.12 * np.sqrt(mesh.area))
+    return fold1, fold2

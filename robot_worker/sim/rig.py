@@ -1,0 +1,280 @@
+"""A simulated dual-arm rig: a garment on a table, two arms with reach limits, an overhead
+RGB-D camera, the primitives (fling, pick_and_place, drag) and the initial-state recipes.
+
+World frame: metres, z up, table at z = 0 centred on the origin; the robots stand at -y.
+Every primitive takes world-frame xyz points (3,) and returns an ``Outcome``; a grasp fails
+when a pick point is not on the cloth or is out of its arm's reach.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from robot_worker.sim.camera import Camera, back_project, render, shade, vertex_colours
+from robot_worker.sim.cloth import Cloth, ClothConfig
+from robot_worker.sim.garment import GarmentTemplate
+from robot_worker.sim.metrics import Metrics, canonical_distances, coverage, fold_states, iou
+
+ARM_BASES = np.array([[-0.45, -0.75, 0.0], [0.45, -0.75, 0.0]])  # arm 0 takes the smaller x
+REACH = 1.2  # horizontal reach of each arm from its base (m)
+MAX_HEIGHT = 1.0  # highest a gripper may go (m)
+GRASP_TOLERANCE = 0.03  # a pick point farther than this from every vertex misses the cloth
+GRIPPER_RADIUS = 0.02  # vertices this close to the grasped vertex are held (through layers)
+FLING_LINE_Y = -0.35  # where the grippers hold the garment up before flinging it forward
+FLING_HEIGHT = 0.85
+MAX_FLING_WIDTH = 0.9
+
+InitialRecipe = Literal["random_lift", "corner_pick_and_place"]
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One camera frame. Images are (H, W); points are the masked pixels back-projected to the
+    world frame, with the ground-truth NOCS and vertex id of the surface seen at each."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32 metres
+    mask: np.ndarray  # (H, W) bool
+    points_xyz: np.ndarray  # (N, 3) float32 world frame
+    points_rgb: np.ndarray  # (N, 3) uint8
+    points_nocs: np.ndarray  # (N, 3) float32
+    points_vertex: np.ndarray  # (N,) int32
+    intrinsics: np.ndarray  # (3, 3)
+    extrinsics: np.ndarray  # (4, 4) camera-to-world
+
+
+@dataclass(frozen=True)
+class Outcome:
+    ok: bool
+    reason: str  # "" when ok, else why the primitive did not run
+    sim_seconds: float
+    wall_seconds: float
+
+
+class GraspError(Exception):
+    """A pick point is not on the cloth or out of reach (turned into a failed Outcome)."""
+
+
+class SimRig:
+    """The simulated rig the robot worker drives. Deterministic for (template, seed)."""
+
+    def __init__(self, template: GarmentTemplate, seed: int, *, camera: Camera | None = None,
+                 cloth_config: ClothConfig | None = None) -> None:
+        self.template = template
+        self.mesh = template.mesh()
+        self.camera = camera or Camera()
+        self.cloth = Cloth(self.mesh, cloth_config)
+        self.rng = np.random.default_rng(seed)
+        self.colours = vertex_colours(self.mesh.nocs, self.mesh.layer)
+        self.canonical_mask = render(self.mesh.canonical, self.mesh.faces, self.camera).mask
+
+    # ---- state ---------------------------------------------------------------------------
+    @property
+    def positions(self) -> np.ndarray:
+        """(V, 3) world-frame vertex positions."""
+        return self.cloth.x
+
+    def reset(self, recipe: InitialRecipe | None = None) -> tuple[InitialRecipe, Outcome]:
+        """Put the garment in a new initial state: a random lift and drop (70 %) or one corner
+        of a flat garment picked and placed (30 %), unless ``recipe`` names one."""
+        start = time.perf_counter()
+        if recipe is None:
+            recipe = "random_lift" if self.rng.random() < 0.7 else "corner_pick_and_place"
+        self.cloth.set_state(self._random_flat_pose())
+        self.cloth.sim_time = 0.0
+        if recipe == "random_lift":
+            self._random_lift()
+        elif recipe == "corner_pick_and_place":
+            self._corner_pick_and_place()
+        else:
+            raise ValueError(f"unknown initial recipe {recipe!r}")
+        return recipe, Outcome(True, "", self.cloth.sim_time, time.perf_counter() - start)
+
+    def _random_flat_pose(self) -> np.ndarray:
+        angle = self.rng.uniform(-np.pi / 6, np.pi / 6)
+        c, s = np.cos(angle), np.sin(angle)
+        x = self.mesh.canonical.copy()
+        x[:, :2] = x[:, :2] @ np.array([[c, s], [-s, c]]) + self.rng.uniform(-0.08, 0.08, 2)
+        return x
+
+    def _random_lift(self) -> None:
+        vertex = int(self.rng.integers(self.mesh.n_vertices))
+        height = self.rng.uniform(0.5, 1.0)
+        above = np.array([*self.rng.uniform(-0.15, 0.15, 2), height])
+        self._grasp_vertices([vertex], [self.cloth.x[vertex].copy()])
+        self._move([above], duration=max(height, 0.5))
+        self._hold(0.3)
+        self.cloth.release()
+        self.cloth.settle(max_seconds=3.0)
+
+    def _corner_pick_and_place(self) -> None:
+        names = ("right_hem", "left_hem", "right_cuff", "left_cuff", "right_shoulder", "left_shoulder")
+        vertex = self.mesh.keypoints[names[int(self.rng.integers(len(names)))]]
+        start = self.cloth.x[vertex].copy()
+        direction = self.rng.uniform(-np.pi, np.pi)
+        target = start + self.rng.uniform(0.2, 0.4) * np.array([np.cos(direction), np.sin(direction), 0.0])
+        target[:2] = np.clip(target[:2], -0.6, 0.6)
+        self._grasp_vertices([vertex], [start])
+        self._carry([start], [target], lift=0.15)
+
+    # ---- observation and metrics -----------------------------------------------------------
+    def observe(self) -> Observation:
+        """Render the camera's RGB-D frame and the partial point cloud with ground truth."""
+        out = render(self.cloth.x, self.mesh.faces, self.camera)
+        rgb = shade(out, self.mesh.faces, self.colours, self.camera)
+        depth = out.depth.copy()
+        if self.camera.depth_noise > 0:
+            depth += self.rng.normal(0.0, self.camera.depth_noise, depth.shape).astype(np.float32)
+        mask = out.mask
+        corners = self.mesh.faces[out.face[mask]]  # (N, 3) vertex ids
+        weights = out.bary[mask]  # (N, 3)
+        nocs = (self.mesh.nocs[corners] * weights[:, :, None]).sum(axis=1)
+        vertex = corners[np.arange(len(corners)), weights.argmax(axis=1)]
+        return Observation(
+            rgb=rgb, depth=depth, mask=mask,
+            points_xyz=back_project(depth, mask, self.camera).astype(np.float32),
+            points_rgb=rgb[mask], points_nocs=nocs.astype(np.float32),
+            points_vertex=vertex.astype(np.int32),
+            intrinsics=self.camera.intrinsics.copy(), extrinsics=self.camera.extrinsics.copy(),
+        )
+
+    def metrics(self) -> Metrics:
+        """Coverage and IoU from the camera mask; distances and fold states from vertices."""
+        mask = render(self.cloth.x, self.mesh.faces, self.camera).mask
+        d_canon, d_align = canonical_distances(self.cloth.x, self.mesh)
+        fold1, fold2 = fold_states(self.cloth.x, self.mesh)
+        return Metrics(coverage(mask, self.canonical_mask), iou(mask, self.canonical_mask),
+                       d_canon, d_align, fold1, fold2)
+
+    # ---- primitives ------------------------------------------------------------------------
+    def fling(self, p1: np.ndarray, p2: np.ndarray) -> Outcome:
+        """Grasp p1 and p2, lift and stretch them apart along x, swing forward (+y) and back
+        while lowering, so the garment lays out flat in front of the robots; release."""
+        return self._run(lambda: self._fling(p1, p2), [p1, p2])
+
+    def pick_and_place(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
+                       q2: np.ndarray | None = None) -> Outcome:
+        """Pick p1 (and p2), carry it 10 cm above the table to q1 (and q2), release."""
+        picks, places = _pairs(p1, q1, p2, q2)
+        return self._run(lambda: self._pick_place(picks, places, lift=0.1), picks + places)
+
+    def drag(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
+             q2: np.ndarray | None = None) -> Outcome:
+        """Slide the garment along the table: grasp p1 (p2), pull it low to q1 (q2), release."""
+        picks, places = _pairs(p1, q1, p2, q2)
+        return self._run(lambda: self._pick_place(picks, places, lift=0.02), picks + places)
+
+    def reachable(self, point: np.ndarray) -> bool:
+        """Whether either arm can reach a world-frame point."""
+        return self._arm_for(np.asarray(point, dtype=float)) is not None
+
+    # ---- internals -------------------------------------------------------------------------
+    def _run(self, action, points: list[np.ndarray]) -> Outcome:
+        start_wall, start_sim = time.perf_counter(), self.cloth.sim_time
+        try:
+            for point in points:
+                _check_point(point)
+            action()
+        except GraspError as error:
+            self.cloth.release()
+            return Outcome(False, str(error), self.cloth.sim_time - start_sim, time.perf_counter() - start_wall)
+        return Outcome(True, "", self.cloth.sim_time - start_sim, time.perf_counter() - start_wall)
+
+    def _arm_for(self, point: np.ndarray) -> int | None:
+        distances = np.linalg.norm(ARM_BASES[:, :2] - point[:2], axis=1)
+        order = np.argsort(distances)
+        return int(order[0]) if distances[order[0]] <= REACH and point[2] <= MAX_HEIGHT else None
+
+    def _grasp(self, picks: list[np.ndarray]) -> list[np.ndarray]:
+        """Pin the cloth at each pick point; returns the gripper start positions."""
+        vertices, starts = [], []
+        for point in picks:
+            if self._arm_for(point) is None:
+                raise GraspError(f"out of reach: {np.round(point, 3).tolist()}")
+            distance = np.linalg.norm(self.cloth.x - point, axis=1)
+            nearest = int(np.argmin(distance))
+            if distance[nearest] > GRASP_TOLERANCE:
+                raise GraspError(f"not on the cloth: {np.round(point, 3).tolist()}")
+            vertices.append(nearest)
+            starts.append(self.cloth.x[nearest].copy())
+        if len(starts) == 2 and np.linalg.norm(starts[0] - starts[1]) < 2 * GRIPPER_RADIUS:
+            raise GraspError("the two grasp points are closer than the grippers allow")
+        self._grasp_vertices(vertices, starts)
+        return starts
+
+    def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray]) -> None:
+        self.cloth.release()
+        taken = np.zeros(self.mesh.n_vertices, dtype=bool)
+        for gripper, (vertex, start) in enumerate(zip(vertices, starts)):
+            held = np.linalg.norm(self.cloth.x - self.cloth.x[vertex], axis=1) < GRIPPER_RADIUS
+            held &= ~taken
+            taken |= held
+            self.cloth.pin(np.flatnonzero(held), gripper, start)
+
+    def _move(self, targets: list[np.ndarray], duration: float) -> None:
+        """Move the grippers to ``targets`` along a smooth (cosine) profile."""
+        start = self.cloth.grippers.copy()
+        goal = start.copy()
+        for i, target in enumerate(targets):
+            goal[i] = target
+        frames = max(int(round(duration / self.cloth.config.frame_dt)), 1)
+        for f in range(1, frames + 1):
+            s = 0.5 - 0.5 * np.cos(np.pi * f / frames)
+            self.cloth.step(start + s * (goal - start))
+
+    def _hold(self, seconds: float) -> None:
+        for _ in range(int(round(seconds / self.cloth.config.frame_dt))):
+            self.cloth.step()
+
+    def _carry(self, picks: list[np.ndarray], places: list[np.ndarray], lift: float) -> None:
+        """Lift, move over, lower, release, settle (grasp already done)."""
+        up = [p + [0, 0, lift] for p in picks]
+        over = [q + [0, 0, lift] for q in places]
+        down = [np.array([q[0], q[1], 0.02]) for q in places]
+        distance = max(np.linalg.norm(o[:2] - u[:2]) for o, u in zip(over, up))
+        self._move(up, duration=0.3)
+        self._move(over, duration=max(distance / 0.6, 0.4))
+        self._move(down, duration=0.2)
+        self.cloth.release()
+        self.cloth.settle(max_seconds=1.5)
+
+    def _pick_place(self, picks: list[np.ndarray], places: list[np.ndarray], lift: float) -> None:
+        for q in places:
+            if self._arm_for(q) is None:
+                raise GraspError(f"place point out of reach: {np.round(q, 3).tolist()}")
+        self._carry(self._grasp(picks), places, lift)
+
+    def _fling(self, p1: np.ndarray, p2: np.ndarray) -> None:
+        starts = self._grasp([p1, p2])
+        a, b = self.cloth.anchors
+        # stretch to the grasp points' flat distance (a force-limited real rig does the same)
+        width = float(np.clip(np.linalg.norm(self.mesh.rest_2d[a] - self.mesh.rest_2d[b]), 0.15, MAX_FLING_WIDTH))
+        left_first = starts[0][0] <= starts[1][0]
+        sign = np.array([-1.0, 1.0]) if left_first else np.array([1.0, -1.0])
+
+        def pose(y: float, z: float) -> list[np.ndarray]:
+            return [np.array([sign[i] * width / 2, y, z]) for i in range(2)]
+
+        self._move(pose(FLING_LINE_Y, FLING_HEIGHT), duration=0.9)
+        self._hold(0.3)
+        self._move(pose(FLING_LINE_Y + 0.3, FLING_HEIGHT + 0.1), duration=0.3)
+        self._move(pose(FLING_LINE_Y - 0.15, 0.05), duration=0.7)
+        self.cloth.release()
+        self.cloth.settle(max_seconds=1.5)
+
+
+def _check_point(point: np.ndarray) -> None:
+    if np.shape(point) != (3,) or not np.all(np.isfinite(point)):
+        raise ValueError(f"a point must be a finite world-frame xyz of shape (3,), got {point!r}")
+
+
+def _pairs(p1, q1, p2, q2) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    if (p2 is None) != (q2 is None):
+        raise ValueError("give both p2 and q2, or neither")
+    picks = [np.asarray(p1, dtype=float)] + ([] if p2 is None else [np.asarray(p2, dtype=float)])
+    places = [np.asarray(q1, dtype=float)] + ([] if q2 is None else [np.asarray(q2, dtype=float)])
+    return picks, places

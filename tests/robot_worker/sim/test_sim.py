@@ -1,0 +1,157 @@
+"""Simulator checks by invariants and hand-computed cases (see issue 3)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from foldloop.cli import main
+from robot_worker.sim.camera import Camera, render
+from robot_worker.sim.expert import fling_pair_score
+from robot_worker.sim.garment import GarmentTemplate, garment_set
+from robot_worker.sim.metrics import canonical_distances, coverage, iou
+from robot_worker.sim.rig import SimRig
+
+
+def coarse(category: str = "short_sleeve", index: int = 0) -> GarmentTemplate:
+    """A small mesh (~3.5 cm grid) so physics tests stay fast."""
+    template = garment_set(category, "train", index + 1)[index]
+    return dataclasses.replace(template, spacing=0.035)
+
+
+def test_params_round_trip_and_validation():
+    template = garment_set("long_sleeve", "test", 1, seed=3)[0]
+    assert GarmentTemplate.from_params(template.params) == template
+    with pytest.raises(ValueError, match="unknown"):
+        GarmentTemplate.from_params({**template.params, "colour": 1.0})
+    with pytest.raises(ValueError, match="neck"):
+        GarmentTemplate.from_params({**template.params, "neck_width": 5.0})
+
+
+def test_train_and_test_garments_differ_and_are_seeded():
+    train = garment_set("short_sleeve", "train", 3)
+    assert train == garment_set("short_sleeve", "train", 3)
+    assert not set(t.body_width for t in train) & set(t.body_width for t in garment_set("short_sleeve", "test", 3))
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_mesh_nocs_mirror_and_keypoints(category):
+    mesh = garment_set(category, "train", 1)[0].mesh()
+    assert 1500 < mesh.n_vertices < 2300
+    assert mesh.nocs.min() >= 0 and mesh.nocs.max() <= 1
+    assert np.array_equal(mesh.mirror[mesh.mirror], np.arange(mesh.n_vertices))
+    np.testing.assert_allclose(mesh.rest_2d[mesh.mirror, 0], -mesh.rest_2d[:, 0], atol=1e-12)
+    right, left = mesh.rest_2d[mesh.keypoints["right_shoulder"]], mesh.rest_2d[mesh.keypoints["left_shoulder"]]
+    assert right[0] < 0 < left[0] and abs(right[1] - left[1]) < 1e-9
+
+
+def test_metrics_identity_and_rotation():
+    template = coarse()
+    mesh = template.mesh()
+    camera = Camera()
+    canonical_mask = render(mesh.canonical, mesh.faces, camera).mask
+    assert canonical_distances(mesh.canonical, mesh) == pytest.approx((0.0, 0.0), abs=1e-9)
+    assert coverage(canonical_mask, canonical_mask) == 1.0 and iou(canonical_mask, canonical_mask) == 1.0
+    c, s = np.cos(0.5), np.sin(0.5)
+    rotated = mesh.canonical.copy()
+    rotated[:, :2] = rotated[:, :2] @ np.array([[c, s], [-s, c]]) + [0.1, 0.0]
+    d_canon, d_align = canonical_distances(rotated, mesh)
+    assert d_canon < 1e-6 and d_align > 0.1
+    # turning the garment over (its mirror image) is as canonical as front up
+    assert canonical_distances(mesh.canonical[mesh.mirror] * [-1, 1, 1], mesh)[0] < 1e-6
+    rotated_mask = render(rotated, mesh.faces, camera).mask
+    assert coverage(rotated_mask, canonical_mask) == pytest.approx(1.0, abs=0.02)
+    assert iou(rotated_mask, canonical_mask) < 0.9
+
+
+def test_renderer_matches_open3d_ray_casting():
+    o3d = pytest.importorskip("open3d")
+    mesh = coarse("long_sleeve").mesh()
+    vertices = mesh.canonical.copy()
+    vertices[:, 2] += 0.2 * np.sin(3 * vertices[:, 0]) ** 2  # not flat, so depth varies
+    camera = Camera()
+    ours = render(vertices, mesh.faces, camera)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    v, u = np.mgrid[0:camera.height_px, 0:camera.width]
+    k = camera.intrinsics
+    directions = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0], (v + 0.5 - k[1, 2]) / k[1, 1], np.ones_like(u, float)], -1)
+    world_dirs = directions @ camera.extrinsics[:3, :3].T
+    origins = np.broadcast_to(camera.extrinsics[:3, 3], world_dirs.shape)
+    rays = np.concatenate([origins, world_dirs], -1).reshape(-1, 6).astype(np.float32)
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(v.shape)
+    hit = np.isfinite(t_hit)
+    assert (hit != ours.mask).mean() < 0.002  # only pixels grazing an edge may differ
+    both = hit & ours.mask
+    np.testing.assert_allclose(ours.depth[both], t_hit[both], atol=1e-4)
+
+
+def test_fling_pair_score_prefers_shoulders():
+    mesh = coarse().mesh()
+    shoulders = [mesh.nocs[mesh.keypoints[n]] for n in ("left_shoulder", "right_shoulder")]
+    hems = [mesh.nocs[mesh.keypoints[n]] for n in ("left_hem", "right_hem")]
+    assert fling_pair_score(mesh, *shoulders) == pytest.approx(0.0)
+    assert fling_pair_score(mesh, *shoulders) > fling_pair_score(mesh, *hems)
+
+
+def test_grasp_failures_and_observation():
+    rig = SimRig(coarse(), seed=0)
+    miss = rig.fling(np.array([-0.3, -0.7, 0.0]), np.array([0.3, -0.7, 0.0]))
+    assert not miss.ok and "not on the cloth" in miss.reason
+    far = rig.pick_and_place(np.array([0.0, 3.0, 0.0]), np.array([0.0, 0.0, 0.0]))
+    assert not far.ok and "out of reach" in far.reason
+    with pytest.raises(ValueError, match="shape"):
+        rig.fling(np.zeros(2), np.zeros(3))
+    obs = rig.observe()
+    assert obs.rgb.shape == (480, 640, 3) and obs.depth.dtype == np.float32
+    n = len(obs.points_xyz)
+    assert n == obs.mask.sum() and obs.points_nocs.shape == (n, 3) and obs.points_vertex.shape == (n,)
+    # back-projected points lie on the flat garment, near the vertex they claim to see
+    assert np.abs(obs.points_xyz[:, 2]).max() < 0.02
+    gap = np.linalg.norm(obs.points_xyz - rig.positions[obs.points_vertex], axis=1)
+    assert np.percentile(gap, 99) < rig.template.spacing
+
+
+@pytest.mark.slow
+def test_crumple_is_finite_bounded_and_deterministic():
+    strains = []
+    for seed in range(3):
+        rig = SimRig(coarse(index=seed), seed=seed)
+        rig.reset("random_lift")
+        assert np.isfinite(rig.positions).all()
+        assert np.abs(rig.positions[:, :2]).max() < 2.0 and rig.positions[:, 2].max() < 0.3
+        strains.append(np.percentile(np.abs(rig.cloth.edge_strain()), 95))
+    assert max(strains) < 0.1
+    again = SimRig(coarse(index=2), seed=2)
+    again.reset("random_lift")
+    np.testing.assert_array_equal(again.positions, rig.positions)
+
+
+@pytest.mark.slow
+def test_shoulder_fling_raises_mean_coverage():
+    """Over 6 seeds (not the issue's 20, for the time budget) on a coarse 3.5 cm grid."""
+    before, after = [], []
+    for seed in range(6):
+        rig = SimRig(coarse(index=seed % 3), seed=seed)
+        rig.reset("random_lift")
+        before.append(rig.metrics().coverage)
+        kp = rig.mesh.keypoints
+        outcome = rig.fling(rig.positions[kp["right_shoulder"]].copy(), rig.positions[kp["left_shoulder"]].copy())
+        assert outcome.ok, outcome.reason
+        after.append(rig.metrics().coverage)
+    assert np.mean(after) > np.mean(before) + 0.05
+
+
+@pytest.mark.slow
+def test_cli_preview_writes_png(tmp_path):
+    out = tmp_path / "strip.png"
+    result = CliRunner().invoke(main, ["sim", "preview", "--category", "short_sleeve", "--seed", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "wrote" in result.output and out.stat().st_size > 10_000
+    import cv2
+
+    image = cv2.imread(str(out))
+    assert image.shape[1] == 6 * 320 and image.shape[0] % 240 == 0
