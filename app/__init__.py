@@ -25,6 +25,7 @@ BLUEPRINTS: tuple[str, ...] = (
     "app.checkpoints:bp",
     "app.dashboard:bp",
     "app.exam:bp",
+    "app.export_views:export_views",
 )
 
 # the navigation bar: (endpoint, label, roles that see it); links to areas not registered are left out

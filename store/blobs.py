@@ -191,5 +191,7 @@ def open_blob_store(settings: Settings | None = None) -> BlobStore:
 
     settings = settings or load_settings()
     if settings.blob_backend == "s3":
-        return S3BlobStore.from_settings(settings)
+        s3 = S3BlobStore.from_settings(settings)
+        s3.ensure_bucket()
+        return s3
     return LocalBlobStore(settings.resolved_blob_dir())

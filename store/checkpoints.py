@@ -69,7 +69,7 @@ def _get(session: Session, version: int) -> Checkpoint:
 
 def _point_at(session: Session, checkpoint: Checkpoint) -> int | None:
     """Make ``checkpoint`` current for its category; the version it replaces, if any."""
-    pointer = session.get(CurrentCheckpoint, checkpoint.category, with_for_update=True)
+    pointer = session.get(CurrentCheckpoint, checkpoint.category, with_for_update={"of": CurrentCheckpoint})
     previous = pointer.checkpoint.version if pointer is not None else None
     if pointer is None:
         session.add(CurrentCheckpoint(category=checkpoint.category, checkpoint_id=checkpoint.id))

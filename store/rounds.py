@@ -172,7 +172,7 @@ def finish_episode(
         raise InvalidInput(f"an episode cannot finish as {status.value}")
     now = utcnow()
     with db.transaction() as session:
-        episode = session.get(Episode, episode_id, with_for_update=True)
+        episode = session.get(Episode, episode_id, with_for_update={"of": Episode})
         if episode is None:
             raise NotFound(f"no episode {episode_id}")
         if episode.status is not EpisodeStatus.running or episode.worker_id != worker_id:

@@ -61,6 +61,7 @@ def test_operator_starts_a_round_from_the_form(client, auth, accounts, db):
     assert created.pinned_checkpoint_version is None and event.actor == "operator"
     detail = client.get(response.headers["Location"])
     assert b"Round 1: morning" in detail.data and detail.data.count(b"ls-train-000") >= 3
+    assert b'href="/rounds/1/export.mcap"' in detail.data  # the download button
 
 
 BAD_ROUND_FORMS = [

@@ -53,17 +53,16 @@ def _check(db, results, cycles, clients):
 
 @pytest.mark.slow
 @pytest.mark.postgres
-def test_sixteen_processes_on_postgresql(postgres_server, tmp_path, request):
-    from conftest import make_database
-
-    db = make_database("postgresql", tmp_path, request)
+@pytest.mark.parametrize("any_db", ["postgresql"], indirect=True)
+def test_sixteen_processes_on_postgresql(any_db):
     clients, cycles = 16, 500
-    users = seed_pool(db, samples=clients * cycles + 500, annotators=clients)
-    _check(db, run_clients(db.url, users, cycles), cycles, clients)
+    users = seed_pool(any_db, samples=clients * cycles + 500, annotators=clients)
+    _check(any_db, run_clients(any_db.url, users, cycles), cycles, clients)
 
 
 @pytest.mark.slow
-def test_four_processes_on_sqlite(db):
+@pytest.mark.parametrize("any_db", ["sqlite"], indirect=True)
+def test_four_processes_on_sqlite(any_db):
     clients, cycles = 4, 500
-    users = seed_pool(db, samples=clients * cycles + 200, annotators=clients)
-    _check(db, run_clients(db.url, users, cycles), cycles, clients)
+    users = seed_pool(any_db, samples=clients * cycles + 200, annotators=clients)
+    _check(any_db, run_clients(any_db.url, users, cycles), cycles, clients)

@@ -1,0 +1,112 @@
+"""Lease+submit throughput of the store, as annotators drive it.
+
+    .venv/bin/python -m bench.store_throughput [--cycles 300] [--backends sqlite,postgresql]
+
+Prints cycles per second and p50/p99 latency of one lease+submit cycle for 1 and 16 client
+processes on SQLite and PostgreSQL, and the ratio against a baseline measured in the same run:
+the same clients each committing one trivial write transaction per cycle (the floor any
+transactional operation pays on that database).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+from sqlalchemy import create_engine, text
+
+from bench.lease_load import run_clients, seed_pool
+from store.db import Database
+from store.migrate import upgrade
+from store.models import AuditEvent
+
+POSTGRES_ADMIN = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+
+
+def _fresh(backend: str, folder: Path) -> tuple[str, callable]:
+    """A migrated empty database; its URL and a function that drops it."""
+    if backend == "sqlite":
+        url = f"sqlite:///{folder / uuid.uuid4().hex}.db"
+        upgrade(url)
+        return url, lambda: None
+    name = f"foldloop_bench_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(POSTGRES_ADMIN, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(text(f'CREATE DATABASE "{name}"'))
+    url = POSTGRES_ADMIN.rsplit("/", 1)[0] + "/" + name
+    upgrade(url)
+
+    def drop() -> None:
+        with admin.connect() as connection:
+            connection.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return url, drop
+
+
+def baseline_client(url: str, cycles: int) -> list[float]:
+    """One client committing a single-row write transaction per cycle."""
+    db = Database(url)
+    latencies = []
+    for cycle in range(cycles):
+        started = time.perf_counter()
+        with db.transaction() as session:
+            session.add(AuditEvent(actor="bench", action="noop", object_type="bench", object_id=str(cycle)))
+        latencies.append(time.perf_counter() - started)
+    db.dispose()
+    return latencies
+
+
+def _run_baseline(url: str, clients: int, cycles: int) -> float:
+    import multiprocessing
+
+    started = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(clients) as pool:
+        pool.starmap(baseline_client, [(url, cycles)] * clients)
+    return clients * cycles / (time.perf_counter() - started)
+
+
+def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, float]:
+    url, drop = _fresh(backend, folder)
+    try:
+        db = Database(url)
+        users = seed_pool(db, samples=clients * cycles + 100, annotators=clients)
+        db.dispose()
+        started = time.perf_counter()
+        results = run_clients(url, users, cycles)
+        elapsed = time.perf_counter() - started
+        latencies = sorted(latency for result in results for latency in result.latencies)
+        baseline = _run_baseline(url, clients, cycles)
+    finally:
+        drop()
+    rate = len(latencies) / elapsed
+    return {
+        "cycles_per_s": rate,
+        "p50_ms": 1000 * statistics.median(latencies),
+        "p99_ms": 1000 * latencies[int(0.99 * (len(latencies) - 1))],
+        "baseline_tx_per_s": baseline,
+        "ratio": rate / baseline,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=300, help="lease+submit cycles per client")
+    parser.add_argument("--clients", default="1,16")
+    parser.add_argument("--backends", default="sqlite,postgresql")
+    args = parser.parse_args()
+    print(f"{'backend':<11} {'clients':>7} {'cycles/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'baseline tx/s':>14} {'ratio':>6}")
+    with tempfile.TemporaryDirectory() as folder:
+        for backend in args.backends.split(","):
+            for clients in map(int, args.clients.split(",")):
+                row = measure(backend, clients, args.cycles, Path(folder))
+                print(f"{backend:<11} {clients:>7} {row['cycles_per_s']:>9.1f} {row['p50_ms']:>8.1f} {row['p99_ms']:>8.1f} "
+                      f"{row['baseline_tx_per_s']:>14.1f} {row['ratio']:>6.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

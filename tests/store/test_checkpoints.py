@@ -1,0 +1,73 @@
+"""Publishing and rolling back checkpoints: exactly one current per garment category."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import select
+
+from store.checkpoints import (
+    add_checkpoint,
+    current_checkpoint,
+    load_checkpoint_bytes,
+    publish_checkpoint,
+    reject_checkpoint,
+    retire_checkpoint,
+    rollback,
+)
+from store.enums import CheckpointStatus, GarmentCategory
+from store.errors import Conflict, NotFound
+from store.models import AuditEvent
+
+LONG, SHORT = GarmentCategory.long_sleeve, GarmentCategory.short_sleeve
+
+
+def _add(db, blobs, data: bytes, category=LONG):
+    return add_checkpoint(db, blobs, data, category=category, config_name="tiny",
+                          training_summary={"steps": 10}, validation_metrics={"coverage": 0.8})
+
+
+def test_publish_makes_current_and_rollback_restores(any_db, blobs):
+    v1 = _add(any_db, blobs, b"weights-1")
+    v2 = _add(any_db, blobs, b"weights-2")
+    assert (v1.version, v2.version) == (1, 2)
+    assert current_checkpoint(any_db, LONG) is None  # candidates are not served
+    publish_checkpoint(any_db, 1, actor="learner")
+    publish_checkpoint(any_db, 2, actor="learner")
+    assert current_checkpoint(any_db, LONG).version == 2
+    rollback(any_db, 1, actor="op")
+    assert current_checkpoint(any_db, LONG).version == 1
+    assert load_checkpoint_bytes(any_db, blobs, 1) == b"weights-1"
+    with any_db.session() as session:
+        actions = session.scalars(select(AuditEvent.action).order_by(AuditEvent.id)).all()
+    assert actions == ["checkpoint.publish", "checkpoint.publish", "checkpoint.rollback"]
+
+
+def test_each_category_has_its_own_current(any_db, blobs):
+    _add(any_db, blobs, b"long")
+    _add(any_db, blobs, b"short", SHORT)
+    publish_checkpoint(any_db, 1, actor="l")
+    publish_checkpoint(any_db, 2, actor="l")
+    assert current_checkpoint(any_db, LONG).version == 1
+    assert current_checkpoint(any_db, SHORT).version == 2
+
+
+def test_the_blob_is_written_before_the_row(any_db, blobs):
+    checkpoint = _add(any_db, blobs, b"bytes")
+    assert blobs.exists(checkpoint.blob_hash) and checkpoint.blob_size == 5
+
+
+def test_illegal_transitions_are_refused(any_db, blobs):
+    _add(any_db, blobs, b"a")
+    _add(any_db, blobs, b"b")
+    publish_checkpoint(any_db, 1, actor="l")
+    with pytest.raises(Conflict, match="not a candidate"):
+        publish_checkpoint(any_db, 1, actor="l")
+    with pytest.raises(Conflict, match="only published"):
+        rollback(any_db, 2, actor="op")
+    with pytest.raises(Conflict, match="already current"):
+        rollback(any_db, 1, actor="op")
+    with pytest.raises(Conflict, match="is current"):
+        retire_checkpoint(any_db, 1, actor="op")
+    assert reject_checkpoint(any_db, 2, actor="l", reason="worse").status is CheckpointStatus.rejected
+    with pytest.raises(NotFound):
+        publish_checkpoint(any_db, 99, actor="l")

@@ -1,0 +1,66 @@
+"""No Docker engine runs here, so check docker-compose.yml against the code instead: every
+FoldLoop service runs a real ``foldloop`` subcommand and sets only variables the config reads."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+import click
+import pytest
+import yaml
+
+from foldloop.cli import main
+from store.config import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+FOLDLOOP_SERVICES = {name: service for name, service in COMPOSE["services"].items() if "build" in service}
+
+
+def _resolve(words: list[str]) -> click.Command:
+    command: click.Command = main
+    context = click.Context(main)
+    for word in words:
+        if word.startswith("-"):
+            break
+        if not isinstance(command, click.Group):
+            break
+        sub = command.get_command(context, word)
+        assert sub is not None, f"'foldloop {' '.join(words)}': no subcommand {word!r}"
+        command = sub
+    return command
+
+
+def test_there_are_foldloop_services():
+    assert {"migrate", "web"} <= set(FOLDLOOP_SERVICES)
+    assert {"postgres", "minio"} <= set(COMPOSE["services"])
+
+
+@pytest.mark.parametrize("name", sorted(FOLDLOOP_SERVICES))
+def test_each_service_runs_a_real_subcommand(name):
+    words = shlex.split(FOLDLOOP_SERVICES[name]["command"])
+    assert words[0] == "foldloop"
+    command = _resolve(words[1:])
+    assert not isinstance(command, click.Group), f"{name} runs a command group, not a command"
+    command.make_context("foldloop", _args_after(words[1:], command))  # click rejects bad options
+
+
+def _args_after(words: list[str], command: click.Command) -> list[str]:
+    """The arguments that follow the subcommand path, for click to parse (and reject if wrong)."""
+    index = words.index(command.name) if command.name in words else 0
+    return words[index + 1:]
+
+
+@pytest.mark.parametrize("name", sorted(FOLDLOOP_SERVICES))
+def test_every_foldloop_variable_is_one_the_config_reads(name):
+    known = {f"FOLDLOOP_{field.upper()}" for field in Settings.model_fields}
+    variables = {key for key in FOLDLOOP_SERVICES[name].get("environment", {}) if key.startswith("FOLDLOOP_")}
+    assert variables, f"{name} sets no FOLDLOOP_ variable"
+    assert variables <= known, f"{name} sets variables the config never reads: {variables - known}"
+
+
+def test_no_secret_is_committed():
+    text = (ROOT / "docker-compose.yml").read_text()
+    for secret in ("POSTGRES_PASSWORD", "MINIO_ROOT_PASSWORD", "FOLDLOOP_SECRET_KEY"):
+        assert f"${{{secret}:?" in text
