@@ -30,9 +30,10 @@ from sqlalchemy import exists, func, select
 
 from app import pairs, store_of
 from app.auth import role_required
-from store.enums import AnnotationAction, LeaseStatus
-from store.errors import InvalidInput, LeaseError, NotFound
-from store.leasing import hash_token, lease_next_sample, release_lease, renew_lease, submit_annotation
+from store.enums import AnnotationAction
+from store.errors import InvalidInput, NotFound
+from store import leasing
+from store.leasing import lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import POINT_COUNTS, AnnotationPayload, parse_annotation
 from store.samples import load_arrays
@@ -67,17 +68,7 @@ def _database():
 
 def live_lease(token: str, user_id: int) -> Lease:
     """The caller's live lease for ``token``, or a LeaseError that says what is wrong with it."""
-    with _database().session() as session:
-        lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
-    if lease is None:
-        raise LeaseError("unknown lease token")
-    if lease.user_id != user_id:
-        raise LeaseError("this lease belongs to another annotator")
-    if lease.status is not LeaseStatus.live:
-        raise LeaseError(f"this lease is already {lease.status.value}")
-    if lease.expires_at <= utcnow():
-        raise LeaseError(f"this lease expired at {lease.expires_at.isoformat()}; lease a new sample")
-    return lease
+    return leasing.live_lease(_database(), token, user_id)
 
 
 def progress(user_id: int) -> dict[str, int]:

@@ -33,16 +33,13 @@ class ActionType(str, enum.Enum):
     done = "done"
 
 
-class AnnotationAction(str, enum.Enum):
-    """What an annotator may answer for a sample: an action type, or that the sample is unusable."""
-
-    fling = "fling"
-    drag = "drag"
-    pick_and_place = "pick_and_place"
-    fold1 = "fold1"
-    fold2 = "fold2"
-    done = "done"
-    invalid = "invalid"
+# What an annotator may answer for a sample: any action type, or that the sample is unusable.
+AnnotationAction = enum.Enum(  # type: ignore[misc]
+    "AnnotationAction",
+    {**{action.name: action.value for action in ActionType}, "invalid": "invalid"},
+    type=str,
+    module=__name__,
+)
 
 
 class ComparisonLabel(str, enum.Enum):

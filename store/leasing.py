@@ -180,34 +180,55 @@ def _give_back_room(session: Session, per_sample: Counter[int]) -> None:
         )
 
 
+def _held_by(token: str, user_id: int, now: dt.datetime):
+    """The caller's own lease for ``token``, still live and unexpired at ``now``."""
+    return (
+        Lease.token_hash == hash_token(token),
+        Lease.user_id == user_id,
+        Lease.status == LeaseStatus.live,
+        Lease.expires_at > now,
+    )
+
+
 def _close_live_lease(
     session: Session, token: str, user_id: int, status: LeaseStatus, now: dt.datetime
 ) -> tuple[int, int] | None:
     """Close the caller's live, unexpired lease; (lease id, sample id) or None."""
     row = session.execute(
         update(Lease)
-        .where(
-            Lease.token_hash == hash_token(token),
-            Lease.user_id == user_id,
-            Lease.status == LeaseStatus.live,
-            Lease.expires_at > now,
-        )
+        .where(*_held_by(token, user_id, now))
         .values(status=status, closed_at=now)
         .returning(Lease.id, Lease.sample_id)
     ).first()
     return None if row is None else (row[0], row[1])
 
 
-def _lease_problem(session: Session, token: str, user_id: int, now: dt.datetime) -> LeaseError:
-    """Say why a token could not be used, in words a client can act on."""
-    lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+def _problem_with(lease: Lease | None, user_id: int, now: dt.datetime) -> LeaseError | None:
+    """Why a lease cannot be used by this annotator now, in words a client can act on."""
     if lease is None:
         return LeaseError("unknown lease token")
     if lease.user_id != user_id:
         return LeaseError("this lease belongs to another annotator")
     if lease.status is not LeaseStatus.live:
         return LeaseError(f"this lease is already {lease.status.value}")
-    return LeaseError(f"this lease expired at {lease.expires_at.isoformat()}; lease a new sample")
+    if lease.expires_at <= now:
+        return LeaseError(f"this lease expired at {lease.expires_at.isoformat()}; lease a new sample")
+    return None
+
+
+def _lease_problem(session: Session, token: str, user_id: int, now: dt.datetime) -> LeaseError:
+    lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+    return _problem_with(lease, user_id, now) or LeaseError("this lease changed meanwhile; try again")
+
+
+def live_lease(db: Database, token: str, user_id: int, *, now: dt.datetime | None = None) -> Lease:
+    """The caller's live lease for ``token`` (read only), or the LeaseError saying why not."""
+    with db.session() as session:
+        lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+    problem = _problem_with(lease, user_id, now or utcnow())
+    if problem is not None:
+        raise problem
+    return lease
 
 
 def renew_lease(
@@ -224,12 +245,7 @@ def renew_lease(
     with db.transaction() as session:
         renewed = session.execute(
             update(Lease)
-            .where(
-                Lease.token_hash == hash_token(token),
-                Lease.user_id == user_id,
-                Lease.status == LeaseStatus.live,
-                Lease.expires_at > now,
-            )
+            .where(*_held_by(token, user_id, now))
             .values(expires_at=expires_at)
             .returning(Lease.id)
         ).first()
