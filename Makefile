@@ -4,7 +4,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
 PYTHON ?= python3
 
-.PHONY: demo test venv chromium clean
+.PHONY: demo test venv system-run system-test clean
 
 # (re)create the virtualenv whenever pyproject.toml changes
 $(STAMP): pyproject.toml
@@ -15,13 +15,14 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# Debian's chromium for the browser tests (no browser downloads on these machines)
-chromium:
-	@command -v chromium >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
-	  else echo "browser tests need Debian's chromium: sudo apt-get install -y chromium" >&2; exit 1; fi; }
+# Debian packages: open3d needs libusb at import; browser tests drive Debian's chromium
+system-run:
+	scripts/apt-need libusb-1.0-0
 
-demo: venv
+system-test: system-run
+	scripts/apt-need chromium
+
+demo: venv system-run
 	$(BIN)/foldloop db upgrade
 	$(BIN)/foldloop users bootstrap
 	$(BIN)/foldloop status
@@ -29,7 +30,7 @@ demo: venv
 	@echo "Open http://127.0.0.1:5000/ and log in with one of the accounts above (Ctrl-C stops)."
 	$(BIN)/foldloop web --host 127.0.0.1 --port 5000
 
-test: venv chromium
+test: venv system-test
 	$(BIN)/pytest -q -ra
 
 clean:
