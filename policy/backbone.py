@@ -3,10 +3,10 @@
 The U-Net topology is written once (``SparseResUNet``); its convolutions come from one of two
 implementations with the same maths:
 
-- ``torch`` (default): kernel maps (which voxel neighbours which) built by a numba hash table, the
-  convolutions as a few dense matmuls per layer. Faster than spconv on a CPU because most of spconv's
-  CPU time goes to per-offset bookkeeping (measured in bench/policy_speed.py).
-- ``spconv``: spconv 2.x modules, for machines where it is the faster choice (GPUs).
+- ``spconv`` (default): spconv 2.x modules; on this project's 2-core CPU it measured 0.7-0.9x the
+  predict time of the alternative below at one thread (bench/policy_speed.py).
+- ``torch``: kernel maps (which voxel neighbours which) built by a numba hash table, each convolution
+  a few dense matmuls; no compiled sparse library needed, so it also serves where spconv won't build.
 
 Both take points in the world frame (metres), voxelise them on the same grid and return one
 L2-normalised feature per point, so a dense-voxel or point-based backbone can replace them.
@@ -29,14 +29,21 @@ from policy.config import UFONetConfig
 # ---------------------------------------------------------------------------------------------------
 # voxel grid and kernel maps (numba)
 
-_COORD_BITS = 20  # per axis, after shifting to non-negative: ~2 km at 2 mm
-_HASH_MULT = 0x9E3779B1  # Fibonacci hashing; fits int64 so numba stays in integer arithmetic
+_COORD_BITS = 18  # per axis, after shifting to non-negative: ~500 m at 2 mm; 9 bits left for the batch
 
 
 def _encode(coords: np.ndarray) -> np.ndarray:
     """(M, 4) int64 [batch, i, j, k] with i, j, k in [0, 2**20) -> (M,) int64 keys, order-preserving."""
     b, i, j, k = coords.T
     return ((b << _COORD_BITS | i) << _COORD_BITS | j) << _COORD_BITS | k
+
+
+@numba.njit(cache=True)
+def _slot(key: int, mask: int) -> int:
+    """Mix all bits of a voxel key into a table slot (coordinates alone cluster in the low bits)."""
+    h = key ^ (key >> 18) ^ (key >> 36)
+    h = (h * 0x9E3779B1) & 0x7FFFFFFFFFFFFFFF
+    return (h ^ (h >> 29)) & mask
 
 
 @numba.njit(cache=True)
@@ -48,7 +55,7 @@ def _hash_build(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     table_keys = np.full(size, -1, np.int64)
     table_vals = np.empty(size, np.int64)
     for row in range(len(keys)):
-        slot = (keys[row] * _HASH_MULT) & (size - 1)
+        slot = _slot(keys[row], size - 1)
         while table_keys[slot] != -1:
             slot = (slot + 1) & (size - 1)
         table_keys[slot] = keys[row]
@@ -62,7 +69,7 @@ def _neighbours(coords: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     m_count = coords.shape[0]
     keys = np.empty(m_count, np.int64)
     for m in range(m_count):
-        keys[m] = ((coords[m, 0] << 20 | coords[m, 1]) << 20 | coords[m, 2]) << 20 | coords[m, 3]
+        keys[m] = ((coords[m, 0] << 18 | coords[m, 1]) << 18 | coords[m, 2]) << 18 | coords[m, 3]
     table_keys, table_vals = _hash_build(keys)
     size = len(table_keys)
     out = np.full((offsets.shape[0], m_count), -1, np.int64)
@@ -73,8 +80,8 @@ def _neighbours(coords: np.ndarray, offsets: np.ndarray) -> np.ndarray:
             k = coords[m, 3] + offsets[o, 2]
             if i < 0 or j < 0 or k < 0:
                 continue
-            key = ((coords[m, 0] << 20 | i) << 20 | j) << 20 | k
-            slot = (key * _HASH_MULT) & (size - 1)
+            key = ((coords[m, 0] << 18 | i) << 18 | j) << 18 | k
+            slot = _slot(key, size - 1)
             while table_keys[slot] != -1:
                 if table_keys[slot] == key:
                     out[o, m] = table_vals[slot]
@@ -126,8 +133,9 @@ def voxelise(xyz: torch.Tensor, voxel_size: float) -> tuple[np.ndarray, np.ndarr
     b_count, n_count, _ = xyz.shape
     pts = xyz.detach().cpu().numpy().astype(np.float64)
     grid = np.floor((pts - pts.min(axis=1, keepdims=True)) / voxel_size).astype(np.int64)  # (B, N, 3)
-    if grid.max(initial=0) >= 1 << _COORD_BITS:
-        raise ValueError(f"cloud spans more than {(1 << _COORD_BITS) * voxel_size:.0f} m; not a garment")
+    if grid.max(initial=0) >= (1 << _COORD_BITS) - 8 or b_count >= 1 << 9:
+        raise ValueError(f"batch of {b_count} clouds spanning {grid.max() * voxel_size:.0f} m exceeds the "
+                         f"voxel key ({1 << 9} clouds, {(1 << _COORD_BITS) * voxel_size:.0f} m)")
     batch = np.repeat(np.arange(b_count, dtype=np.int64), n_count)[:, None]
     full = np.concatenate([batch, grid.reshape(-1, 3)], axis=1)  # (B*N, 4)
     keys, first, point_voxel = np.unique(_encode(full), return_index=True, return_inverse=True)

@@ -18,8 +18,8 @@ class UFONetConfig:
         num_presample: random sample taken from the masked cloud before voxelising.
         voxel_size: metres; preprocessing keeps one point per voxel and the backbone uses the same grid.
         min_points: below this many voxels after voxelising, the observation is rejected.
-        backbone: ``torch`` (numba kernel maps + torch matmuls, the default: faster on CPU, see
-            bench/policy_speed.py) or ``spconv``; both build the same residual U-Net.
+        backbone: ``spconv`` (default) or ``torch`` (numba kernel maps + torch matmuls, no compiled
+            sparse library); both build the same residual U-Net. bench/policy_speed.py times both.
         encoder_channels: channels of the four encoder levels (three stride-2 stages between them).
         decoder_channels: channels of the decoder at levels 0, 1, 2 (after the skip connection).
         first_kernel: kernel size of the first convolution.
@@ -48,7 +48,7 @@ class UFONetConfig:
     voxel_size: float = 0.002
     min_points: int = 500
     # backbone
-    backbone: BackboneKind = "torch"
+    backbone: BackboneKind = "spconv"
     encoder_channels: tuple[int, int, int, int] = (64, 64, 128, 256)
     decoder_channels: tuple[int, int, int] = (64, 64, 128)
     first_kernel: int = 5

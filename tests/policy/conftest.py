@@ -32,3 +32,9 @@ def cloud() -> np.ndarray:
 def tiny_model() -> UFONet:
     torch.manual_seed(0)
     return UFONet(TINY).eval()
+
+
+@pytest.fixture
+def make_garment():
+    """``garment_cloud`` itself, for tests that need several clouds."""
+    return garment_cloud

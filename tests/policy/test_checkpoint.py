@@ -3,6 +3,7 @@ import hashlib
 
 import numpy as np
 import pytest
+import torch
 
 from policy.checkpoint import checkpoint_bytes, load_checkpoint, read_header, save_checkpoint
 from policy.config import PAPER, TINY
@@ -22,9 +23,12 @@ def test_file_and_bytes_round_trip_give_the_same_predictions(tiny_model, cloud, 
     for source in (path, data):
         ckpt = load_checkpoint(source, TINY)
         assert ckpt.metadata == {"steps": 12} and ckpt.config == TINY
+        loaded = ckpt.model.state_dict()
+        assert all(torch.equal(v, loaded[k]) for k, v in tiny_model.state_dict().items())
+        # spconv's CPU scatter sums in no fixed order: equal up to float rounding
         after = Policy(ckpt.model).predict(Observation(cloud), seed=1)
-        assert np.array_equal(before.r_ca, after.r_ca, equal_nan=True)
-        assert np.array_equal(before.candidates_xyz, after.candidates_xyz)
+        assert np.allclose(before.r_ca, after.r_ca, rtol=1e-3, atol=1e-6, equal_nan=True)
+        assert np.allclose(before.candidates_xyz, after.candidates_xyz, atol=1e-4)  # 0.1 mm
 
 
 def test_other_configuration_is_refused_by_name(tiny_model):

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import garment_cloud
 from learner.losses import ACTION_CODES, ufonet_losses
 from policy.config import TINY
 from policy.preprocess import sample_points
@@ -13,13 +12,13 @@ from store.enums import ActionType
 
 
 @pytest.mark.slow
-def test_tiny_config_overfits_a_handful_of_samples():
+def test_tiny_config_overfits_a_handful_of_samples(make_garment):
     """Demonstration losses on 3 fixed samples fall by an order of magnitude within 60 steps."""
     torch.manual_seed(0)
     cfg = dataclasses.replace(TINY, num_points=600, min_points=150, attention_keys=150)
     xyz, nocs, fling, fling_nocs = [], [], [], []
     for seed in range(3):
-        c, n = garment_cloud(seed, points=5000)
+        c, n = make_garment(seed, points=5000)
         idx = sample_points(c, cfg, rng=seed)
         xyz.append(c[idx]), nocs.append(n[idx])
         pick = idx[:2]  # two fixed points of the cloud as the human's fling pair
