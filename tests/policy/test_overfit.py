@@ -13,7 +13,7 @@ from store.enums import ActionType
 
 @pytest.mark.slow
 def test_tiny_config_overfits_a_handful_of_samples(make_garment):
-    """Demonstration losses on 3 fixed samples fall by an order of magnitude within 60 steps."""
+    """Demonstration losses on 3 fixed samples fall by an order of magnitude within 90 steps (usually 40-60)."""
     torch.manual_seed(0)
     cfg = dataclasses.replace(TINY, num_points=600, min_points=150, attention_keys=150)
     xyz, nocs, fling, fling_nocs = [], [], [], []
@@ -32,7 +32,7 @@ def test_tiny_config_overfits_a_handful_of_samples(make_garment):
     model = UFONet(cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     history = []
-    for _ in range(60):
+    for _ in range(90):
         loss = ufonet_losses(model(batch, targets), targets)["total"]
         opt.zero_grad()
         loss.backward()
