@@ -11,7 +11,7 @@ import secrets
 from pathlib import Path
 from typing import Any
 
-from flask import Flask
+from flask import Flask, current_app
 
 import store
 from store.config import load_settings
@@ -88,3 +88,8 @@ def _instance_secret(instance: Path) -> str:
 def store_of(app: Flask) -> tuple[store.Database, store.BlobStore]:
     """The app's (Database, BlobStore)."""
     return app.extensions["foldloop.store"]
+
+
+def database() -> store.Database:
+    """The database of the app handling the current request."""
+    return store_of(current_app)[0]

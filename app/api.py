@@ -28,11 +28,11 @@ from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
 from sqlalchemy import exists, func, select
 
-from app import pairs, store_of
+from app import database, pairs, store_of
 from app.auth import role_required
+from store import leasing
 from store.enums import AnnotationAction
 from store.errors import InvalidInput, NotFound
-from store import leasing
 from store.leasing import lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import POINT_COUNTS, AnnotationPayload, parse_annotation
@@ -62,19 +62,17 @@ def _text(body: dict[str, Any], key: str) -> str:
     return value
 
 
-def _database():
-    return store_of(current_app)[0]
 
 
 def live_lease(token: str, user_id: int) -> Lease:
     """The caller's live lease for ``token``, or a LeaseError that says what is wrong with it."""
-    return leasing.live_lease(_database(), token, user_id)
+    return leasing.live_lease(database(), token, user_id)
 
 
 def progress(user_id: int) -> dict[str, int]:
     """What the page shows beside the questions: answers today and samples still waiting."""
     midnight = dt.datetime.combine(utcnow().date(), dt.time(), tzinfo=dt.timezone.utc)
-    with _database().session() as session:
+    with database().session() as session:
         done_today = session.scalar(
             select(func.count(Annotation.id)).where(Annotation.user_id == user_id, Annotation.created_at >= midnight)
         )
@@ -107,7 +105,7 @@ def lease():
     body = request.get_json(silent=True) or {}
     config = current_app.config
     grant = lease_next_sample(
-        _database(),
+        database(),
         current_user.id,
         order=config["QUEUE_ORDER"],
         gold_rate=float(config["GOLD_RATE"]),
@@ -133,7 +131,7 @@ def lease():
 @role_required(*ANNOTATORS)
 def heartbeat():
     expires_at = renew_lease(
-        _database(), _text(_body(), "token"), current_user.id, lease_seconds=int(current_app.config["LEASE_SECONDS"])
+        database(), _text(_body(), "token"), current_user.id, lease_seconds=int(current_app.config["LEASE_SECONDS"])
     )
     return jsonify(expires_at=expires_at.isoformat())
 
@@ -141,7 +139,7 @@ def heartbeat():
 @bp.post("/skip")
 @role_required(*ANNOTATORS)
 def skip():
-    sample_id = release_lease(_database(), _text(_body(), "token"), current_user.id)
+    sample_id = release_lease(database(), _text(_body(), "token"), current_user.id)
     return jsonify(sample_id=sample_id)
 
 
@@ -161,9 +159,9 @@ def suggested_points(sample: Sample) -> dict[str, list[list[float]]]:
     if best is not None and len(candidates) > max(best):
         suggestions["fling"] = [list(candidates[best[0]]), list(candidates[best[1]])]
     for fold in ("fold1", "fold2"):
-        step = prediction.get(fold)
-        if step and step.get("pick") and step.get("place"):
-            suggestions[fold] = [list(point) for point in [*step["pick"], *step["place"]]]
+        pick, place = prediction.get(f"{fold}_pick"), prediction.get(f"{fold}_place")
+        if pick and place:
+            suggestions[fold] = [list(point) for point in [*pick, *place]]
     executed = sample.action_type.value if sample.action_type is not None else None
     if executed is not None and executed not in suggestions and sample.action_points:
         if len(sample.action_points) == POINT_COUNTS[AnnotationAction(executed)]:
@@ -260,7 +258,7 @@ def with_best_vs_all(answer: AnnotationPayload, row: Sample) -> AnnotationPayloa
 
 
 def _earlier(user_id: int, key: str) -> Annotation | None:
-    with _database().session() as session:
+    with database().session() as session:
         return session.scalar(select(Annotation).where(Annotation.user_id == user_id, Annotation.idempotency_key == key))
 
 
@@ -275,13 +273,13 @@ def submit():
     earlier = _earlier(current_user.id, key)
     if earlier is None:
         lease = live_lease(token, current_user.id)
-        with _database().session() as session:
+        with database().session() as session:
             row = session.get(Sample, lease.sample_id)
         assert row is not None
         _check_points_on_cloud(answer, row)
         _check_ranking(answer, row)
         answer = with_best_vs_all(answer, row)
-    annotation = earlier or submit_annotation(_database(), token, current_user.id, answer, key)
+    annotation = earlier or submit_annotation(database(), token, current_user.id, answer, key)
     return jsonify(
         annotation_id=annotation.id,
         sample_id=annotation.sample_id,

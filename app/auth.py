@@ -14,13 +14,14 @@ from functools import wraps
 from typing import Any, TypeVar
 from urllib.parse import urlparse
 
-from flask import Blueprint, Flask, abort, current_app, flash, redirect, render_template, request, url_for
+from flask import Blueprint, Flask, abort, flash, redirect, render_template, request, url_for
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import CSRFProtect
 from wtforms import PasswordField, StringField
 from wtforms.validators import DataRequired, Length
 
+from app import database
 from store import accounts
 from store.enums import Role
 from store.models import User
@@ -48,13 +49,11 @@ class SessionUser(UserMixin):
         return cls(user.id, user.username, user.role)
 
 
-def _database():
-    return current_app.extensions["foldloop.store"][0]
 
 
 @login_manager.user_loader
 def _load_user(user_id: str) -> SessionUser | None:
-    with _database().session() as session:
+    with database().session() as session:
         user = session.get(User, int(user_id))
     # a disabled account loses its open sessions on the next request
     return SessionUser.of(user) if user is not None and user.active else None
@@ -65,7 +64,7 @@ def _load_token_user(req: Any) -> SessionUser | None:
     header = req.headers.get("Authorization", "")
     if not header.startswith("Bearer "):
         return None
-    user = accounts.user_for_token(_database(), header[len("Bearer "):].strip())
+    user = accounts.user_for_token(database(), header[len("Bearer "):].strip())
     return SessionUser.of(user) if user is not None else None
 
 
@@ -114,7 +113,7 @@ def _safe_next(target: str | None) -> str | None:
 def login():
     form = LoginForm()
     if form.validate_on_submit():
-        user = accounts.authenticate(_database(), form.username.data, form.password.data)
+        user = accounts.authenticate(database(), form.username.data, form.password.data)
         if user is None:
             flash("Wrong username or password, or the account is disabled.", "error")
         else:

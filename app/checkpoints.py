@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from flask import Blueprint, current_app, jsonify, render_template, url_for
+from flask import Blueprint, jsonify, render_template, url_for
 from sqlalchemy import select
 
+from app import database
 from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, refused
@@ -24,8 +25,6 @@ bp = Blueprint("checkpoints", __name__, url_prefix="/checkpoints")
 EVENTS_SHOWN = 50
 
 
-def _db() -> Database:
-    return current_app.extensions["foldloop.store"][0]
 
 
 def checkpoint_dict(checkpoint: Checkpoint, current: bool) -> dict[str, Any]:
@@ -70,24 +69,24 @@ def checkpoints_snapshot(db: Database) -> dict[str, Any]:
 @bp.get("/")
 @role_required("operator", "admin")
 def index():
-    snapshot = checkpoints_snapshot(_db())
+    snapshot = checkpoints_snapshot(database())
     if wants_json():
         return jsonify(snapshot)
     return render_template("checkpoints/index.html", **snapshot)
 
 
 def _publish(version: int) -> str:
-    checkpoint = store_checkpoints.publish_checkpoint(_db(), version, **actor())
+    checkpoint = store_checkpoints.publish_checkpoint(database(), version, **actor())
     return f"Checkpoint v{version} published; it is now current for {checkpoint.category.value}."
 
 
 def _make_current(version: int) -> str:
-    checkpoint = store_checkpoints.rollback(_db(), version, **actor())
+    checkpoint = store_checkpoints.rollback(database(), version, **actor())
     return f"Checkpoint v{version} is current again for {checkpoint.category.value}."
 
 
 def _retire(version: int) -> str:
-    store_checkpoints.retire_checkpoint(_db(), version, **actor())
+    store_checkpoints.retire_checkpoint(database(), version, **actor())
     return f"Checkpoint v{version} retired."
 
 
@@ -95,7 +94,7 @@ def _reject(version: int) -> str:
     reason = str(posted().get("reason", "")).strip()
     if not reason:
         raise InvalidInput("say why the checkpoint is rejected")
-    store_checkpoints.reject_checkpoint(_db(), version, reason=reason[:500], **actor())
+    store_checkpoints.reject_checkpoint(database(), version, reason=reason[:500], **actor())
     return f"Checkpoint v{version} rejected."
 
 

@@ -14,10 +14,10 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
-from flask import Blueprint, Response, abort, current_app, jsonify, render_template
+from flask import Blueprint, Response, abort, jsonify, render_template
 from sqlalchemy import Float, case, func, select
 
-from app import plots
+from app import database, plots
 from app.auth import role_required
 from app.errors import wants_json
 from app.stats import median_seconds
@@ -32,8 +32,6 @@ THROUGHPUT_DAYS = 7
 FINISHED = (EpisodeStatus.succeeded, EpisodeStatus.failed)
 
 
-def _db() -> Database:
-    return current_app.extensions["foldloop.store"][0]
 
 
 @dataclass(frozen=True)
@@ -155,7 +153,7 @@ def dashboard_data(db: Database) -> dict[str, Any]:
 @role_required("operator", "admin")
 def index():
     if wants_json():
-        return jsonify(dashboard_data(_db()))
+        return jsonify(dashboard_data(database()))
     return render_template("dashboard/index.html", plots=list(PLOTS))
 
 
@@ -164,6 +162,6 @@ def index():
 def plot(name: str):
     if name not in PLOTS:
         abort(404, f"no plot named {name!r}; plots: {', '.join(PLOTS)}")
-    response = Response(PLOTS[name](_db()), mimetype="image/svg+xml")
+    response = Response(PLOTS[name](database()), mimetype="image/svg+xml")
     response.headers["Cache-Control"] = "private, max-age=30"
     return response

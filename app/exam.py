@@ -14,6 +14,7 @@ from typing import Any
 from flask import Blueprint, current_app, jsonify, render_template, request, url_for
 from sqlalchemy import func, select
 
+from app import database
 from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, refused
@@ -28,8 +29,6 @@ bp = Blueprint("exam", __name__, url_prefix="/exam")
 RECENT_SHOWN = 30
 
 
-def _db() -> Database:
-    return current_app.extensions["foldloop.store"][0]
 
 
 def thresholds_in_force(overrides: Mapping[str, Any]) -> Thresholds:
@@ -88,7 +87,7 @@ def exam_snapshot(db: Database, thresholds: Thresholds) -> dict[str, Any]:
 @bp.get("/")
 @role_required("admin")
 def index():
-    snapshot = exam_snapshot(_db(), thresholds_in_force(request.args))
+    snapshot = exam_snapshot(database(), thresholds_in_force(request.args))
     if wants_json():
         return jsonify(snapshot)
     return render_template("exam/index.html", **snapshot)
@@ -113,7 +112,7 @@ def mark():
         sample_id, annotation_id = _whole(data, "sample_id"), _whole(data, "annotation_id")
         if sample_id is None or annotation_id is None:
             raise InvalidInput("give the sample id and the id of its reference annotation")
-        gold.mark_gold(_db(), sample_id, annotation_id, **actor())
+        gold.mark_gold(database(), sample_id, annotation_id, **actor())
     except FoldLoopError as error:
         return refused(error, back)
     return done(f"Sample {sample_id} is gold; annotation {annotation_id} is its reference.", back,
@@ -125,7 +124,7 @@ def mark():
 def unmark(sample_id: int):
     back = url_for("exam.index")
     try:
-        gold.unmark_gold(_db(), sample_id, **actor())
+        gold.unmark_gold(database(), sample_id, **actor())
     except FoldLoopError as error:
         return refused(error, back)
     return done(f"Sample {sample_id} is no longer gold.", back, sample={"id": sample_id, "is_gold": False})
@@ -143,7 +142,7 @@ def overlap():
             raise InvalidInput(f"fraction must be a number within (0, 1], got {data.get('fraction')!r}") from None
         annotators = _whole(data, "annotators")
         annotators = 2 if annotators is None else annotators
-        chosen = gold.require_overlap(_db(), fraction, annotators=annotators, seed=_whole(data, "seed"), **actor())
+        chosen = gold.require_overlap(database(), fraction, annotators=annotators, seed=_whole(data, "seed"), **actor())
     except FoldLoopError as error:
         return refused(error, back)
     return done(f"{len(chosen)} waiting samples now need {annotators} annotators each.", back, samples=chosen)

@@ -13,9 +13,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from flask import Blueprint, current_app, flash, jsonify, render_template, url_for
+from flask import Blueprint, flash, jsonify, render_template, url_for
 from sqlalchemy import func, select
 
+from app import database
 from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, posted_list, refused
@@ -34,8 +35,6 @@ ROUNDS_SHOWN = 50
 LIVE = frozenset(s.value for s in (RoundStatus.pending, RoundStatus.running, RoundStatus.paused))
 
 
-def _db() -> Database:
-    return current_app.extensions["foldloop.store"][0]
 
 
 @dataclass(frozen=True)
@@ -201,7 +200,7 @@ def console_snapshot(db: Database) -> dict[str, Any]:
 
 
 def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int = 200):
-    snapshot = console_snapshot(_db())
+    snapshot = console_snapshot(database())
     return (
         render_template("operate/index.html", live=LIVE, form=form, chosen=set(garment_ids),
                         categories=list(GarmentCategory), backends=list(Backend), **snapshot),
@@ -213,7 +212,7 @@ def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int
 @role_required("operator", "admin")
 def index():
     if wants_json():
-        return jsonify(console_snapshot(_db()))
+        return jsonify(console_snapshot(database()))
     return _render_console({}, [])
 
 
@@ -223,8 +222,8 @@ def start():
     data = posted()
     garment_ids = posted_list(data, "garment_ids")
     try:
-        wanted = parse_round_request(data, garment_ids, _db())
-        collection_round = start_round(_db(), name=wanted.name, category=wanted.category,
+        wanted = parse_round_request(data, garment_ids, database())
+        collection_round = start_round(database(), name=wanted.name, category=wanted.category,
                                        garment_ids=wanted.garment_ids, target_episodes=wanted.target_episodes,
                                        backend=wanted.backend, exploration_rate=wanted.exploration_rate,
                                        pinned_checkpoint_version=wanted.pinned_checkpoint_version, **actor())
@@ -244,7 +243,7 @@ def start():
 def change(round_id: int, verb: str):
     back = url_for("operate.index")
     try:
-        collection_round = change_round(_db(), round_id, verb, **actor())
+        collection_round = change_round(database(), round_id, verb, **actor())
     except FoldLoopError as error:
         return refused(error, back)
     return done(f"Round {round_id} is now {collection_round.status.value}.", back,
@@ -290,7 +289,7 @@ def round_detail(db: Database, round_id: int) -> dict[str, Any]:
 @bp.get("/rounds/<int:round_id>")
 @role_required("operator", "admin")
 def round_page(round_id: int):
-    detail = round_detail(_db(), round_id)
+    detail = round_detail(database(), round_id)
     if wants_json():
         return jsonify(detail)
     return render_template("operate/round.html", live=LIVE,

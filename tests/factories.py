@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from policy.types import Prediction
 from store.accounts import create_user
 from store.blobs import BlobStore
 from store.db import Database
@@ -83,35 +84,37 @@ def render(xyz: np.ndarray, rgb: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
-    """A fling prediction with K candidates on the cloud and K×K scores (diagonal masked)."""
+    """A fling prediction with K candidates on the cloud and K×K scores, as the worker logs it
+    (``Prediction.to_dict()``)."""
     candidates = xyz[rng.choice(len(xyz), k, replace=False)]
     r_c = rng.normal(0, 1, (k, k)).astype(np.float32)
     r_a = rng.normal(0, 1, (k, k)).astype(np.float32)
     r_c, r_a = (r_c + r_c.T) / 2, (r_a + r_a.T) / 2
     r_ca = 0.3 * r_c + 0.7 * r_a
-    distance = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1)
-    unsafe = distance < 0.15
+    unsafe = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1) < 0.15
     for matrix in (r_c, r_a, r_ca):
         np.fill_diagonal(matrix, np.nan)
     scores = np.where(unsafe | np.eye(k, dtype=bool), -np.inf, np.nan_to_num(r_ca, nan=-np.inf))
-    best = np.unravel_index(np.argmax(scores), scores.shape)
-    fold = xyz[rng.choice(len(xyz), 4, replace=False)].tolist()
-    nan_to_none = lambda matrix: [[None if np.isnan(v) else float(v) for v in row] for row in matrix]  # noqa: E731
-    return {
-        "action_type": ActionType.fling.value,
-        "action_probs": {"fling": 0.8, "drag": 0.1, "pick_and_place": 0.1},
-        "smoothed_score": 0.04,
-        "is_smoothed": False,
-        "candidates_xyz": candidates.tolist(),
-        "candidates_nocs": rng.random((k, 3)).tolist(),
-        "r_c": nan_to_none(r_c),
-        "r_a": nan_to_none(r_a),
-        "r_ca": nan_to_none(r_ca),
-        "unsafe": unsafe.tolist(),
-        "best_pair": [int(best[0]), int(best[1])],
-        "fold1": {"pick": fold[:2], "place": fold[2:]},
-        "fold2": {"pick": fold[2:], "place": fold[:2]},
-    }
+    i, j = sorted(np.unravel_index(np.argmax(scores), scores.shape))
+    fold = xyz[rng.choice(len(xyz), 4, replace=False)]
+    return Prediction(
+        action_type=ActionType.fling.value,
+        action_probabilities={"fling": 0.8, "drag": 0.1, "pick_and_place": 0.1},
+        smoothed_score=0.04,
+        is_smoothed=False,
+        candidates_xyz=candidates,
+        candidates_nocs=rng.random((k, 3)),
+        r_c=r_c,
+        r_a=r_a,
+        r_ca=r_ca,
+        unsafe=unsafe | np.eye(k, dtype=bool),
+        best_pair=(int(i), int(j)),
+        best_pair_xyz=candidates[[i, j]],
+        fold1_pick=fold[:2],
+        fold1_place=fold[2:],
+        fold2_pick=fold[2:],
+        fold2_place=fold[:2],
+    ).to_dict()
 
 
 def make_samples(

@@ -108,7 +108,7 @@ def test_sample_payload_carries_the_cloud_at_float16_and_stable_questions(world)
     assert fetch(world, "annotator0", grant, arrays="")["arrays"] == {}
     best = row.prediction["best_pair"]
     assert sample["suggested_points"]["fling"] == [row.prediction["candidates_xyz"][i] for i in best]
-    assert sample["suggested_points"]["fold1"] == [*row.prediction["fold1"]["pick"], *row.prediction["fold1"]["place"]]
+    assert sample["suggested_points"]["fold1"] == [*row.prediction["fold1_pick"], *row.prediction["fold1_place"]]
 
 
 def test_fling_submission_expands_best_vs_all_and_is_idempotent(world):

@@ -155,8 +155,8 @@
     const sample = s.sample;
     $("sample-label").textContent = `sample ${sample.sample_id} · episode ${sample.episode_id} step ${sample.step}`;
     const predicted = sample.prediction ? sample.prediction.action_type : "none";
-    const probs = sample.prediction && sample.prediction.action_probs
-      ? Object.entries(sample.prediction.action_probs).map(([k, v]) => `${k} ${(100 * v).toFixed(0)} %`).join(", ") : "";
+    const probs = sample.prediction && sample.prediction.action_probabilities
+      ? Object.entries(sample.prediction.action_probabilities).map(([k, v]) => `${k} ${(100 * v).toFixed(0)} %`).join(", ") : "";
     $("reference").innerHTML = `Robot executed <b>${sample.executed.action_type || "nothing"}</b>` +
       `${sample.executed.exploratory ? " (exploration)" : ""}; model predicted <b>${predicted}</b>` +
       (probs ? ` (${probs})` : "") + ". Answer: " + (s.action ? `<b>${s.action}</b>` : "–");
