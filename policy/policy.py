@@ -37,7 +37,7 @@ class Policy:
             raise TypeError("predict takes an Observation or a non-empty list of Observations")
         rng = np.random.default_rng(seed)
         xyz = np.stack([o.xyz[sample_points(o.xyz, self.config, rng)] for o in batch])  # (B, N, 3)
-        with torch.no_grad():
+        with torch.inference_mode():
             out = self.model({"xyz": torch.from_numpy(xyz)})
         preds = [self._prediction({k: v[i].numpy() for k, v in out.items()}) for i in range(len(batch))]
         return preds[0] if single else preds

@@ -32,8 +32,7 @@ def sample_points(xyz: np.ndarray, config: UFONetConfig,
     if len(idx) > config.num_presample:
         idx = gen.choice(idx, config.num_presample, replace=False)
     idx = gen.permutation(idx)  # the first point of each voxel below is then a random one
-    voxel = np.floor(xyz[idx] / config.voxel_size).astype(np.int64)
-    _, first = np.unique(voxel, axis=0, return_index=True)
+    _, first = np.unique(_voxel_keys(xyz[idx], config.voxel_size), return_index=True)
     idx = idx[np.sort(first)]
     if len(idx) < config.min_points:
         raise InvalidInput(f"only {len(idx)} occupied {config.voxel_size * 1000:g} mm voxels in the "
@@ -42,3 +41,18 @@ def sample_points(xyz: np.ndarray, config: UFONetConfig,
     if len(idx) >= n:
         return gen.choice(idx, n, replace=False)
     return np.concatenate([idx, gen.choice(idx, n - len(idx), replace=True)])
+
+
+def _voxel_keys(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(M, 3) world-frame points -> (M,) int64, equal exactly for points in the same voxel.
+
+    One int64 per point, because ``np.unique(..., axis=0)`` on (M, 3) rows is ~5x slower."""
+    grid = np.floor(xyz / voxel_size).astype(np.int64)  # (M, 3)
+    if len(grid) == 0:
+        return np.zeros(0, np.int64)
+    grid -= grid.min(axis=0)
+    span = grid.max(axis=0) + 1  # (3,)
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0 ** 62:
+        raise InvalidInput(f"point cloud spans {span * voxel_size} m: too large to voxelise at "
+                           f"{voxel_size * 1000:g} mm")
+    return (grid[:, 0] * span[1] + grid[:, 1]) * span[2] + grid[:, 2]
