@@ -1,6 +1,6 @@
 """Time the garment simulator and measure the scripted expert (issue 3).
 
-    .venv/bin/python bench/sim_speed.py --episodes 50
+    .venv/bin/python -m bench.sim_speed --episodes 50 [--category short_sleeve]
 
 Prints wall seconds per crumple, fling, pick-and-place, render and whole expert episode for
 both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
@@ -45,8 +45,10 @@ def open3d_render_seconds(rig: SimRig, repeats: int = 5) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=50, help="expert episodes per category")
+    parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
+                        help="only these categories (repeatable; default both), e.g. one per process")
     args = parser.parse_args()
-    for category in ("short_sleeve", "long_sleeve"):
+    for category in args.category or ["short_sleeve", "long_sleeve"]:
         garments = garment_set(category, "train", args.episodes)
         times, sim_seconds = defaultdict(list), defaultdict(list)
         smoothed, folded = 0, 0

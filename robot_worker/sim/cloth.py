@@ -35,7 +35,7 @@ class ClothConfig:
     substeps: int = 12
     # XPBD compliance (inverse stiffness, m/N): 0 is inextensible; bending is soft
     stretch_compliance: float = 0.0
-    bend_compliance: float = 0.1  # stiffer bending pairs over-constrain the grid and jitter
+    bend_compliance: float = 1.0  # stiffer bending pairs fight the self-contacts and jitter, and spring folds open
     # collision thickness between cloth sheets and the radius of a vertex on the table
     thickness: float = LAYER_GAP
     friction: float = 0.6
@@ -46,6 +46,7 @@ class ClothConfig:
     collide_every: int = 12  # substeps between self-collision searches
     max_contacts_per_vertex: int = 8
     max_contact_speed: float = 0.3  # m/s a self-contact may push a vertex apart
+    contact_damping: float = 0.3  # share of touching layers' normal relative motion removed per substep
 
 
 class Cloth:
@@ -123,22 +124,31 @@ class Cloth:
                self.anchors, self.tether,
                self.grippers.copy(), target.copy(), c.frame_dt, c.substeps, c.stretch_compliance,
                c.bend_compliance, c.thickness, c.friction, c.damping, c.air_drag, c.collide_every,
-               c.max_contacts_per_vertex, self.cell, c.max_contact_speed)
+               c.max_contacts_per_vertex, self.cell, c.max_contact_speed, c.contact_damping)
         self.grippers = target.copy()
         self.sim_time += c.frame_dt
 
-    def settle(self, max_seconds: float = 3.0, speed: float = 0.03, min_seconds: float = 0.1) -> float:
-        """Step with grippers held until 95 % of vertices move slower than ``speed`` (m/s) for
-        a few frames, or ``max_seconds`` of simulated time pass. Returns simulated seconds."""
+    def settle(self, max_seconds: float = 3.0, speed: float = 0.03, min_seconds: float = 0.1,
+               window: int = 6) -> float:
+        """Step with grippers held until, over two windows of ``window`` frames in a row, 95 %
+        of vertices moved slower than ``speed`` (m/s, net displacement over the window), or
+        ``max_seconds`` of simulated time pass. Returns simulated seconds. Net displacement, not
+        the last substep's velocity: a pile's contacts make vertices tremble in place by a
+        fraction of a millimetre, which is not motion anyone would wait for."""
         frames, calm = 0, 0
         max_frames = int(round(max_seconds / self.config.frame_dt))
         min_frames = int(round(min_seconds / self.config.frame_dt))
+        start = self.x.copy()
         while frames < max_frames:
             self.step()
             frames += 1
-            # a percentile, so a few vertices trembling in a pile do not keep it "moving"
-            calm = calm + 1 if float(np.percentile(np.linalg.norm(self.v, axis=1), 95)) < speed else 0
-            if calm >= 5 and frames >= min_frames:
+            if frames % window:
+                continue
+            # a percentile, so a few vertices still sliding in a pile do not keep it "moving"
+            moved = np.percentile(np.linalg.norm(self.x - start, axis=1), 95) / (window * self.config.frame_dt)
+            calm = calm + 1 if moved < speed else 0
+            start = self.x.copy()
+            if calm >= 2 and frames >= min_frames:
                 break
         return frames * self.config.frame_dt
 
@@ -366,31 +376,44 @@ def _find_contacts(p, faces, adj_ptr, adj, radius, cell, max_contacts, c_vertex,
 
 
 @numba.njit(cache=True)
-def _solve_contacts(p, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push):
-    """Push each contact vertex to ``thickness`` on its recorded side of the triangle."""
+def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
+                    contact_damping):
+    """Push each contact vertex to ``thickness`` on its recorded side of the triangle, then take
+    ``contact_damping`` of the touching pair's relative motion along the normal this substep
+    away (an inelastic contact): without it resting layers trade pushes and a pile keeps
+    trembling. Sliding is left free, so a fling can still pull layers apart."""
     for k in range(count):
         v = c_vertex[k]
         f = c_face[k]
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         wa, wb, wc = c_bary[k, 0], c_bary[k, 1], c_bary[k, 2]
         normal, ok = _unit_normal(p, a, b, c)
-        if not ok:
-            continue
-        gap = c_side[k] * _dot(_offset(p, v, a, b, c, wa, wb, wc), normal) - thickness
-        if gap >= 0.0:
-            continue
-        # resolve deep contacts over several substeps: a full push of a sandwiched vertex each
-        # substep would inject thickness / dt of velocity and keep piles jittering
-        gap = max(gap, -max_push)
-        if inv_mass[v] == 0.0:
+        if not ok or inv_mass[v] == 0.0:
             continue  # a grasped vertex would fling a triangle corner by gap / weight
+        gap = c_side[k] * _dot(_offset(p, v, a, b, c, wa, wb, wc), normal) - thickness
+        if gap >= 0.5 * thickness:
+            continue
         w = inv_mass[v] + wa * wa * inv_mass[a] + wb * wb * inv_mass[b] + wc * wc * inv_mass[c]
-        s = -gap / w * c_side[k]
+        if gap < 0.0:
+            # resolve deep contacts over several substeps: a full push of a sandwiched vertex
+            # each substep would inject thickness / dt of velocity and keep piles jittering
+            s = max(gap, -max_push) / w * -c_side[k]
+            for axis in range(3):
+                p[v, axis] += s * inv_mass[v] * normal[axis]
+                p[a, axis] -= s * wa * inv_mass[a] * normal[axis]
+                p[b, axis] -= s * wb * inv_mass[b] * normal[axis]
+                p[c, axis] -= s * wc * inv_mass[c] * normal[axis]
+        rel_n = 0.0  # relative motion of the pair along the normal this substep
         for axis in range(3):
-            p[v, axis] += s * inv_mass[v] * normal[axis]
-            p[a, axis] -= s * wa * inv_mass[a] * normal[axis]
-            p[b, axis] -= s * wb * inv_mass[b] * normal[axis]
-            p[c, axis] -= s * wc * inv_mass[c] * normal[axis]
+            rel_n += normal[axis] * ((p[v, axis] - x_prev[v, axis]) - (wa * (p[a, axis] - x_prev[a, axis])
+                                                                      + wb * (p[b, axis] - x_prev[b, axis])
+                                                                      + wc * (p[c, axis] - x_prev[c, axis])))
+        s = contact_damping * rel_n / w
+        for axis in range(3):
+            p[v, axis] -= s * inv_mass[v] * normal[axis]
+            p[a, axis] += s * wa * inv_mass[a] * normal[axis]
+            p[b, axis] += s * wb * inv_mass[b] * normal[axis]
+            p[c, axis] += s * wc * inv_mass[c] * normal[axis]
 
 
 @numba.njit(cache=True)
@@ -449,7 +472,7 @@ def _vertex_normals(p, faces):
 def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, adj, pin_vertex,
            pin_gripper, pin_offset, anchors, tether, grip_from, grip_to, frame_dt, substeps, stretch_compliance,
            bend_compliance, thickness, friction, damping, air_drag, collide_every, max_per_vertex, cell,
-           max_contact_speed):
+           max_contact_speed, contact_damping):
     n = x.shape[0]
     dt = frame_dt / substeps
     alpha_stretch = stretch_compliance / (dt * dt)
@@ -490,7 +513,8 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
         _solve_distance(p, inv_mass, edges, edge_rest, alpha_stretch)
         _solve_distance(p, inv_mass, bends, bend_rest, alpha_bend)
         _solve_tethers(p, inv_mass, anchors, tether)
-        _solve_contacts(p, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push)
+        _solve_contacts(p, x, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
+                        contact_damping)
         _solve_ground(p, x, inv_mass, 0.5 * thickness, friction)
         for i in range(n):
             for axis in range(3):

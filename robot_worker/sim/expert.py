@@ -17,12 +17,18 @@ import numpy as np
 from robot_worker.sim.garment import GarmentMesh, GarmentTemplate, template_to_world
 from robot_worker.sim.metrics import Metrics, _fixed_half, robust_rigid
 from robot_worker.sim.rig import ARM_BASES, REACH, Observation, Outcome, SimRig
-from store.enums import ActionType, GarmentCategory
+from store.enums import ActionType
 
 SMOOTH_COVERAGE = 0.8
 MAX_UNFOLD_STEPS = 8
 FLING_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"))
 SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
+# fold lines (fractions): fold1 folds each sleeve along a vertical line this far inside the
+# body side (of the half width), and no cuff is laid nearer the centre than this (of the half
+# width); fold picks and places keep this far (of width / length) from the body edges
+FOLD1_LINE_INSET = 0.0
+FOLD1_CENTRE_GAP = 0.15
+FOLD_EDGE_INSET = 0.06
 
 
 @dataclass(frozen=True)
@@ -88,24 +94,42 @@ def _fling(rig: SimRig, obs: Observation) -> ExpertAction:
     return ExpertAction(ActionType.fling, obs.points_xyz[idx].astype(np.float64), obs.points_nocs[idx])
 
 
+def _fold1_places(t: GarmentTemplate) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Fold1 in the template frame: each cuff (pick) is laid over the body (place) by folding
+    its sleeve along a vertical line just inside the body's side. The cuff goes to its mirror
+    image across that line; a sleeve too long for that (long sleeves) swings down instead, so
+    the cuff stays on its own half of the body at the same distance from the hinge and the
+    sleeve lies flat rather than bunched."""
+    line = 0.5 * t.body_width * (1.0 - FOLD1_LINE_INSET)
+    nearest = 0.5 * t.body_width * FOLD1_CENTRE_GAP  # closest a cuff may come to the centre line
+    hinge = np.array([line, t.body_length - t.shoulder_drop])
+    picks, places = [], []
+    for name in ("right_cuff", "left_cuff"):
+        cuff = t.keypoints_2d()[name]
+        side = np.sign(cuff[0])
+        folded = np.array([2 * line - abs(cuff[0]), cuff[1]])
+        if folded[0] < nearest:
+            reach = np.linalg.norm(np.array([abs(cuff[0]), cuff[1]]) - hinge)
+            drop = np.sqrt(max(reach ** 2 - (line - nearest) ** 2, 0.0))
+            folded = np.array([nearest, max(hinge[1] - drop, FOLD_EDGE_INSET * t.body_length)])
+        picks.append(cuff)
+        places.append(folded * [side, 1.0])
+    return picks, places
+
+
+def _fold2_places(t: GarmentTemplate) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Fold2 in the template frame: the two hem corners (a little inside) are laid on their
+    mirror images across the body's middle line, folding the shirt in half hem to collar."""
+    inset_x, inset_y = FOLD_EDGE_INSET * t.body_width, FOLD_EDGE_INSET * t.body_length
+    picks = [np.array([side * (0.5 * t.body_width - inset_x), inset_y]) for side in (-1.0, 1.0)]
+    places = [np.array([p[0], t.body_length - p[1]]) for p in picks]
+    return picks, places
+
+
 def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np.ndarray]:
-    """Pick spots as NOCS (x, y) and place points in the world for fold1 or fold2."""
+    """Pick spots as NOCS (x, y) and place points (2, 3) in the world for fold1 or fold2."""
     t, mesh = rig.template, rig.mesh
-    w, length = t.body_width, t.body_length
-    if action is ActionType.fold1:
-        cuffs = [mesh.rest_2d[mesh.keypoints[n]] for n in ("right_cuff", "left_cuff")]
-        picks = [_template_nocs(t, c) for c in cuffs]
-        if t.category is GarmentCategory.short_sleeve:
-            line = 0.3 * w  # fold lines at 30 % of the width from the centre
-            places = [np.array([np.sign(c[0]) * (2 * line - abs(c[0])), c[1]]) for c in cuffs]
-        else:
-            places = [np.array([np.sign(c[0]) * 0.25 * w, 0.3 * length]) for c in cuffs]
-    else:
-        inset = 0.04
-        y_pick = inset if t.category is GarmentCategory.short_sleeve else length - t.shoulder_drop - inset
-        spots = [np.array([s * (w / 2 - inset), y_pick]) for s in (-1.0, 1.0)]
-        picks = [_template_nocs(t, s) for s in spots]
-        places = [np.array([s[0], length - s[1]]) for s in spots]
+    picks, places = _fold1_places(t) if action is ActionType.fold1 else _fold2_places(t)
     # canonical world -> current world through the rigid fit of the half that stays
     # (a garment lying back up fits its mirror image better: then left and right swap)
     anchor = _fixed_half(mesh)
@@ -119,7 +143,7 @@ def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np
     _, rot, trans, flip = min(fits, key=lambda fit: fit[0])
     places[:, 0] *= flip
     world = template_to_world(places, t) @ rot.T + trans
-    return picks, np.column_stack([world, np.full(len(world), 0.02)])
+    return [_template_nocs(t, p) for p in picks], np.column_stack([world, np.full(len(world), 0.02)])
 
 
 def _fold(rig: SimRig, obs: Observation, action: ActionType) -> ExpertAction:

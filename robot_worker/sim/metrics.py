@@ -108,11 +108,9 @@ def body_frame(positions: np.ndarray, mesh: GarmentMesh) -> np.ndarray:
 
 
 def _fixed_half(mesh: GarmentMesh) -> np.ndarray:
-    """Body vertices on the half that fold2 does not move (collar half for short sleeves,
-    hem half for long sleeves, whose fold2 goes the other way)."""
-    y = mesh.rest_2d[:, 1]
-    mid = 0.5 * mesh.template.body_length
-    top = y > mid if mesh.template.category.value == "short_sleeve" else y < mid
+    """Body vertices on the collar half, which the folds leave in place (fold1 moves the
+    sleeves, fold2 lays the hem half onto the collar half)."""
+    top = mesh.rest_2d[:, 1] > 0.5 * mesh.template.body_length
     return np.flatnonzero((mesh.part == BODY) & top)
 
 
@@ -125,27 +123,26 @@ def fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
 
 
 def _fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
-    """(fold1, fold2) judged from vertex positions in the body frame.
+    """(fold1, fold2) judged from vertex positions in the body frame (the folding rules: fold1
+    lays both sleeves on the body, fold2 folds the body in half, hem onto collar).
 
-    fold1: the half of the body that folds leave in place is flat (mean residual under
-    0.1 * sqrt(area)) and at least 90 % of sleeve vertices lie within the body's outline (with a margin of
-    10 % of the body width). fold2: the moving half's body vertices lie, on average, within
-    0.12 * sqrt(area) of their mirror images across the body's middle line."""
+    Both need the collar half of the body, which neither fold moves, to be flat (mean residual
+    under 0.1 * sqrt(area)). fold1: at least 90 % of sleeve vertices lie within the body's
+    outline (with a margin of 10 % of the body width). fold2: the hem half's body vertices lie,
+    on average, within 0.12 * sqrt(area) of their mirror images across the body's middle line."""
     t = mesh.template
+    scale = np.sqrt(mesh.area)
     aligned = body_frame(positions, mesh)  # canonical world frame, (V, 2)
     local = np.column_stack([-aligned[:, 0], 0.0 - aligned[:, 1]])  # undo the 180 degree turn
     ys = t.outline[:, 1]
     local[:, 1] += 0.5 * (ys.min() + ys.max())
+    anchor = _fixed_half(mesh)
+    body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < 0.1 * scale
     margin = 0.1 * t.body_width
-    sleeves = mesh.part == SLEEVE
     inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
               & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
-    anchor = _fixed_half(mesh)
-    body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < 0.1 * np.sqrt(mesh.area)
-    fold1 = bool(body_flat and inside[sleeves].mean() >= 0.9)
-    mid = 0.5 * t.body_length
-    moving = np.setdiff1d(np.flatnonzero(mesh.part == BODY), _fixed_half(mesh))
-    target_y = 2 * mid - mesh.rest_2d[moving, 1]
-    error = np.linalg.norm(local[moving] - np.column_stack([mesh.rest_2d[moving, 0], target_y]), axis=1)
-    fold2 = bool(error.mean() < 0.12 * np.sqrt(mesh.area))
+    fold1 = bool(body_flat and inside[mesh.part == SLEEVE].mean() >= 0.9)
+    moving = np.setdiff1d(np.flatnonzero(mesh.part == BODY), anchor)
+    target = np.column_stack([mesh.rest_2d[moving, 0], t.body_length - mesh.rest_2d[moving, 1]])
+    fold2 = bool(body_flat and np.linalg.norm(local[moving] - target, axis=1).mean() < 0.12 * scale)
     return fold1, fold2

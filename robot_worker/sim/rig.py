@@ -27,6 +27,9 @@ GRIPPER_RADIUS = 0.02  # vertices this close to the grasped vertex are held (thr
 FLING_LINE_Y = -0.35  # where the grippers hold the garment up before flinging it forward
 FLING_HEIGHT = 0.85
 MAX_FLING_WIDTH = 0.9
+FOLD_LIFT_FRACTION, MIN_FOLD_LIFT, MAX_FOLD_LIFT = 0.4, 0.05, 0.3  # fold arc height: of the distance, m, m
+PLACE_HEIGHT = 0.02  # grippers open this high above the table
+CARRY_SECONDS_PER_M, MIN_CARRY_SECONDS = 2.0, 0.6  # carry duration: per metre moved, at least
 
 InitialRecipe = Literal["random_lift", "corner_pick_and_place"]
 
@@ -158,9 +161,13 @@ class SimRig:
 
     def pick_and_place(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
                        q2: np.ndarray | None = None) -> Outcome:
-        """Pick p1 (and p2), carry it 10 cm above the table to q1 (and q2), release."""
+        """Pick p1 (and p2), carry it over an arc to q1 (and q2), release. The arc's height is
+        a little under half the carry distance (5 to 30 cm), as a person folding lifts: the cloth
+        between grasp and fold line swings over it, neither dragged nor pulled taut."""
         picks, places = _pairs(p1, q1, p2, q2)
-        return self._run(lambda: self._pick_place(picks, places, lift=0.1), picks + places)
+        distance = max(float(np.linalg.norm(q[:2] - p[:2])) for p, q in zip(picks, places))
+        lift = float(np.clip(FOLD_LIFT_FRACTION * distance, MIN_FOLD_LIFT, MAX_FOLD_LIFT))
+        return self._run(lambda: self._pick_place(picks, places, lift=lift), picks + places)
 
     def drag(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
              q2: np.ndarray | None = None) -> Outcome:
@@ -231,14 +238,18 @@ class SimRig:
             self.cloth.step()
 
     def _carry(self, picks: list[np.ndarray], places: list[np.ndarray], lift: float) -> None:
-        """Lift, move over, lower, release, settle (grasp already done)."""
-        up = [p + [0, 0, lift] for p in picks]
-        over = [q + [0, 0, lift] for q in places]
-        down = [np.array([q[0], q[1], 0.02]) for q in places]
-        distance = max(np.linalg.norm(o[:2] - u[:2]) for o, u in zip(over, up))
-        self._move(up, duration=0.3)
-        self._move(over, duration=max(distance / 0.6, 0.4))
-        self._move(down, duration=0.2)
+        """Carry the grasped points to ``places`` along an arc ``lift`` high at its middle,
+        release and settle (grasp already done). An arc, not up-over-down, so a fold's gripper
+        stays within the cloth's reach of the fold line and does not drag the rest along."""
+        start = self.cloth.grippers.copy()
+        goal = start.copy()
+        for i, q in enumerate(places):
+            goal[i] = [q[0], q[1], PLACE_HEIGHT]
+        distance = max(np.linalg.norm(q[:2] - p[:2]) for p, q in zip(picks, places))
+        frames = max(int(round(max(CARRY_SECONDS_PER_M * distance, MIN_CARRY_SECONDS) / self.cloth.config.frame_dt)), 1)
+        for f in range(1, frames + 1):
+            s = 0.5 - 0.5 * np.cos(np.pi * f / frames)
+            self.cloth.step(start + s * (goal - start) + [0.0, 0.0, lift * np.sin(np.pi * s)])
         self.cloth.release()
         self.cloth.settle(max_seconds=1.5)
 
