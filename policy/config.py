@@ -144,16 +144,21 @@ class UFONetConfig:
 # fea_channels [64, 128, 128], global_nn_channels [128, 256, 1024], K = 8, alpha = 50, beta = 0.7).
 PAPER = UFONetConfig()
 
-# Same code path, well under 1 M parameters: for tests, CI and the CPU demo. Attention uses 1,000 strided
-# keys because full 4,000 x 4,000 attention alone costs ~30 ms per layer on a 2-core CPU.
+# Same code path, well under 1 M parameters: for tests, CI and the CPU demo (predict p50 <= 50 ms at N = 4,000
+# on a 2-core CPU). Where its milliseconds went before these choices (1 thread, bench/policy_speed.py):
+# attention to 1,000 strided keys ~9 ms per layer (256 keys: ~3 ms; full 4,000 x 4,000: ~30 ms); a kernel-5
+# first convolution ~10 ms of spconv per-offset work (125 offsets; kernel 3 shares the level-0 residual
+# block's kernel map); a 64 -> 128 -> 256 global MLP over every point ~8 ms. The backbone's cost is
+# per-offset bookkeeping, so narrower channels would save little.
 TINY = UFONetConfig(
     encoder_channels=(16, 16, 32, 64),
     decoder_channels=(32, 32, 32),
+    first_kernel=3,
     feature_dim=32,
     attention_layers=2,
-    attention_keys=1000,
+    attention_keys=256,
     dense_channels=(64, 64),
-    global_channels=(128, 256),
+    global_channels=(64, 128),
     head_hidden=64,
     pair_channels=(128, 64),
 )
