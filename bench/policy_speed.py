@@ -1,23 +1,33 @@
 """Time UFONet on this CPU: parameters, predict latency (1 and 2 threads), peak memory, training speed.
 
-    .venv/bin/python bench/policy_speed.py            # tiny and paper, 50 predict runs each
-    .venv/bin/python bench/policy_speed.py --runs 5 --presets tiny
+    .venv/bin/python -m bench.policy_speed            # tiny and paper, 50 predict runs each
+    .venv/bin/python -m bench.policy_speed --runs 5 --presets tiny
 
-Baseline in the same process: the same config with the spconv backbone (``backend`` column), so the
-ratio holds even when other processes share the CPU.
+Baseline in the same process: each preset is timed with both convolution backends (``backend``
+column), interleaved run by run, so their ratio holds even when other processes share the CPU.
+The load average is printed with the table: absolute figures on a loaded machine are pessimistic.
+
+OpenMP's threads spin while they wait for work; when other processes hold a core, the spinning thread
+starves the working one (measured here: tiny training at 2 threads 0.7 samples/s spinning, 9 passive).
+So this script asks for passive waiting before torch loads OpenMP; the worker and learner should run
+with ``OMP_WAIT_POLICY=PASSIVE`` in their environment too.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import resource
-import time
+import os
 
-import numpy as np
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # must precede the torch import below
 
-from policy import PRESETS, Observation, Policy, UFONet, sample_points
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import resource  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from policy import PRESETS, Observation, Policy, UFONet, sample_points  # noqa: E402
 
 
 def garment(seed: int, points: int = 30000) -> np.ndarray:
@@ -28,15 +38,19 @@ def garment(seed: int, points: int = 30000) -> np.ndarray:
     return np.stack([(u - 0.5) * 0.5, (v - 0.5) * 0.6, z], axis=1).astype(np.float32)
 
 
-def predict_latency(policy: Policy, runs: int) -> tuple[float, float]:
+def predict_latencies(policies: dict[str, Policy], runs: int) -> dict[str, tuple[float, float]]:
+    """p50 and p95 ms of ``predict`` (preprocessing to numpy) per policy, calls interleaved."""
     obs = Observation(garment(0))
-    policy.predict(obs, seed=0)  # warm-up: numba and allocator
-    times = []
+    for policy in policies.values():
+        policy.predict(obs, seed=0)  # warm-up: numba and allocator
+    times: dict[str, list[float]] = {name: [] for name in policies}
     for i in range(runs):
-        t0 = time.perf_counter()
-        policy.predict(obs, seed=i)
-        times.append(time.perf_counter() - t0)
-    return float(np.percentile(times, 50) * 1e3), float(np.percentile(times, 95) * 1e3)
+        for name, policy in policies.items():
+            t0 = time.perf_counter()
+            policy.predict(obs, seed=i)
+            times[name].append(time.perf_counter() - t0)
+    return {name: (float(np.percentile(t, 50) * 1e3), float(np.percentile(t, 95) * 1e3))
+            for name, t in times.items()}
 
 
 def train_rate(model: UFONet, steps: int, batch: int = 8) -> float:
@@ -58,34 +72,44 @@ def train_rate(model: UFONet, steps: int, batch: int = 8) -> float:
     return batch * steps / (time.perf_counter() - t0)
 
 
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=50, help="predict calls per measurement")
     parser.add_argument("--train-steps", type=int, default=3)
+    parser.add_argument("--train-threads", type=int, default=2)
     parser.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
-    parser.add_argument("--backends", nargs="+", default=["torch", "spconv"])
+    parser.add_argument("--backends", nargs="+", default=["spconv", "torch"], choices=["spconv", "torch"])
     args = parser.parse_args()
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; "
+          f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}")
     print(f"{'preset':6} {'backend':7} {'params':>9} {'thr':>3} {'p50 ms':>8} {'p95 ms':>8} "
-          f"{'train/s':>8} {'peak RSS MB':>11}")
+          f"{'ratio':>5} {'train/s':>8} {'peak RSS MB':>11}")
     for name in args.presets:
-        p50_by_backend = {}
+        models = {}
         for backend in args.backends:
             torch.manual_seed(0)
-            model = UFONet(dataclasses.replace(PRESETS[name], backbone=backend))
-            params = sum(p.numel() for p in model.parameters())
-            policy = Policy(model)
-            for threads in (1, 2):
-                torch.set_num_threads(threads)
-                p50, p95 = predict_latency(policy, args.runs)
-                rate = train_rate(model, args.train_steps) if threads == 2 else float("nan")
-                peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-                p50_by_backend[(backend, threads)] = p50
-                print(f"{name:6} {backend:7} {params:9,d} {threads:3d} {p50:8.1f} {p95:8.1f} "
-                      f"{rate:8.2f} {peak:11.0f}", flush=True)
+            models[backend] = UFONet(dataclasses.replace(PRESETS[name], backbone=backend))
+        policies = {backend: Policy(model) for backend, model in models.items()}
+        base = args.backends[0]
         for threads in (1, 2):
-            if ("torch", threads) in p50_by_backend and ("spconv", threads) in p50_by_backend:
-                ratio = p50_by_backend[("spconv", threads)] / p50_by_backend[("torch", threads)]
-                print(f"{name}: spconv / torch predict p50 at {threads} thread(s) = {ratio:.2f}")
+            torch.set_num_threads(threads)
+            latency = predict_latencies(policies, args.runs)
+            for backend, model in models.items():
+                p50, p95 = latency[backend]
+                params = sum(p.numel() for p in model.parameters())
+                print(f"{name:6} {backend:7} {params:9,d} {threads:3d} {p50:8.1f} {p95:8.1f} "
+                      f"{p50 / latency[base][0]:5.2f} {'':>8} {peak_rss_mb():11.0f}", flush=True)
+        torch.set_num_threads(args.train_threads)
+        for backend, model in models.items():
+            rate = train_rate(model, args.train_steps)
+            print(f"{name:6} {backend:7} {'':>9} {args.train_threads:3d} {'':>8} {'':>8} {'':>5} "
+                  f"{rate:8.2f} {peak_rss_mb():11.0f}", flush=True)
+    print(f"ratio: predict p50 / the {args.backends[0]} backend's, same preset and threads, same process; "
+          f"train/s: batch 8 forward + backward; load average now {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
