@@ -342,7 +342,7 @@ class SparseResUNet(nn.Module):
 
     def __init__(self, config: UFONetConfig) -> None:
         super().__init__()
-        self.voxel_size = config.voxel_size
+        self.voxel_size = config.voxel_size if config.backbone_voxel_size is None else config.backbone_voxel_size
         kit: ConvKit = SpconvKit() if config.backbone == "spconv" else TorchKit()
         self.kit = kit
         enc, dec = config.encoder_channels, config.decoder_channels

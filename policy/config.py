@@ -18,6 +18,10 @@ class UFONetConfig:
         num_presample: random sample taken from the masked cloud before voxelising.
         voxel_size: metres; preprocessing keeps one point per voxel and the backbone uses the same grid.
         min_points: below this many voxels after voxelising, the observation is rejected.
+        backbone_voxel_size: metres; the backbone's level-0 grid, ``None`` for ``voxel_size`` (the paper).
+            N = 4,000 points on a garment lie ~9 mm apart, so on a 2 mm grid the kernel-3 convolutions
+            of the two finest levels find almost no neighbours (1.6 % and 6 % of the kernel measured)
+            yet pay for every offset; a coarser grid is the tiny preset's shortcut.
         backbone: ``spconv`` (default) or ``torch`` (numba kernel maps + torch matmuls, no compiled
             sparse library); both build the same residual U-Net. bench/policy_speed.py times both.
         encoder_channels: channels of the four encoder levels (three stride-2 stages between them).
@@ -48,6 +52,7 @@ class UFONetConfig:
     voxel_size: float = 0.002
     min_points: int = 500
     # backbone
+    backbone_voxel_size: float | None = None
     backbone: BackboneKind = "spconv"
     encoder_channels: tuple[int, int, int, int] = (64, 64, 128, 256)
     decoder_channels: tuple[int, int, int] = (64, 64, 128)
@@ -89,6 +94,8 @@ class UFONetConfig:
             )
         if not self.voxel_size > 0:
             p.append(f"voxel_size={self.voxel_size} must be > 0")
+        if self.backbone_voxel_size is not None and not self.backbone_voxel_size > 0:
+            p.append(f"backbone_voxel_size={self.backbone_voxel_size} must be > 0 or None")
         if len(self.encoder_channels) != 4 or len(self.decoder_channels) != 3:
             p.append(
                 f"encoder_channels={self.encoder_channels} needs 4 and decoder_channels="
@@ -146,11 +153,13 @@ PAPER = UFONetConfig()
 
 # Same code path, well under 1 M parameters: for tests, CI and the CPU demo (predict p50 <= 50 ms at N = 4,000
 # on a 2-core CPU). Where its milliseconds went before these choices (1 thread, bench/policy_speed.py):
+# the backbone on the 2 mm grid ~22 ms (8 mm grid: ~10 ms, see backbone_voxel_size);
 # attention to 1,000 strided keys ~9 ms per layer (256 keys: ~3 ms; full 4,000 x 4,000: ~30 ms); a kernel-5
 # first convolution ~10 ms of spconv per-offset work (125 offsets; kernel 3 shares the level-0 residual
 # block's kernel map); a 64 -> 128 -> 256 global MLP over every point ~8 ms. The backbone's cost is
 # per-offset bookkeeping, so narrower channels would save little.
 TINY = UFONetConfig(
+    backbone_voxel_size=0.008,
     encoder_channels=(16, 16, 32, 64),
     decoder_channels=(32, 32, 32),
     first_kernel=3,

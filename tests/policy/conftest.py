@@ -38,3 +38,13 @@ def tiny_model() -> UFONet:
 def make_garment():
     """``garment_cloud`` itself, for tests that need several clouds."""
     return garment_cloud
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Policy tests run torch on one thread: with OpenMP's default spinning, a second thread made
+    them several times slower whenever other jobs held a core (bench/policy_speed.py's docstring)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

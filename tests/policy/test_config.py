@@ -29,6 +29,7 @@ def test_paper_preset_carries_the_released_numbers():
 @pytest.mark.parametrize("change, message", [
     ({"num_points": 100}, "min_points <= num_points"),
     ({"beta": 1.5}, "beta=1.5"),
+    ({"backbone_voxel_size": 0.0}, "backbone_voxel_size=0.0"),
     ({"first_kernel": 4}, "first_kernel=4"),
     ({"backbone": "minkowski"}, "backbone='minkowski'"),
     ({"attention_heads": 3}, "attention_heads=3"),

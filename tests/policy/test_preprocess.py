@@ -38,3 +38,10 @@ def test_non_finite_points_are_dropped(cloud):
     dirty[::2] = np.nan
     idx = sample_points(dirty, dataclasses.replace(TINY, num_points=1000), rng=0)
     assert np.isfinite(dirty[idx]).all()
+
+
+def test_a_cloud_too_wide_to_voxelise_is_a_clear_error(cloud):
+    wide = cloud[:15000].copy()  # under num_presample: every point is kept
+    wide[:3] = [[-1e6, -1e6, 0.0], [1e6, 1e6, 1e6], [0.0, 1e6, -1e6]]
+    with pytest.raises(InvalidInput, match="too large to voxelise at 2 mm"):
+        sample_points(wide, TINY, rng=0)
