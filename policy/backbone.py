@@ -3,7 +3,7 @@
 The U-Net topology is written once (``SparseResUNet``); its convolutions come from one of two
 implementations with the same maths:
 
-- ``spconv`` (default): spconv 2.x modules; on this project's 2-core CPU it measured 0.7-0.9x the
+- ``spconv`` (default): spconv 2.x modules; on this project's 2-core CPU it measured 0.65-0.8x the
   predict time of the alternative below at one thread (bench/policy_speed.py).
 - ``torch``: kernel maps (which voxel neighbours which) built by a numba hash table, each convolution
   a few dense matmuls; no compiled sparse library needed, so it also serves where spconv won't build.
