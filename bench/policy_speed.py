@@ -19,15 +19,15 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # must precede the torch import below
 
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import resource  # noqa: E402
-import time  # noqa: E402
+import argparse
+import dataclasses
+import resource
+import time
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from policy import PRESETS, Observation, Policy, UFONet, sample_points  # noqa: E402
+from policy import PRESETS, Observation, Policy, UFONet, sample_points
 
 
 def garment(seed: int, points: int = 30000) -> np.ndarray:

@@ -1,6 +1,11 @@
 """UFONet: preprocessing, network, ``Policy.predict`` and checkpoints (see DESIGN.md §5)."""
 
-from policy.checkpoint import Checkpoint, checkpoint_bytes, load_checkpoint, save_checkpoint
+from policy.checkpoint import (
+    Checkpoint,
+    checkpoint_bytes,
+    load_checkpoint,
+    save_checkpoint,
+)
 from policy.config import PAPER, PRESETS, TINY, UFONetConfig, get_config
 from policy.policy import Policy
 from policy.preprocess import sample_points

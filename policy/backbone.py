@@ -138,7 +138,7 @@ def voxelise(xyz: torch.Tensor, voxel_size: float) -> tuple[np.ndarray, np.ndarr
                          f"voxel key ({1 << 9} clouds, {(1 << _COORD_BITS) * voxel_size:.0f} m)")
     batch = np.repeat(np.arange(b_count, dtype=np.int64), n_count)[:, None]
     full = np.concatenate([batch, grid.reshape(-1, 3)], axis=1)  # (B*N, 4)
-    keys, first, point_voxel = np.unique(_encode(full), return_index=True, return_inverse=True)
+    _, first, point_voxel = np.unique(_encode(full), return_index=True, return_inverse=True)
     return full[first], point_voxel.reshape(-1)
 
 

@@ -11,6 +11,8 @@ canonical frame in [0, 1]^3.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -31,7 +33,7 @@ FOLD_POINTS_SHAPE = (2, 2, 2, 3)
 def mlp(widths: list[int], *, last_activation: bool = False) -> nn.Sequential:
     """Linear layers ``widths[0] -> ... -> widths[-1]`` with ReLU between (and after, if asked)."""
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(widths)):
         layers.append(nn.Linear(a, b))
         if i < len(widths) - 2 or last_activation:
             layers.append(nn.ReLU())
@@ -155,7 +157,7 @@ class UFONet(nn.Module):
         xyz = batch["xyz"]
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"batch['xyz'] must be (B, N, 3) world-frame points, got {tuple(xyz.shape)}")
-        b, n, _ = xyz.shape
+        b = xyz.shape[0]
         k = self.config.num_candidates
         dense = self.transformer(self.backbone(xyz), xyz)  # (B, N, F_d)
         glob = self.global_mlp(dense).amax(dim=1)  # (B, F_g); amax: ~40x faster than max(), no indices

@@ -52,5 +52,5 @@ def test_spconv_cpu_patch_is_still_needed():
         up = sp.SparseInverseConv3d(4, 4, 2, bias=False, indice_key="d")
         up(down(x)).features.sum().backward()
     """)
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode != 0 and "cuda" in run.stderr.lower(), run.stderr[-2000:]

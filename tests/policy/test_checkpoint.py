@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from policy.checkpoint import checkpoint_bytes, load_checkpoint, read_header, save_checkpoint
+from policy.checkpoint import (
+    checkpoint_bytes,
+    load_checkpoint,
+    read_header,
+    save_checkpoint,
+)
 from policy.config import PAPER, TINY
 from policy.policy import Policy
 from policy.types import Observation

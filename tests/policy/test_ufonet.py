@@ -4,7 +4,6 @@ import torch
 from learner.losses import COMPARISON_CODES, preference_loss, ufonet_losses
 from policy.config import TINY
 from policy.preprocess import sample_points
-from policy.ufonet import UFONet
 from store.enums import ComparisonLabel
 
 
