@@ -8,10 +8,16 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 from typing import Any
 
 import click
+
+# OpenMP threads that spin while waiting starve the working thread whenever another process
+# holds a core (measured: 0.67 vs 9.0 training samples/s on a busy 2-core machine). It must be
+# set before torch loads, which the lazily imported commands do after this point.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from store.errors import FoldLoopError
 

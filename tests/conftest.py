@@ -21,6 +21,8 @@ from store.db import Database
 from store.migrate import upgrade
 from store.models import Base
 
+# as in foldloop.cli: OpenMP threads must not spin on a shared machine (set before torch loads)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # strong password hashing costs ~0.25 s a call; tests create and log in many accounts
 os.environ.setdefault("FOLDLOOP_PASSWORD_HASH_METHOD", "pbkdf2:sha256:1000")
 
