@@ -27,7 +27,7 @@ SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
 # body side (of the half width), and no cuff is laid nearer the centre than this (of the half
 # width); fold picks and places keep this far (of width / length) from the body edges
 FOLD1_LINE_INSET = 0.0
-FOLD1_CENTRE_GAP = 0.15
+FOLD1_CENTRE_GAP = 0.3
 FOLD_EDGE_INSET = 0.06
 
 

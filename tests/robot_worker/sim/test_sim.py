@@ -10,9 +10,9 @@ from click.testing import CliRunner
 
 from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
-from robot_worker.sim.expert import fling_pair_score
-from robot_worker.sim.garment import GarmentTemplate, garment_set
-from robot_worker.sim.metrics import canonical_distances, coverage, iou
+from robot_worker.sim.expert import execute, expert_action, fling_pair_score
+from robot_worker.sim.garment import BODY, SLEEVE, GarmentTemplate, garment_set, template_to_world
+from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
 from robot_worker.sim.rig import SimRig
 
 
@@ -155,3 +155,53 @@ def test_cli_preview_writes_png(tmp_path):
 
     image = cv2.imread(str(out))
     assert image.shape[1] == 6 * 320 and image.shape[0] % 240 == 0
+
+
+def _template_pose(mesh, local_xy: np.ndarray, lift: np.ndarray) -> np.ndarray:
+    """(V, 3) world positions of a shirt whose vertices sit at template-frame ``local_xy``,
+    raised by ``lift`` (V,) over the canonical height."""
+    return np.column_stack([template_to_world(local_xy, mesh.template), mesh.canonical[:, 2] + lift])
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_fold_checks_on_constructed_folds(category):
+    """Folds made by hand from the rules: sleeves mirrored across the side seams (fold1), the
+    hem half mirrored across the middle line (fold2); the flat shirt is neither."""
+    mesh = coarse(category).mesh()
+    t = mesh.template
+    assert fold_states(mesh.canonical, mesh) == (False, False)
+    sleeves = mesh.part == SLEEVE
+    local = mesh.rest_2d.copy()
+    local[sleeves, 0] = np.sign(local[sleeves, 0]) * (t.body_width - np.abs(local[sleeves, 0]))
+    sleeves_in = _template_pose(mesh, local, np.where(sleeves, 0.02, 0.0))
+    if category == "short_sleeve":  # long sleeves mirrored at the seam overshoot the body
+        assert fold_states(sleeves_in, mesh) == (True, False)
+    hem_half = (mesh.part == BODY) & (mesh.rest_2d[:, 1] < t.body_length / 2)
+    halved = mesh.rest_2d.copy()
+    halved[hem_half, 1] = t.body_length - halved[hem_half, 1]
+    assert fold_states(_template_pose(mesh, halved, np.where(hem_half, 0.02, 0.0)), mesh)[1]
+    # turned over (the mirror image, as a shirt lying back up) the checks still hold
+    assert fold_states(_template_pose(mesh, halved, np.where(hem_half, 0.02, 0.0))[mesh.mirror], mesh)[1]
+    # the hem dragged only half way up is not folded in half
+    partial = mesh.rest_2d.copy()
+    partial[hem_half, 1] += 0.25 * t.body_length
+    assert not fold_states(_template_pose(mesh, partial, np.where(hem_half, 0.02, 0.0)), mesh)[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+@pytest.mark.parametrize("side", ["front_up", "back_up"])
+def test_expert_folds_a_flat_shirt(category, side):
+    """The expert's fold1 then fold2 on a canonical flat shirt pass both checks (issue 3). The
+    full ~2 cm grid: on the coarse test grid the heavier vertices make bending relatively stiff
+    and folded sleeves spring back open."""
+    rig = SimRig(garment_set(category, "train", 1)[0], seed=0)
+    flat = rig.mesh.canonical if side == "front_up" else rig.mesh.canonical[rig.mesh.mirror]
+    rig.cloth.set_state(flat.copy())
+    for folds_done, check in ((0, "fold1"), (1, "fold2")):
+        action = expert_action(rig, rig.observe(), folds_done)
+        assert action.action_type.value == check
+        outcome = execute(rig, action)
+        assert outcome.ok, outcome.reason
+        assert getattr(rig.metrics(), check), f"{check} failed on a {side} {category}"
+    assert rig.metrics().fold1  # fold2 keeps the sleeves on the body
