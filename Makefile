@@ -25,6 +25,7 @@ system-test: system-run
 demo: venv system-run
 	$(BIN)/foldloop db upgrade
 	$(BIN)/foldloop users bootstrap
+	$(BIN)/foldloop sim garments
 	$(BIN)/foldloop status
 	@echo
 	@echo "Open http://127.0.0.1:5000/ and log in with one of the accounts above (Ctrl-C stops)."

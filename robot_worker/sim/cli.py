@@ -43,3 +43,34 @@ def preview(category: str, seed: int, out: Path) -> None:
             folds += 1
     write_png(strip(records, after), out)
     click.echo(f"wrote {out}: {len(records)} steps from {recipe}, final coverage {records[-1].after.coverage:.2f}")
+
+
+@sim.command("garments")
+@click.option("--per-split", type=click.IntRange(1, 100), default=4, show_default=True,
+              help="Garments per category for each of train and test.")
+@click.option("--seed", type=int, default=0, show_default=True)
+def garments(per_split: int, seed: int) -> None:
+    """Register the simulator's seeded train and test garments of both categories in the store,
+    with the template parameters that rebuild their meshes. Garments already there are kept."""
+    from sqlalchemy import select
+
+    from robot_worker.sim.garment import garment_set
+    from store.db import open_database
+    from store.models import Garment
+
+    database = open_database()
+    with database.transaction() as session:
+        existing = set(session.scalars(select(Garment.name)))
+        added = 0
+        for category in GarmentCategory:
+            for split in Split:
+                for index, template in enumerate(garment_set(category, split, per_split, seed=seed)):
+                    name = f"sim-{category.value}-{split.value}-{index:03d}"
+                    if name in existing:
+                        continue
+                    extent = template.outline.max(axis=0) - template.outline.min(axis=0)
+                    session.add(Garment(name=name, category=category, split=split, width_m=float(extent[0]),
+                                        length_m=float(extent[1]), material="simulated cloth",
+                                        template_params=template.params))
+                    added += 1
+    click.echo(f"{added} simulator garments added ({len(existing)} garments were already in the store)")
