@@ -12,7 +12,8 @@ COPY app app
 COPY export export
 COPY migrations migrations
 COPY templates templates
-RUN pip install --no-cache-dir .
+# editable: templates/, app/static and the Alembic versions are used in place, beside the code
+RUN pip install --no-cache-dir -e .
 # state lives in the database and the blob store; var/ only holds local defaults
 WORKDIR /srv/foldloop
 ENTRYPOINT []

@@ -64,3 +64,9 @@ def test_no_secret_is_committed():
     text = (ROOT / "docker-compose.yml").read_text()
     for secret in ("POSTGRES_PASSWORD", "MINIO_ROOT_PASSWORD", "FOLDLOOP_SECRET_KEY"):
         assert f"${{{secret}:?" in text
+
+
+def test_the_image_copies_everything_the_processes_read():
+    copied = {line.split()[1] for line in (ROOT / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")}
+    needed = {"foldloop", "store", "policy", "robot_worker", "learner", "app", "export", "migrations", "templates"}
+    assert needed <= copied, f"the Dockerfile does not copy {sorted(needed - copied)}"
