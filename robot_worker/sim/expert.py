@@ -14,9 +14,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_worker.sim.garment import GarmentMesh, GarmentTemplate, template_to_world
+from robot_worker.sim.garment import (
+    GarmentMesh,
+    GarmentTemplate,
+    template_to_world,
+)
 from robot_worker.sim.metrics import Metrics, _fixed_half, robust_rigid
-from robot_worker.sim.rig import ARM_BASES, REACH, Observation, Outcome, SimRig
+from robot_worker.sim.rig import (
+    ARM_BASES,
+    GRIPPER_RADIUS,
+    REACH,
+    Observation,
+    Outcome,
+    SimRig,
+)
 from store.enums import ActionType
 
 SMOOTH_COVERAGE = 0.8
@@ -29,6 +40,12 @@ SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
 FOLD1_LINE_INSET = 0.0
 FOLD1_CENTRE_GAP = 0.3
 FOLD_EDGE_INSET = 0.06
+# sleeve pull: when the body lies flat (its vertices on average under this, of sqrt(area), from
+# their places by the collar half's fit) and a visible sleeve point lies farther than SLEEVE_PULL_DISTANCE (m) from its
+# place beside the body, the expert pulls the sleeves out rather than flinging again
+BODY_FLAT_RESIDUAL = 0.05
+SLEEVE_PULL_DISTANCE = 0.12
+UNFOLDING = (ActionType.fling, ActionType.drag, ActionType.pick_and_place)
 
 
 @dataclass(frozen=True)
@@ -126,21 +143,63 @@ def _fold2_places(t: GarmentTemplate) -> tuple[list[np.ndarray], list[np.ndarray
     return picks, places
 
 
-def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np.ndarray]:
-    """Pick spots as NOCS (x, y) and place points (2, 3) in the world for fold1 or fold2."""
-    t, mesh = rig.template, rig.mesh
-    picks, places = _fold1_places(t) if action is ActionType.fold1 else _fold2_places(t)
-    # canonical world -> current world through the rigid fit of the half that stays
-    # (a garment lying back up fits its mirror image better: then left and right swap)
+def _body_fit(rig: SimRig) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """(mean residual m, rot (2, 2), trans (2,), flip): the rigid fit canonical world -> current
+    world (x, y) of the collar half of the body, which the folds leave in place. A garment lying
+    back up fits its mirror image better: then flip is -1 and left and right swap."""
+    mesh = rig.mesh
     anchor = _fixed_half(mesh)
     scale = float(np.sqrt(mesh.area))
-    places = np.array(places)
     fits = []
     for source, flip in ((mesh.canonical[anchor, :2], 1.0), (mesh.canonical[mesh.mirror[anchor], :2], -1.0)):
         rot, trans = robust_rigid(source, rig.positions[anchor, :2], scale)
-        residual = np.linalg.norm(source @ rot.T + trans - rig.positions[anchor, :2], axis=1).mean()
+        residual = float(np.linalg.norm(source @ rot.T + trans - rig.positions[anchor, :2], axis=1).mean())
         fits.append((residual, rot, trans, flip))
-    _, rot, trans, flip = min(fits, key=lambda fit: fit[0])
+    return min(fits, key=lambda fit: fit[0])
+
+
+def _pull(rig: SimRig, obs: Observation) -> ExpertAction | None:
+    """Pick-and-place that pulls the worst-placed part of each side of the garment to where it
+    belongs beside the collar half, or None when the collar half is not flat (fling instead) or
+    everything seen lies near its place.
+
+    Long sleeves often land tucked along or under the body after a shoulder fling, and the same
+    fling repeated lays them the same way; a person would reach for the sleeve and pull it out.
+    Each side's pick is its visible point farthest from its place, among those where the cloth
+    is a single stack (no vertex from elsewhere on the garment within the gripper's radius, so
+    the gripper does not take what lies below along); it is placed where the fit puts it."""
+    mesh = rig.mesh
+    residual, rot, trans, flip = _body_fit(rig)
+    if residual > BODY_FLAT_RESIDUAL * np.sqrt(mesh.area):
+        return None
+    source = mesh.canonical if flip > 0 else mesh.canonical[mesh.mirror]
+    home = source[:, :2] @ rot.T + trans  # (V, 2) where each vertex belongs
+    seen = obs.points_vertex  # (N,)
+    off = np.linalg.norm(obs.points_xyz[:, :2] - home[seen], axis=1)  # (N,)
+    vertices = np.unique(seen)
+    near = np.linalg.norm(rig.positions[vertices, None] - rig.positions[None], axis=2) < GRIPPER_RADIUS  # (S, V)
+    foreign = np.linalg.norm(mesh.rest_2d[vertices, None] - mesh.rest_2d[None], axis=2) > 3 * GRIPPER_RADIUS
+    single = np.isin(seen, vertices[~(near & foreign).any(axis=1)])  # (N,)
+    points, nocs = [], []
+    for side in (mesh.rest_2d[seen, 0] < 0, mesh.rest_2d[seen, 0] >= 0):
+        candidates = np.flatnonzero(side & single)
+        if len(candidates) == 0:
+            return None
+        i = int(candidates[np.argmax(off[candidates])])
+        points += [obs.points_xyz[i].astype(np.float64), np.array([*home[seen[i]], 0.02])]
+        nocs.append(obs.points_nocs[i])
+    if max(np.linalg.norm(points[0][:2] - points[1][:2]), np.linalg.norm(points[2][:2] - points[3][:2])) \
+            < SLEEVE_PULL_DISTANCE:
+        return None
+    return ExpertAction(ActionType.pick_and_place, np.array(points), np.array(nocs))
+
+
+def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np.ndarray]:
+    """Pick spots as NOCS (x, y) and place points (2, 3) in the world for fold1 or fold2."""
+    t = rig.template
+    picks, places = _fold1_places(t) if action is ActionType.fold1 else _fold2_places(t)
+    _, rot, trans, flip = _body_fit(rig)
+    places = np.array(places)
     places[:, 0] *= flip
     world = template_to_world(places, t) @ rot.T + trans
     return [_template_nocs(t, p) for p in picks], np.column_stack([world, np.full(len(world), 0.02)])
@@ -159,7 +218,7 @@ def _drag_if_needed(rig: SimRig, obs: Observation, action: ExpertAction) -> Expe
     shortfall = max(float(np.min(np.linalg.norm(ARM_BASES[:, :2] - p[:2], axis=1))) - REACH for p in points)
     if shortfall <= 0:
         return action
-    picks = points[:2] if action.action_type is ActionType.fling else points[[0, 2]]
+    picks = points[:2] if action.action_type is ActionType.fling else points[0::2]
     shift = min(shortfall + 0.1, 0.5)
     drag_points, drag_nocs = [], []
     for pick in picks:
@@ -183,7 +242,7 @@ def expert_action(rig: SimRig, obs: Observation, folds_done: int) -> ExpertActio
         return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold2))
     if rig.metrics().coverage >= SMOOTH_COVERAGE:
         return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
-    return _drag_if_needed(rig, obs, _fling(rig, obs))
+    return _drag_if_needed(rig, obs, _pull(rig, obs) or _fling(rig, obs))
 
 
 def execute(rig: SimRig, action: ExpertAction) -> Outcome | None:
@@ -207,7 +266,7 @@ def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UN
         obs = rig.observe()
         before = rig.metrics()
         action = expert_action(rig, obs, folds_done)
-        if folds_done == 0 and unfold_steps >= smooth_by and action.action_type in (ActionType.fling, ActionType.drag):
+        if folds_done == 0 and unfold_steps >= smooth_by and action.action_type in UNFOLDING:
             action = _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
         outcome = execute(rig, action)
         after = rig.metrics() if outcome is not None else before
@@ -216,6 +275,6 @@ def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UN
             break
         if action.action_type in (ActionType.fold1, ActionType.fold2) and outcome is not None and outcome.ok:
             folds_done += 1
-        elif action.action_type in (ActionType.fling, ActionType.drag):
+        elif action.action_type in UNFOLDING:
             unfold_steps += 1
     return records

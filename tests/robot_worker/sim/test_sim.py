@@ -11,7 +11,13 @@ from click.testing import CliRunner
 from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
 from robot_worker.sim.expert import execute, expert_action, fling_pair_score
-from robot_worker.sim.garment import BODY, SLEEVE, GarmentTemplate, garment_set, template_to_world
+from robot_worker.sim.garment import (
+    BODY,
+    SLEEVE,
+    GarmentTemplate,
+    garment_set,
+    template_to_world,
+)
 from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
 from robot_worker.sim.rig import SimRig
 
@@ -34,7 +40,7 @@ def test_params_round_trip_and_validation():
 def test_train_and_test_garments_differ_and_are_seeded():
     train = garment_set("short_sleeve", "train", 3)
     assert train == garment_set("short_sleeve", "train", 3)
-    assert not set(t.body_width for t in train) & set(t.body_width for t in garment_set("short_sleeve", "test", 3))
+    assert not {t.body_width for t in train} & {t.body_width for t in garment_set("short_sleeve", "test", 3)}
 
 
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
@@ -205,3 +211,20 @@ def test_expert_folds_a_flat_shirt(category, side):
         assert outcome.ok, outcome.reason
         assert getattr(rig.metrics(), check), f"{check} failed on a {side} {category}"
     assert rig.metrics().fold1  # fold2 keeps the sleeves on the body
+
+
+@pytest.mark.slow
+def test_expert_pulls_out_long_sleeves_after_a_fling():
+    """Seed 1's long-sleeve shirt lands from the first fling with a flat body and its sleeves
+    bunched beside it (coverage ~0.74); flinging again lays it the same way. The expert pulls
+    the sleeves out by pick-and-place instead, which lifts coverage past the smoothed mark."""
+    rig = SimRig(garment_set("long_sleeve", "train", 2)[1], seed=1)
+    assert rig.reset()[0] == "random_lift"  # as in bench/sim_speed.py's episode 1
+    first = expert_action(rig, rig.observe(), 0)
+    assert first.action_type.value == "fling"
+    assert execute(rig, first).ok
+    before = rig.metrics().coverage
+    pull = expert_action(rig, rig.observe(), 0)
+    assert pull.action_type.value == "pick_and_place" and pull.points.shape == (4, 3)
+    assert execute(rig, pull).ok
+    assert rig.metrics().coverage > max(before + 0.05, 0.8)
