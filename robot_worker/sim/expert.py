@@ -1,11 +1,12 @@
 """A scripted expert that acts from ground truth, as a careful person would.
 
 Unfolding: fling the two visible points nearest (in NOCS) to the shoulders, or to another
-semantic pair when the shoulders are hidden. Once smoothed (coverage >= 0.8): fold1 (both
-sleeves onto the body) and fold2 (fold in half) per the paper's folding rules. When a point is
-out of reach it drags the garment towards the robots first, along the lines from the points to
-the arm bases. Its records are stage-1 demonstrations; ``fling_pair_score`` is the simulated
-annotator's oracle for comparing two fling pairs.
+semantic pair when the shoulders are hidden; once the collar half lies flat, pull what is still
+out of place (a tucked long sleeve) to where it belongs by pick-and-place. Once smoothed
+(coverage >= 0.8): fold1 (both sleeves onto the body) and fold2 (fold in half) per the paper's
+folding rules. When a point is out of reach it drags the garment towards the robots first,
+along the lines from the points to the arm bases. Its records are stage-1 demonstrations;
+``fling_pair_score`` is the simulated annotator's oracle for comparing two fling pairs.
 """
 
 from __future__ import annotations
@@ -40,11 +41,11 @@ SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
 FOLD1_LINE_INSET = 0.0
 FOLD1_CENTRE_GAP = 0.3
 FOLD_EDGE_INSET = 0.06
-# sleeve pull: when the body lies flat (its vertices on average under this, of sqrt(area), from
-# their places by the collar half's fit) and a visible sleeve point lies farther than SLEEVE_PULL_DISTANCE (m) from its
-# place beside the body, the expert pulls the sleeves out rather than flinging again
+# pull: when the collar half of the body lies flat (mean rigid-fit residual under this, of
+# sqrt(area)) and a visible point lies farther than PULL_DISTANCE (m) from its place by that
+# fit, the expert pulls it there (pick-and-place) rather than flinging again
 BODY_FLAT_RESIDUAL = 0.05
-SLEEVE_PULL_DISTANCE = 0.12
+PULL_DISTANCE = 0.12
 UNFOLDING = (ActionType.fling, ActionType.drag, ActionType.pick_and_place)
 
 
@@ -189,7 +190,7 @@ def _pull(rig: SimRig, obs: Observation) -> ExpertAction | None:
         points += [obs.points_xyz[i].astype(np.float64), np.array([*home[seen[i]], 0.02])]
         nocs.append(obs.points_nocs[i])
     if max(np.linalg.norm(points[0][:2] - points[1][:2]), np.linalg.norm(points[2][:2] - points[3][:2])) \
-            < SLEEVE_PULL_DISTANCE:
+            < PULL_DISTANCE:
         return None
     return ExpertAction(ActionType.pick_and_place, np.array(points), np.array(nocs))
 
