@@ -51,7 +51,7 @@ def main() -> None:
     for category in args.category or ["short_sleeve", "long_sleeve"]:
         garments = garment_set(category, "train", args.episodes)
         times, sim_seconds = defaultdict(list), defaultdict(list)
-        smoothed, folded = 0, 0
+        smoothed, smoothed_unfolding, folded = 0, 0, 0
         coverage_after = defaultdict(list)
         for seed, template in enumerate(garments):
             rig = SimRig(template, seed)
@@ -64,7 +64,9 @@ def main() -> None:
             times["render"].append(time.perf_counter() - t0)
             records = run_expert_episode(rig)
             times["expert episode (crumple included)"].append(time.perf_counter() - start)
-            flings, reached = 0, False
+            # the figure counts flings; the expert also pulls tucked sleeves out by
+            # pick-and-place, so the same figure over all unfolding actions is printed too
+            flings, unfolding, reached, reached_unfolding = 0, 0, False, False
             for step, record in enumerate(records):
                 kind = record.action.action_type
                 coverage_after[step].append(record.after.coverage)
@@ -75,8 +77,12 @@ def main() -> None:
                 if kind is ActionType.fling:
                     flings += 1
                     reached |= flings <= 5 and record.after.coverage >= 0.8
-            reached |= records[0].before.coverage >= 0.8
-            smoothed += reached
+                if kind in (ActionType.fling, ActionType.drag, ActionType.pick_and_place):
+                    unfolding += 1
+                    reached_unfolding |= unfolding <= 5 and record.after.coverage >= 0.8
+            already = records[0].before.coverage >= 0.8
+            smoothed += reached or already
+            smoothed_unfolding += reached_unfolding or already
             fold1 = any(r.action.action_type is ActionType.fold1 and r.after.fold1 for r in records)
             fold2 = any(r.action.action_type is ActionType.fold2 and r.after.fold2 for r in records)
             folded += fold1 and fold2
@@ -90,6 +96,8 @@ def main() -> None:
         print(f"  render: ours {np.mean(times['render']) * 1e3:.2f} ms vs open3d RaycastingScene "
               f"{o3d_seconds * 1e3:.2f} ms (ratio {o3d_seconds / np.mean(times['render']):.1f}x)")
         print(f"  coverage >= 0.8 within 5 flings: {smoothed / args.episodes:.2f}")
+        print(f"  coverage >= 0.8 within 5 unfolding actions (flings, drags, pulls): "
+              f"{smoothed_unfolding / args.episodes:.2f}")
         print(f"  fold1 + fold2 success rate:      {folded / args.episodes:.2f}")
         print("  mean coverage after step: " + ", ".join(
             f"{step + 1}: {np.mean(v):.2f} (n={len(v)})" for step, v in sorted(coverage_after.items())))
