@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 
 from store.db import Database
 from store.enums import LeaseStatus
-from store.errors import LeaseError, NotFound
+from store.errors import InvalidInput, LeaseError, NotFound
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import AnnotationPayload, parse_annotation
 
@@ -346,8 +346,6 @@ def amend_annotation(
 
 def check_against_sample(answer: AnnotationPayload, sample: Sample) -> None:
     """Refuse comparisons that name fling candidates the sample's prediction does not have."""
-    from store.errors import InvalidInput
-
     highest = answer.max_candidate_index()
     if highest < 0:
         return

@@ -20,28 +20,18 @@ def sim() -> None:
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
 def preview(category: str, seed: int, out: Path) -> None:
     """Run one expert episode and write a PNG strip of RGB/depth/mask before and after each step."""
-    from robot_worker.sim.expert import ActionType, execute, expert_action
+    from robot_worker.sim.expert import run_expert_episode
     from robot_worker.sim.garment import garment_set
     from robot_worker.sim.preview import strip, write_png
     from robot_worker.sim.rig import SimRig
-    from robot_worker.sim.expert import StepRecord
 
     template = garment_set(category, Split.train, seed + 1, seed=0)[seed]
     rig = SimRig(template, seed)
     recipe, _ = rig.reset()
-    records, after, folds = [], [], 0
-    for _ in range(10):
-        obs, before = rig.observe(), rig.metrics()
-        action = expert_action(rig, obs, folds)
-        outcome = execute(rig, action)
-        now = rig.observe()
-        records.append(StepRecord(obs, action, outcome, before, rig.metrics()))
-        after.append((now.rgb, now.depth, now.mask))
-        if action.action_type is ActionType.done:
-            break
-        if action.action_type in (ActionType.fold1, ActionType.fold2) and outcome is not None and outcome.ok:
-            folds += 1
-    write_png(strip(records, after), out)
+    records = run_expert_episode(rig)  # the very episode the bench and the learner see
+    # a step's "after" is the next step's observation; the last one is observed once more
+    seen = [record.observation for record in records[1:]] + [rig.observe()]
+    write_png(strip(records, [(obs.rgb, obs.depth, obs.mask) for obs in seen]), out)
     click.echo(f"wrote {out}: {len(records)} steps from {recipe}, final coverage {records[-1].after.coverage:.2f}")
 
 

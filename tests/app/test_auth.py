@@ -1,6 +1,6 @@
 import pytest
 
-from store.accounts import create_token, set_active
+from store.accounts import create_token, revoke_token, set_active
 
 
 def test_login_lands_each_role_on_its_home(client, auth, accounts):
@@ -27,8 +27,8 @@ def test_disabled_user_loses_session(client, auth, accounts, db):
 
 def test_unknown_bearer_token_gets_json_401(client, accounts):
     response = client.get("/api/whoami", headers={"Authorization": "Bearer fl_nope"})
-    assert response.status_code in {401, 404}
-    assert response.is_json and "error" in response.get_json()
+    assert response.status_code == 401
+    assert response.get_json() == {"error": "log in or send a valid API token"}
 
 
 def test_open_redirect_after_login_is_refused(client, accounts):
@@ -44,8 +44,9 @@ def test_csrf_is_enforced_for_cookie_sessions(db, tmp_path, accounts):
     assert response.status_code == 400
 
 
-def test_token_user_is_current_user(client, accounts, db):
-    _, token = create_token(db, "annotator0", "script")
-    # any guarded route will do once the API exists; the index redirects to the role's home
-    response = client.get("/", headers={"Authorization": f"Bearer {token}"})
-    assert response.status_code == 302
+def test_token_user_is_current_user_until_revoked(client, accounts, db):
+    token_row, token = create_token(db, "annotator0", "script")
+    headers = {"Authorization": f"Bearer {token}"}
+    assert client.get("/api/whoami", headers=headers).get_json()["username"] == "annotator0"
+    revoke_token(db, token_row.id)
+    assert client.get("/api/whoami", headers=headers).status_code == 401
