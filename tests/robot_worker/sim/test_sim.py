@@ -90,9 +90,9 @@ def test_renderer_matches_open3d_ray_casting():
     rays = np.concatenate([origins, world_dirs], -1).reshape(-1, 6).astype(np.float32)
     t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(v.shape)
     hit = np.isfinite(t_hit)
-    assert (hit != ours.mask).mean() < 0.002  # only pixels grazing an edge may differ
+    assert (hit != ours.mask).mean() < 1e-4  # at most a pixel centre exactly on an edge may differ
     both = hit & ours.mask
-    np.testing.assert_allclose(ours.depth[both], t_hit[both], atol=1e-4)
+    np.testing.assert_allclose(ours.depth[both], t_hit[both], rtol=0, atol=2e-6)
 
 
 def test_fling_pair_score_prefers_shoulders():
