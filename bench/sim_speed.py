@@ -5,7 +5,9 @@
 Prints wall seconds per crumple, fling, pick-and-place, render and whole expert episode for
 both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
 RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
-coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step.
+coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step;
+and how knotted the solver leaves the garment (non-local edge-triangle crossings after the
+crumple and at the end of the episode).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from collections import defaultdict
 import numpy as np
 
 from robot_worker.sim.camera import render
+from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import run_expert_episode
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.rig import SimRig
@@ -53,6 +56,7 @@ def main() -> None:
         times, sim_seconds = defaultdict(list), defaultdict(list)
         smoothed, smoothed_unfolding, folded = 0, 0, 0
         coverage_after = defaultdict(list)
+        crossings = defaultdict(list)
         for seed, template in enumerate(garments):
             rig = SimRig(template, seed)
             start = time.perf_counter()
@@ -62,8 +66,11 @@ def main() -> None:
             t0 = time.perf_counter()
             render(rig.positions, rig.mesh.faces, rig.camera)
             times["render"].append(time.perf_counter() - t0)
+            crumple_crossings = count_crossings(rig.positions, rig.mesh)
             records = run_expert_episode(rig)
             times["expert episode (crumple included)"].append(time.perf_counter() - start)
+            crossings["after the crumple"].append(crumple_crossings)
+            crossings["at the end"].append(count_crossings(rig.positions, rig.mesh))
             # the issue's figure counts flings; the expert also pulls tucked sleeves out by
             # pick-and-place, so the same figure over all unfolding actions is printed too
             flings, unfolding, reached, reached_unfolding = 0, 0, False, False
@@ -99,6 +106,8 @@ def main() -> None:
         print(f"  coverage >= 0.8 within 5 unfolding actions (flings, drags, pulls): "
               f"{smoothed_unfolding / args.episodes:.2f}")
         print(f"  fold1 + fold2 success rate:      {folded / args.episodes:.2f}")
+        print(f"  non-local crossings (edges through the garment; {len(rig.cloth.edges)} edges): " + ", ".join(
+            f"{name} median {np.median(v):.0f} (max {np.max(v)})" for name, v in crossings.items()))
         print("  mean coverage after step: " + ", ".join(
             f"{step + 1}: {np.mean(v):.2f} (n={len(v)})" for step, v in sorted(coverage_after.items())))
 

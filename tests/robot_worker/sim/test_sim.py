@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
 from robot_worker.sim.expert import execute, expert_action, fling_pair_score
+from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.garment import (
     BODY,
     SLEEVE,
@@ -137,18 +138,48 @@ def test_crumple_is_finite_bounded_and_deterministic():
 
 
 @pytest.mark.slow
-def test_shoulder_fling_raises_mean_coverage():
-    """Over 6 seeds (not the issue's 20, for the time budget) on a coarse 3.5 cm grid."""
-    before, after = [], []
-    for seed in range(6):
+def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
+    """Over 6 crumpled shirts whose shoulders the arms reach (not the issue's 20, for the time
+    budget; the bench runs 50) on a coarse 3.5 cm grid. The solver keeps sheets from passing
+    through each other, so the crumple and the fling leave almost no crossings (a knotted shirt
+    hangs as a lump and lands as one)."""
+    before, after, crossings = [], [], []
+    for seed in range(12):
         rig = SimRig(coarse(index=seed % 3), seed=seed)
         rig.reset("random_lift")
-        before.append(rig.metrics().coverage)
         kp = rig.mesh.keypoints
-        outcome = rig.fling(rig.positions[kp["right_shoulder"]].copy(), rig.positions[kp["left_shoulder"]].copy())
+        shoulders = [rig.positions[kp[name]].copy() for name in ("right_shoulder", "left_shoulder")]
+        if not all(rig.reachable(p) for p in shoulders):
+            continue  # the expert would drag it closer first
+        before.append(rig.metrics().coverage)
+        crossings.append(count_crossings(rig.positions, rig.mesh))
+        outcome = rig.fling(*shoulders)
         assert outcome.ok, outcome.reason
         after.append(rig.metrics().coverage)
-    assert np.mean(after) > np.mean(before) + 0.05
+        crossings.append(count_crossings(rig.positions, rig.mesh))
+        if len(after) == 6:
+            break
+    assert len(after) == 6
+    assert np.mean(after) > np.mean(before) + 0.2
+    assert np.mean(after) > 0.75
+    assert np.median(crossings) < 0.01 * len(rig.cloth.edges)
+
+
+def test_count_crossings_sees_a_sheet_through_another():
+    mesh = coarse().mesh()
+    assert count_crossings(mesh.canonical, mesh) == 0
+    # the right sleeve swung over the body (as fold1 lays it) but tilted so it passes through
+    t = mesh.template
+    sleeve = (mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] < 0)
+    xy = mesh.rest_2d.copy()
+    xy[sleeve, 0] = -t.body_width - xy[sleeve, 0]
+    pierced = mesh.canonical.copy()
+    pierced[:, :2] = template_to_world(xy, t)
+    inward = xy[sleeve, 0] + t.body_width / 2
+    pierced[sleeve, 2] = mesh.rest[sleeve, 2] - 0.01 + 0.2 * inward
+    assert count_crossings(pierced, mesh) > 0
+    pierced[sleeve, 2] = mesh.rest[sleeve, 2] + 0.02  # the same, laid over it: no knot
+    assert count_crossings(pierced, mesh) == 0
 
 
 @pytest.mark.slow
