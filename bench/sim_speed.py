@@ -20,7 +20,7 @@ import numpy as np
 
 from robot_worker.sim.camera import render
 from robot_worker.sim.crossings import count_crossings
-from robot_worker.sim.expert import run_expert_episode
+from robot_worker.sim.expert import UNFOLDING, run_expert_episode
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.rig import SimRig
 from store.enums import ActionType
@@ -84,7 +84,7 @@ def main() -> None:
                 if kind is ActionType.fling:
                     flings += 1
                     reached |= flings <= 5 and record.after.coverage >= 0.8
-                if kind in (ActionType.fling, ActionType.drag, ActionType.pick_and_place):
+                if kind in UNFOLDING:
                     unfolding += 1
                     reached_unfolding |= unfolding <= 5 and record.after.coverage >= 0.8
             already = records[0].before.coverage >= 0.8

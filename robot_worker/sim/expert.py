@@ -24,6 +24,7 @@ from robot_worker.sim.metrics import Metrics, _fixed_half, robust_rigid
 from robot_worker.sim.rig import (
     ARM_BASES,
     GRIPPER_RADIUS,
+    PLACE_HEIGHT,
     REACH,
     Observation,
     Outcome,
@@ -35,10 +36,9 @@ SMOOTH_COVERAGE = 0.8
 MAX_UNFOLD_STEPS = 8
 FLING_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"))
 SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
-# fold lines (fractions): fold1 folds each sleeve along a vertical line this far inside the
-# body side (of the half width), and no cuff is laid nearer the centre than this (of the half
-# width); fold picks and places keep this far (of width / length) from the body edges
-FOLD1_LINE_INSET = 0.0
+# fold lines (fractions): fold1 folds each sleeve along the body's side, and no cuff is laid
+# nearer the centre than this (of the half width); fold picks and places keep this far (of
+# width / length) from the body edges
 FOLD1_CENTRE_GAP = 0.3
 FOLD_EDGE_INSET = 0.06
 # pull: when the collar half of the body lies flat (mean rigid-fit residual under this, of
@@ -114,11 +114,11 @@ def _fling(rig: SimRig, obs: Observation) -> ExpertAction:
 
 def _fold1_places(t: GarmentTemplate) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Fold1 in the template frame: each cuff (pick) is laid over the body (place) by folding
-    its sleeve along a vertical line just inside the body's side. The cuff goes to its mirror
+    its sleeve along the vertical line of the body's side. The cuff goes to its mirror
     image across that line; a sleeve too long for that (long sleeves) swings down instead, so
     the cuff stays on its own half of the body at the same distance from the hinge and the
     sleeve lies flat rather than bunched."""
-    line = 0.5 * t.body_width * (1.0 - FOLD1_LINE_INSET)
+    line = 0.5 * t.body_width
     nearest = 0.5 * t.body_width * FOLD1_CENTRE_GAP  # closest a cuff may come to the centre line
     hinge = np.array([line, t.body_length - t.shoulder_drop])
     picks, places = [], []
@@ -187,7 +187,7 @@ def _pull(rig: SimRig, obs: Observation) -> ExpertAction | None:
         if len(candidates) == 0:
             return None
         i = int(candidates[np.argmax(off[candidates])])
-        points += [obs.points_xyz[i].astype(np.float64), np.array([*home[seen[i]], 0.02])]
+        points += [obs.points_xyz[i].astype(np.float64), np.array([*home[seen[i]], PLACE_HEIGHT])]
         nocs.append(obs.points_nocs[i])
     if max(np.linalg.norm(points[0][:2] - points[1][:2]), np.linalg.norm(points[2][:2] - points[3][:2])) \
             < PULL_DISTANCE:
@@ -203,7 +203,7 @@ def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np
     places = np.array(places)
     places[:, 0] *= flip
     world = template_to_world(places, t) @ rot.T + trans
-    return [_template_nocs(t, p) for p in picks], np.column_stack([world, np.full(len(world), 0.02)])
+    return [_template_nocs(t, p) for p in picks], np.column_stack([world, np.full(len(world), PLACE_HEIGHT)])
 
 
 def _fold(rig: SimRig, obs: Observation, action: ActionType) -> ExpertAction:
@@ -230,7 +230,7 @@ def _drag_if_needed(rig: SimRig, obs: Observation, action: ExpertAction) -> Expe
         spot = pick[:2] + direction * reach_gap
         i = int(np.argmin(np.linalg.norm(obs.points_xyz[:, :2] - spot, axis=1)))
         start = obs.points_xyz[i].astype(np.float64)
-        drag_points += [start, np.array([*(start[:2] + direction * shift), 0.02])]
+        drag_points += [start, np.array([*(start[:2] + direction * shift), PLACE_HEIGHT])]
         drag_nocs.append(obs.points_nocs[i])
     return ExpertAction(ActionType.drag, np.array(drag_points), np.array(drag_nocs))
 

@@ -222,8 +222,9 @@ class SimRig:
             taken |= held
             self.cloth.pin(np.flatnonzero(held), gripper, start)
 
-    def _move(self, targets: list[np.ndarray], duration: float) -> None:
-        """Move the grippers to ``targets`` along a smooth (cosine) profile."""
+    def _move(self, targets: list[np.ndarray], duration: float, arc_lift: float = 0.0) -> None:
+        """Move the grippers to ``targets`` along a smooth (cosine) profile, raised by
+        ``arc_lift`` at the middle of the way (0: a straight line)."""
         start = self.cloth.grippers.copy()
         goal = start.copy()
         for i, target in enumerate(targets):
@@ -231,7 +232,7 @@ class SimRig:
         frames = max(int(round(duration / self.cloth.config.frame_dt)), 1)
         for f in range(1, frames + 1):
             s = 0.5 - 0.5 * np.cos(np.pi * f / frames)
-            self.cloth.step(start + s * (goal - start))
+            self.cloth.step(start + s * (goal - start) + [0.0, 0.0, arc_lift * np.sin(np.pi * s)])
 
     def _hold(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.cloth.config.frame_dt))):
@@ -241,15 +242,9 @@ class SimRig:
         """Carry the grasped points to ``places`` along an arc ``lift`` high at its middle,
         release and settle (grasp already done). An arc, not up-over-down, so a fold's gripper
         stays within the cloth's reach of the fold line and does not drag the rest along."""
-        start = self.cloth.grippers.copy()
-        goal = start.copy()
-        for i, q in enumerate(places):
-            goal[i] = [q[0], q[1], PLACE_HEIGHT]
         distance = max(np.linalg.norm(q[:2] - p[:2]) for p, q in zip(picks, places))
-        frames = max(int(round(max(CARRY_SECONDS_PER_M * distance, MIN_CARRY_SECONDS) / self.cloth.config.frame_dt)), 1)
-        for f in range(1, frames + 1):
-            s = 0.5 - 0.5 * np.cos(np.pi * f / frames)
-            self.cloth.step(start + s * (goal - start) + [0.0, 0.0, lift * np.sin(np.pi * s)])
+        self._move([np.array([q[0], q[1], PLACE_HEIGHT]) for q in places],
+                   duration=max(CARRY_SECONDS_PER_M * distance, MIN_CARRY_SECONDS), arc_lift=lift)
         self.cloth.release()
         self.cloth.settle(max_seconds=1.5)
 
