@@ -6,10 +6,20 @@ garment and lost vertex identity (see issue 3). This one keeps the template's ve
 Each frame runs ``substeps`` small XPBD steps ("small steps" XPBD: one Gauss-Seidel pass per
 substep, which is stiffer per unit of work than many iterations of one big step):
 predict -> kinematic pins -> stretch and bending distance constraints -> vertex-triangle
-self-collision -> table contact with Coulomb friction -> velocities. Self-collision contacts are
-found through a spatial hash every few substeps, with a search radius that grows with the
-fastest vertex's speed, so a fast fling does not tunnel. Grasps are kinematic pins (inverse mass
-0) that follow a gripper position. Everything is deterministic for the same inputs.
+self-collision -> table contact with Coulomb friction -> velocities.
+
+Self-collision keeps sheets from passing through each other, which matters more than it looks:
+a shirt whose sleeve went through its body once stays knotted, hangs from the grippers as a
+lump and lands as one, so no fling can open it (see ``crossings.py``). Contacts are found
+through a grid of swept boxes (each vertex moved along its motion over the last frame), on all
+cores, once a frame at rest and up to every ``collide_every`` substeps when the garment moves more
+than a thickness a frame (a fling, a drop), so no pair closes unseen. Each contact pushes its
+vertex back to the side of the triangle it was on when the pair came near, and that side is
+remembered while the pair stays near: a vertex pushed through a sheet in one substep is pulled
+back rather than held on the wrong side. Crossings can still happen (edge against edge, more
+contacts than fit, a vertex beside an edge), so the bench counts them. Grasps are kinematic
+pins (inverse mass 0) that follow a gripper position. Everything is deterministic for the same
+inputs.
 
 World frame: metres, z up, table plane at z = 0.
 """
@@ -23,6 +33,10 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import LAYER_GAP, GarmentMesh
+
+# the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
+# wheels (an older TBB that another package brings would only be refused with a warning)
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 GRAVITY = -9.81
 
@@ -43,10 +57,30 @@ class ClothConfig:
     damping: float = 0.4
     air_drag: float = 2.0
     density: float = 0.2  # kg/m^2 of one layer
-    collide_every: int = 12  # substeps between self-collision searches
+    collide_every: int = 3  # fewest substeps between self-collision searches (when fast; once a frame at rest)
     max_contacts_per_vertex: int = 8
     max_contact_speed: float = 0.3  # m/s a self-contact may push a vertex apart
-    contact_damping: float = 0.3  # share of touching layers' normal relative motion removed per substep
+    # share of touching layers' approach along the normal removed per substep; 1.0 knots flung
+    # shirts less but shoves the collar half 2-7 cm when a fold lays cloth onto it (fold2 fails)
+    contact_damping: float = 0.3
+
+
+@dataclass
+class Contacts:
+    """Vertex-triangle pairs near each other, kept from one search to the next so a pair's side
+    is remembered. ``key`` (face * V + vertex) is sorted over the first ``count[0]`` entries."""
+
+    vertex: np.ndarray  # (C,) int64
+    face: np.ndarray  # (C,) int64
+    bary: np.ndarray  # (C, 3) weights of the closest point on the face
+    side: np.ndarray  # (C,) +1 or -1: which side of the face's normal the vertex belongs on
+    key: np.ndarray  # (C,) int64
+    count: np.ndarray  # (1,) int64
+
+    @classmethod
+    def empty(cls, capacity: int) -> "Contacts":
+        return cls(np.zeros(capacity, np.int64), np.zeros(capacity, np.int64), np.zeros((capacity, 3)),
+                   np.zeros(capacity), np.zeros(capacity, np.int64), np.zeros(1, np.int64))
 
 
 class Cloth:
@@ -77,6 +111,8 @@ class Cloth:
         self.grippers = np.zeros((2, 3))
         self.sim_time = 0.0
         self.cell = float(self.edge_rest.max())
+        self.contacts = Contacts.empty(self.config.max_contacts_per_vertex * len(self.x))
+        self.last_x = self.x.copy()  # positions a frame ago: their motion sizes the contact search
 
     # ---- state -------------------------------------------------------------------------
     def set_state(self, x: np.ndarray, v: np.ndarray | None = None) -> None:
@@ -85,6 +121,8 @@ class Cloth:
             raise ValueError(f"positions must be {self.x.shape}, got {x.shape}")
         self.x = np.asarray(x, dtype=np.float64).copy()
         self.v = np.zeros_like(self.x) if v is None else np.asarray(v, dtype=np.float64).copy()
+        self.contacts = Contacts.empty(len(self.contacts.vertex))  # sides are read afresh from x
+        self.last_x = self.x.copy()
         self.release()
 
     def pin(self, vertices: np.ndarray, gripper: int, gripper_position: np.ndarray) -> None:
@@ -96,7 +134,12 @@ class Cloth:
         self.pin_offset = np.vstack([self.pin_offset, self.x[vertices] - gripper_position])
         anchor = vertices[np.argmin(np.linalg.norm(self.x[vertices] - gripper_position, axis=1))]
         self.anchors = np.append(self.anchors, anchor)
-        self.tether = np.vstack([self.tether, _geodesic(self.adj_ptr, self.adj, self.mesh.rest, anchor)[None]])
+        self.tether = np.vstack([self.tether, self.geodesic(anchor)[None]])
+
+    def geodesic(self, vertex: int) -> np.ndarray:
+        """(V,) rest distances along the garment (over mesh edges of the flat template) from
+        ``vertex``: how far apart two points can be pulled before the cloth between them tears."""
+        return _geodesic(self.adj_ptr, self.adj, self.mesh.rest, vertex)
 
     def release(self, gripper: int | None = None) -> None:
         """Let go of one gripper's vertices, or of all of them."""
@@ -119,12 +162,20 @@ class Cloth:
         to ``grippers_next`` (G, 3) across the substeps."""
         c = self.config
         target = self.grippers if grippers_next is None else np.asarray(grippers_next, dtype=np.float64)
-        _frame(self.x, self.v, self.inv_mass, self.faces, self.edges, self.edge_rest, self.bends,
-               self.bend_rest, self.adj_ptr, self.adj, self.pin_vertex, self.pin_gripper, self.pin_offset,
-               self.anchors, self.tether,
-               self.grippers.copy(), target.copy(), c.frame_dt, c.substeps, c.stretch_compliance,
-               c.bend_compliance, c.thickness, c.friction, c.damping, c.air_drag, c.collide_every,
-               c.max_contacts_per_vertex, self.cell, c.max_contact_speed, c.contact_damping)
+        # the motion over the last frame, not the substep velocity: trembling in a pile moves a
+        # vertex back and forth fast but takes it nowhere a contact could be missed
+        motion = (self.x - self.last_x) / c.frame_dt
+        travel = float(np.percentile(np.linalg.norm(motion, axis=1), 99)) * c.frame_dt
+        searches = int(np.clip(np.ceil(travel / c.thickness), 1, max(c.substeps // c.collide_every, 1)))
+        self.last_x = self.x.copy()
+        k = self.contacts
+        k.count[0] = _frame(self.x, self.v, self.inv_mass, self.faces, self.edges, self.edge_rest, self.bends,
+                            self.bend_rest, self.adj_ptr, self.adj, self.pin_vertex, self.pin_gripper,
+                            self.pin_offset, self.anchors, self.tether,
+                            self.grippers.copy(), target.copy(), c.frame_dt, c.substeps, c.stretch_compliance,
+                            c.bend_compliance, c.thickness, c.friction, c.damping, c.air_drag, searches, motion,
+                            self.cell, c.max_contact_speed, c.contact_damping,
+                            k.vertex, k.face, k.bary, k.side, k.key, k.count[0])
         self.grippers = target.copy()
         self.sim_time += c.frame_dt
 
@@ -299,7 +350,10 @@ def _offset(p, v, a, b, c, wa, wb, wc):
 
 @numba.njit(cache=True)
 def _is_near(adj_ptr, adj, v, a, b, c):
-    """True when vertex v is a triangle corner or a neighbour of one (never a contact)."""
+    """True when vertex v is a triangle corner or one of its neighbours (never a contact): a
+    crease bends a sheet over its own next triangle, which is bending, not a collision. Only the
+    1-ring: skipping the 2-ring too lets a sharp fold (a sleeve laid on the body) pass through
+    itself."""
     if v == a or v == b or v == c:
         return True
     for k in range(adj_ptr[v], adj_ptr[v + 1]):
@@ -309,69 +363,162 @@ def _is_near(adj_ptr, adj, v, a, b, c):
     return False
 
 
+SEARCH_CHUNKS = 8  # faces are searched in this many slices in parallel and merged in order, so
+# the contacts found do not depend on how many threads ran the slices
+MAX_GRID_CELLS_PER_VERTEX = 64  # a garment spread wider than this grid allows gets coarser cells
+
+
 @numba.njit(cache=True)
-def _find_contacts(p, faces, adj_ptr, adj, radius, cell, max_contacts, c_vertex, c_face, c_bary, c_side):
-    """Vertex-triangle pairs closer than ``radius``, via a hashed grid of vertices. Records each
-    pair's barycentric weights and which side of the triangle the vertex is on now."""
+def _vertex_grid(p, vel, horizon, cell, pad):
+    """A dense grid over the vertices' swept boxes (now to now + vel * horizon), ``pad`` cells
+    wider on every side. Returns (cell, origin, dims, box_min, box_max, lo, hi, start, entries):
+    the boxes in metres and in cells from ``origin``; each vertex is listed in every cell its box
+    covers, ``entries[start[c]:start[c + 1]]`` for cell c. Cells double until the grid has at most
+    MAX_GRID_CELLS_PER_VERTEX cells a vertex (an exploded or widely spread garment)."""
     n = p.shape[0]
-    table_size = 2 * n
-    keys = np.empty(n, dtype=np.int64)
+    box_min = np.empty((n, 3))
+    box_max = np.empty((n, 3))
     for i in range(n):
-        ix = int(np.floor(p[i, 0] / cell))
-        iy = int(np.floor(p[i, 1] / cell))
-        iz = int(np.floor(p[i, 2] / cell))
-        keys[i] = abs((ix * 92837111) ^ (iy * 689287499) ^ (iz * 283923481)) % table_size
-    start = np.zeros(table_size + 1, dtype=np.int64)
+        for axis in range(3):
+            a, b = p[i, axis], p[i, axis] + vel[i, axis] * horizon
+            box_min[i, axis], box_max[i, axis] = min(a, b), max(a, b)
+    low = np.array([box_min[:, axis].min() for axis in range(3)])
+    high = np.array([box_max[:, axis].max() for axis in range(3)])
+    while True:
+        origin = np.floor(low / cell).astype(np.int64) - pad
+        dims = np.floor(high / cell).astype(np.int64) + pad - origin + 1
+        if dims[0] * dims[1] * dims[2] <= MAX_GRID_CELLS_PER_VERTEX * n:
+            break
+        cell *= 2.0
+    lo = np.empty((n, 3), dtype=np.int64)
+    hi = np.empty((n, 3), dtype=np.int64)
     for i in range(n):
-        start[keys[i] + 1] += 1
-    for k in range(table_size):
+        for axis in range(3):
+            lo[i, axis] = int(np.floor(box_min[i, axis] / cell)) - origin[axis]
+            hi[i, axis] = int(np.floor(box_max[i, axis] / cell)) - origin[axis]
+    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    for i in range(n):
+        for ix in range(lo[i, 0], hi[i, 0] + 1):
+            for iy in range(lo[i, 1], hi[i, 1] + 1):
+                for iz in range(lo[i, 2], hi[i, 2] + 1):
+                    start[(ix * dims[1] + iy) * dims[2] + iz + 1] += 1
+    for k in range(start.shape[0] - 1):
         start[k + 1] += start[k]
     fill = start[:-1].copy()
-    entries = np.empty(n, dtype=np.int64)
+    entries = np.empty(start[-1], dtype=np.int64)
     for i in range(n):
-        entries[fill[keys[i]]] = i
-        fill[keys[i]] += 1
+        for ix in range(lo[i, 0], hi[i, 0] + 1):
+            for iy in range(lo[i, 1], hi[i, 1] + 1):
+                for iz in range(lo[i, 2], hi[i, 2] + 1):
+                    c = (ix * dims[1] + iy) * dims[2] + iz
+                    entries[fill[c]] = i
+                    fill[c] += 1
+    return cell, origin, dims, box_min, box_max, lo, hi, start, entries
+
+
+@numba.njit(cache=True, parallel=True)
+def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vertex, c_face, c_bary, c_side,
+                   c_key, previous):
+    """Vertex-triangle pairs that are, or within ``horizon`` seconds at their current velocities
+    could come, closer than twice ``thickness``, replacing the ``previous`` ones in the c_*
+    arrays; returns how many.
+
+    Broad phase: each triangle's swept box, grown by that reach, visits the cells of a dense grid
+    of swept vertex boxes (``_vertex_grid``); a pair counts once, in the first cell both boxes
+    share. A pair is kept when the vertex lies over the face (not beside an edge, where the
+    normal says nothing about sides) within reach plus their relative travel over the horizon.
+    Its side is the side it had at the last search if it was a pair then (``c_key`` is kept
+    sorted for that), else the side the vertex is on now: a pair seen while still apart keeps its
+    true side even after a fast substep pushes the vertex through."""
+    n = p.shape[0]
+    max_contacts = c_vertex.shape[0]
+    old_key = c_key[:previous].copy()
+    old_side = c_side[:previous].copy()
+    speed = np.sqrt(vel[:, 0] ** 2 + vel[:, 1] ** 2 + vel[:, 2] ** 2)
+    # _solve_contacts acts on pairs nearer than 1.5 thickness; searching a little farther knots
+    # the garment less (50-episode bench medians of crossings after a crumple: 26 at 2x, 42 at 1.5x)
+    reach = 2.0 * thickness
+    cell, origin, dims, box_min, box_max, lo, hi, start, entries = _vertex_grid(p, vel, horizon, cell, int(np.ceil(reach / cell)) + 1)
+    n_faces = faces.shape[0]
+    found_vertex = np.empty((SEARCH_CHUNKS, max_contacts), dtype=np.int64)
+    found_face = np.empty((SEARCH_CHUNKS, max_contacts), dtype=np.int64)
+    found_bary = np.empty((SEARCH_CHUNKS, max_contacts, 3))
+    found_side = np.empty((SEARCH_CHUNKS, max_contacts))
+    found = np.zeros(SEARCH_CHUNKS, dtype=np.int64)
+    for chunk in numba.prange(SEARCH_CHUNKS):
+        count = 0
+        box_lo = np.empty(3, dtype=np.int64)
+        box_hi = np.empty(3, dtype=np.int64)
+        face_min = np.empty(3)
+        face_max = np.empty(3)
+        for f in range(chunk * n_faces // SEARCH_CHUNKS, (chunk + 1) * n_faces // SEARCH_CHUNKS):
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            normal, ok = _unit_normal(p, a, b, c)
+            if not ok:
+                continue
+            face_speed = max(speed[a], speed[b], speed[c])
+            for axis in range(3):
+                low, high = np.inf, -np.inf
+                for corner in (a, b, c):
+                    for point in (p[corner, axis], p[corner, axis] + vel[corner, axis] * horizon):
+                        low, high = min(low, point), max(high, point)
+                face_min[axis], face_max[axis] = low - reach, high + reach
+                box_lo[axis] = max(int(np.floor((low - reach) / cell)) - origin[axis], 0)
+                box_hi[axis] = min(int(np.floor((high + reach) / cell)) - origin[axis], dims[axis] - 1)
+            for ix in range(box_lo[0], box_hi[0] + 1):
+                for iy in range(box_lo[1], box_hi[1] + 1):
+                    for iz in range(box_lo[2], box_hi[2] + 1):
+                        cell_index = (ix * dims[1] + iy) * dims[2] + iz
+                        for e in range(start[cell_index], start[cell_index + 1]):
+                            v = entries[e]
+                            if (ix != max(lo[v, 0], box_lo[0]) or iy != max(lo[v, 1], box_lo[1])
+                                    or iz != max(lo[v, 2], box_lo[2])):
+                                continue  # not the first cell the two boxes share
+                            if (box_min[v, 0] > face_max[0] or box_max[v, 0] < face_min[0]
+                                    or box_min[v, 1] > face_max[1] or box_max[v, 1] < face_min[1]
+                                    or box_min[v, 2] > face_max[2] or box_max[v, 2] < face_min[2]):
+                                continue  # the boxes are apart, only their cells touch
+                            plane = (p[v, 0] - p[a, 0]) * normal[0] + (p[v, 1] - p[a, 1]) * normal[1] \
+                                + (p[v, 2] - p[a, 2]) * normal[2]
+                            if abs(plane) > reach + (speed[v] + face_speed) * horizon:
+                                continue  # too far from the face's plane to reach it in time
+                            wa, wb, wc = _closest_on_triangle(p, v, a, b, c)
+                            d = _offset(p, v, a, b, c, wa, wb, wc)
+                            dist2 = _dot(d, d)
+                            side = _dot(d, normal)
+                            rel = _offset(vel, v, a, b, c, wa, wb, wc)
+                            limit = reach + np.sqrt(_dot(rel, rel)) * horizon
+                            if dist2 > limit * limit or side * side < 0.5 * dist2 or count >= max_contacts:
+                                continue
+                            if _is_near(adj_ptr, adj, v, a, b, c):
+                                continue
+                            found_vertex[chunk, count] = v
+                            found_face[chunk, count] = f
+                            found_bary[chunk, count, 0] = wa
+                            found_bary[chunk, count, 1] = wb
+                            found_bary[chunk, count, 2] = wc
+                            at = np.searchsorted(old_key, f * n + v)
+                            if at < previous and old_key[at] == f * n + v:
+                                found_side[chunk, count] = old_side[at]
+                            else:
+                                found_side[chunk, count] = 1.0 if side >= 0.0 else -1.0
+                            count += 1
+        found[chunk] = count
     count = 0
-    for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        bx0 = min(p[a, 0], p[b, 0], p[c, 0]) - radius
-        bx1 = max(p[a, 0], p[b, 0], p[c, 0]) + radius
-        by0 = min(p[a, 1], p[b, 1], p[c, 1]) - radius
-        by1 = max(p[a, 1], p[b, 1], p[c, 1]) + radius
-        bz0 = min(p[a, 2], p[b, 2], p[c, 2]) - radius
-        bz1 = max(p[a, 2], p[b, 2], p[c, 2]) + radius
-        lo0, hi0 = int(np.floor(bx0 / cell)), int(np.floor(bx1 / cell))
-        lo1, hi1 = int(np.floor(by0 / cell)), int(np.floor(by1 / cell))
-        lo2, hi2 = int(np.floor(bz0 / cell)), int(np.floor(bz1 / cell))
-        normal, ok = _unit_normal(p, a, b, c)
-        if not ok:
-            continue
-        for ix in range(lo0, hi0 + 1):
-            for iy in range(lo1, hi1 + 1):
-                for iz in range(lo2, hi2 + 1):
-                    key = abs((ix * 92837111) ^ (iy * 689287499) ^ (iz * 283923481)) % table_size
-                    for e in range(start[key], start[key + 1]):
-                        v = entries[e]
-                        if (p[v, 0] < bx0 or p[v, 0] > bx1 or p[v, 1] < by0 or p[v, 1] > by1
-                                or p[v, 2] < bz0 or p[v, 2] > bz1):
-                            continue
-                        if _is_near(adj_ptr, adj, v, a, b, c):
-                            continue
-                        wa, wb, wc = _closest_on_triangle(p, v, a, b, c)
-                        d = _offset(p, v, a, b, c, wa, wb, wc)
-                        dist2 = _dot(d, d)
-                        side = _dot(d, normal)
-                        # only vertices over the face (offset along the normal): beside an edge
-                        # the normal says nothing about which side the vertex is on
-                        if dist2 > radius * radius or side * side < 0.5 * dist2 or count >= max_contacts:
-                            continue
-                        c_vertex[count] = v
-                        c_face[count] = f
-                        c_bary[count, 0] = wa
-                        c_bary[count, 1] = wb
-                        c_bary[count, 2] = wc
-                        c_side[count] = 1.0 if side >= 0.0 else -1.0
-                        count += 1
+    for chunk in range(SEARCH_CHUNKS):
+        take = min(found[chunk], max_contacts - count)
+        c_vertex[count:count + take] = found_vertex[chunk, :take]
+        c_face[count:count + take] = found_face[chunk, :take]
+        c_bary[count:count + take] = found_bary[chunk, :take]
+        c_side[count:count + take] = found_side[chunk, :take]
+        count += take
+    c_key[:count] = c_face[:count] * n + c_vertex[:count]
+    order = np.argsort(c_key[:count], kind="mergesort")
+    c_vertex[:count] = c_vertex[:count][order]
+    c_face[:count] = c_face[:count][order]
+    c_bary[:count] = c_bary[:count][order]
+    c_side[:count] = c_side[:count][order]
+    c_key[:count] = c_key[:count][order]
     return count
 
 
@@ -379,9 +526,11 @@ def _find_contacts(p, faces, adj_ptr, adj, radius, cell, max_contacts, c_vertex,
 def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
                     contact_damping):
     """Push each contact vertex to ``thickness`` on its recorded side of the triangle, then take
-    ``contact_damping`` of the touching pair's relative motion along the normal this substep
-    away (an inelastic contact): without it resting layers trade pushes and a pile keeps
-    trembling. Sliding is left free, so a fling can still pull layers apart."""
+    ``contact_damping`` of the touching pair's approach along the normal this substep away (an
+    inelastic contact, which is what stops a fast sheet at another rather than only slowing it
+    by ``max_push`` a substep). Separating motion is left alone, or touching layers would stick
+    together and a crumpled shirt could not fall open; sliding is left free, so a fling can
+    still pull layers apart."""
     for k in range(count):
         v = c_vertex[k]
         f = c_face[k]
@@ -408,6 +557,8 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
             rel_n += normal[axis] * ((p[v, axis] - x_prev[v, axis]) - (wa * (p[a, axis] - x_prev[a, axis])
                                                                       + wb * (p[b, axis] - x_prev[b, axis])
                                                                       + wc * (p[c, axis] - x_prev[c, axis])))
+        if c_side[k] * rel_n >= 0.0:
+            continue  # separating: an inelastic contact only stops approach, it does not glue
         s = contact_damping * rel_n / w
         for axis in range(3):
             p[v, axis] -= s * inv_mass[v] * normal[axis]
@@ -471,19 +622,17 @@ def _vertex_normals(p, faces):
 @numba.njit(cache=True)
 def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, adj, pin_vertex,
            pin_gripper, pin_offset, anchors, tether, grip_from, grip_to, frame_dt, substeps, stretch_compliance,
-           bend_compliance, thickness, friction, damping, air_drag, collide_every, max_per_vertex, cell,
-           max_contact_speed, contact_damping):
+           bend_compliance, thickness, friction, damping, air_drag, searches, motion, cell,
+           max_contact_speed, contact_damping, c_vertex, c_face, c_bary, c_side, c_key, count):
+    """One frame of ``substeps`` XPBD substeps with ``searches`` evenly spaced contact searches
+    that sweep each vertex along ``motion`` (its velocity over the last frame); returns the
+    number of contacts kept in c_*."""
     n = x.shape[0]
     dt = frame_dt / substeps
     alpha_stretch = stretch_compliance / (dt * dt)
     alpha_bend = bend_compliance / (dt * dt)
-    max_contacts = max_per_vertex * n
-    c_vertex = np.empty(max_contacts, dtype=np.int64)
-    c_face = np.empty(max_contacts, dtype=np.int64)
-    c_bary = np.empty((max_contacts, 3))
-    c_side = np.empty(max_contacts)
-    count = 0
     max_push = max_contact_speed * dt
+    interval = int(np.ceil(substeps / searches))
     normals = _vertex_normals(x, faces)
     decay = np.exp(-damping * dt)
     p = x.copy()
@@ -503,13 +652,9 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
             for axis in range(3):
                 p[pin_vertex[k], axis] = (grip_from[g, axis] + t * (grip_to[g, axis] - grip_from[g, axis])
                                           + pin_offset[k, axis])
-        if s % collide_every == 0:
-            speed = 0.0
-            for i in range(n):
-                speed = max(speed, np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2))
-            radius = thickness + min(2.0 * speed * dt * collide_every, 0.5 * cell)
-            count = _find_contacts(x, faces, adj_ptr, adj, radius, cell, max_contacts,
-                                   c_vertex, c_face, c_bary, c_side)
+        if s % interval == 0:
+            count = _find_contacts(x, motion, interval * dt, faces, adj_ptr, adj, thickness, cell,
+                                   c_vertex, c_face, c_bary, c_side, c_key, count)
         _solve_distance(p, inv_mass, edges, edge_rest, alpha_stretch)
         _solve_distance(p, inv_mass, bends, bend_rest, alpha_bend)
         _solve_tethers(p, inv_mass, anchors, tether)
@@ -520,3 +665,4 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
             for axis in range(3):
                 v[i, axis] = (p[i, axis] - x[i, axis]) / dt
                 x[i, axis] = p[i, axis]
+    return count

@@ -34,6 +34,7 @@ from store.enums import ActionType
 
 SMOOTH_COVERAGE = 0.8
 MAX_UNFOLD_STEPS = 8
+FOLD_TRIES = 2  # a fold that did not take (a sleeve sprang back) is folded again once, then left
 FLING_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"))
 SHOULDER_NOCS_TOLERANCE = 0.12  # beyond this the shoulders count as hidden
 # fold lines (fractions): fold1 folds each sleeve along the body's side, and no cuff is laid
@@ -260,9 +261,11 @@ def execute(rig: SimRig, action: ExpertAction) -> Outcome | None:
 
 def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UNFOLD_STEPS) -> list[StepRecord]:
     """From the rig's current state, act until done or ``max_steps``; after ``smooth_by``
-    unfolding steps the expert folds whatever the coverage (a person would not fling forever)."""
+    unfolding steps the expert folds whatever the coverage (a person would not fling forever).
+    A fold counts as done once its check passes, or after FOLD_TRIES tries: a person who sees a
+    sleeve spring back off the body folds it again rather than folding the shirt in half."""
     records: list[StepRecord] = []
-    folds_done, unfold_steps = 0, 0
+    folds_done, unfold_steps, fold_tries = 0, 0, 0
     for _ in range(max_steps):
         obs = rig.observe()
         before = rig.metrics()
@@ -275,7 +278,9 @@ def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UN
         if action.action_type is ActionType.done:
             break
         if action.action_type in (ActionType.fold1, ActionType.fold2) and outcome is not None and outcome.ok:
-            folds_done += 1
+            fold_tries += 1
+            if getattr(after, action.action_type.value) or fold_tries >= FOLD_TRIES:
+                folds_done, fold_tries = folds_done + 1, 0
         elif action.action_type in UNFOLDING:
             unfold_steps += 1
     return records

@@ -214,11 +214,19 @@ class SimRig:
         return starts
 
     def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray]) -> None:
+        """Each gripper closes on the stack of layers around its vertex, except cloth that lies
+        nearer, along the garment, to the other gripper's vertex than its own vertex does: pulling
+        the arms apart would tear that cloth, so on a real rig it slips out of the grip (held, it
+        stretched one edge to the arms' width and snapped back on release)."""
         self.cloth.release()
+        along = [self.cloth.geodesic(vertex) for vertex in vertices]
         taken = np.zeros(self.mesh.n_vertices, dtype=bool)
         for gripper, (vertex, start) in enumerate(zip(vertices, starts)):
             held = np.linalg.norm(self.cloth.x - self.cloth.x[vertex], axis=1) < GRIPPER_RADIUS
             held &= ~taken
+            for other, other_vertex in enumerate(vertices):
+                if other != gripper:
+                    held &= along[other] >= along[other][vertex]
             taken |= held
             self.cloth.pin(np.flatnonzero(held), gripper, start)
 
