@@ -68,19 +68,19 @@ class ClothConfig:
 @dataclass
 class Contacts:
     """Vertex-triangle pairs near each other, kept from one search to the next so a pair's side
-    is remembered. ``key`` (face * V + vertex) is sorted over the first ``count[0]`` entries."""
+    is remembered. The first ``count[0]`` are sorted by face, then vertex, so a pair is found
+    again by binary search on face * V + vertex."""
 
     vertex: np.ndarray  # (C,) int64
     face: np.ndarray  # (C,) int64
     bary: np.ndarray  # (C, 3) weights of the closest point on the face
     side: np.ndarray  # (C,) +1 or -1: which side of the face's normal the vertex belongs on
-    key: np.ndarray  # (C,) int64
     count: np.ndarray  # (1,) int64
 
     @classmethod
     def empty(cls, capacity: int) -> "Contacts":
         return cls(np.zeros(capacity, np.int64), np.zeros(capacity, np.int64), np.zeros((capacity, 3)),
-                   np.zeros(capacity), np.zeros(capacity, np.int64), np.zeros(1, np.int64))
+                   np.zeros(capacity), np.zeros(1, np.int64))
 
 
 class Cloth:
@@ -175,7 +175,7 @@ class Cloth:
                             self.grippers.copy(), target.copy(), c.frame_dt, c.substeps, c.stretch_compliance,
                             c.bend_compliance, c.thickness, c.friction, c.damping, c.air_drag, searches, motion,
                             self.cell, c.max_contact_speed, c.contact_damping,
-                            k.vertex, k.face, k.bary, k.side, k.key, k.count[0])
+                            k.vertex, k.face, k.bary, k.side, k.count[0])
         self.grippers = target.copy()
         self.sim_time += c.frame_dt
 
@@ -418,7 +418,7 @@ def _vertex_grid(p, vel, horizon, cell, pad):
 
 @numba.njit(cache=True, parallel=True)
 def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vertex, c_face, c_bary, c_side,
-                   c_key, previous):
+                   previous):
     """Vertex-triangle pairs that are, or within ``horizon`` seconds at their current velocities
     could come, closer than twice ``thickness``, replacing the ``previous`` ones in the c_*
     arrays; returns how many.
@@ -427,16 +427,17 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
     of swept vertex boxes (``_vertex_grid``); a pair counts once, in the first cell both boxes
     share. A pair is kept when the vertex lies over the face (not beside an edge, where the
     normal says nothing about sides) within reach plus their relative travel over the horizon.
-    Its side is the side it had at the last search if it was a pair then (``c_key`` is kept
-    sorted for that), else the side the vertex is on now: a pair seen while still apart keeps its
+    Its side is the side it had at the last search if it was a pair then (the c_* arrays are kept
+    sorted by face * V + vertex for that), else the side the vertex is on now: a pair seen while still apart keeps its
     true side even after a fast substep pushes the vertex through."""
     n = p.shape[0]
     max_contacts = c_vertex.shape[0]
-    old_key = c_key[:previous].copy()
+    old_key = c_face[:previous] * n + c_vertex[:previous]
     old_side = c_side[:previous].copy()
     speed = np.sqrt(vel[:, 0] ** 2 + vel[:, 1] ** 2 + vel[:, 2] ** 2)
     # _solve_contacts acts on pairs nearer than 1.5 thickness; searching a little farther knots
-    # the garment less (50-episode bench medians of crossings after a crumple: 26 at 2x, 42 at 1.5x)
+    # the garment less (50-episode bench medians of crossings after a crumple, measured with the
+    # 2-ring exclusion of 9dcd2aa: 26 at 2x, 42 at 1.5x)
     reach = 2.0 * thickness
     cell, origin, dims, box_min, box_max, lo, hi, start, entries = _vertex_grid(p, vel, horizon, cell, int(np.ceil(reach / cell)) + 1)
     n_faces = faces.shape[0]
@@ -512,13 +513,11 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
         c_bary[count:count + take] = found_bary[chunk, :take]
         c_side[count:count + take] = found_side[chunk, :take]
         count += take
-    c_key[:count] = c_face[:count] * n + c_vertex[:count]
-    order = np.argsort(c_key[:count], kind="mergesort")
+    order = np.argsort(c_face[:count] * n + c_vertex[:count], kind="mergesort")
     c_vertex[:count] = c_vertex[:count][order]
     c_face[:count] = c_face[:count][order]
     c_bary[:count] = c_bary[:count][order]
     c_side[:count] = c_side[:count][order]
-    c_key[:count] = c_key[:count][order]
     return count
 
 
@@ -623,7 +622,7 @@ def _vertex_normals(p, faces):
 def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, adj, pin_vertex,
            pin_gripper, pin_offset, anchors, tether, grip_from, grip_to, frame_dt, substeps, stretch_compliance,
            bend_compliance, thickness, friction, damping, air_drag, searches, motion, cell,
-           max_contact_speed, contact_damping, c_vertex, c_face, c_bary, c_side, c_key, count):
+           max_contact_speed, contact_damping, c_vertex, c_face, c_bary, c_side, count):
     """One frame of ``substeps`` XPBD substeps with ``searches`` evenly spaced contact searches
     that sweep each vertex along ``motion`` (its velocity over the last frame); returns the
     number of contacts kept in c_*."""
@@ -654,7 +653,7 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
                                           + pin_offset[k, axis])
         if s % interval == 0:
             count = _find_contacts(x, motion, interval * dt, faces, adj_ptr, adj, thickness, cell,
-                                   c_vertex, c_face, c_bary, c_side, c_key, count)
+                                   c_vertex, c_face, c_bary, c_side, count)
         _solve_distance(p, inv_mass, edges, edge_rest, alpha_stretch)
         _solve_distance(p, inv_mass, bends, bend_rest, alpha_bend)
         _solve_tethers(p, inv_mass, anchors, tether)
