@@ -6,7 +6,7 @@ garment and lost vertex identity (see issue 3). This one keeps the template's ve
 Each frame runs ``substeps`` small XPBD steps ("small steps" XPBD: one Gauss-Seidel pass per
 substep, which is stiffer per unit of work than many iterations of one big step):
 predict -> kinematic pins -> stretch and bending distance constraints -> vertex-triangle
-self-collision -> table contact with Coulomb friction -> velocities.
+self-collision with friction -> table contact with Coulomb friction -> velocities.
 
 Self-collision keeps sheets from passing through each other, which matters more than it looks:
 a shirt whose sleeve went through its body once stays knotted, hangs from the grippers as a
@@ -47,12 +47,15 @@ class ClothConfig:
 
     frame_dt: float = 1.0 / 60.0
     substeps: int = 12
-    # XPBD compliance (inverse stiffness, m/N): 0 is inextensible; bending is soft
-    stretch_compliance: float = 0.0
-    bend_compliance: float = 1.0  # stiffer bending pairs fight the self-contacts and jitter, and spring folds open
+    # XPBD compliance (inverse stiffness, m/N). Stretch gives a little (~330 N/m an edge, stiff
+    # as cotton): an inextensible shirt lying flat cannot fit both layers a thickness apart
+    # between seams that lie on the table, and Gauss-Seidel fighting that set flat shirts
+    # trembling until they threw their sleeves about (some seeds, at any substep count)
+    stretch_compliance: float = 3e-3
+    bend_compliance: float = 3.0  # stiffer bending springs short sleeves folded onto the body back open
     # collision thickness between cloth sheets and the radius of a vertex on the table
     thickness: float = LAYER_GAP
-    friction: float = 0.6
+    friction: float = 0.6  # Coulomb, of cloth on the table and on cloth
     # linear velocity damping (1/s) and air drag along the surface normal (1/m)
     damping: float = 0.4
     air_drag: float = 2.0
@@ -523,13 +526,15 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
 
 @numba.njit(cache=True)
 def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
-                    contact_damping):
+                    contact_damping, friction):
     """Push each contact vertex to ``thickness`` on its recorded side of the triangle, then take
     ``contact_damping`` of the touching pair's approach along the normal this substep away (an
     inelastic contact, which is what stops a fast sheet at another rather than only slowing it
     by ``max_push`` a substep). Separating motion is left alone, or touching layers would stick
-    together and a crumpled shirt could not fall open; sliding is left free, so a fling can
-    still pull layers apart."""
+    together and a crumpled shirt could not fall open. Sliding meets Coulomb friction, scaled by
+    how hard the pair was pressed together this substep (resting layers: their weight; a fling
+    pulling layers apart: nothing), so a sleeve folded onto the body stays where it was laid
+    instead of sliding off on the last of its stretch."""
     for k in range(count):
         v = c_vertex[k]
         f = c_face[k]
@@ -545,25 +550,32 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
         if gap < 0.0:
             # resolve deep contacts over several substeps: a full push of a sandwiched vertex
             # each substep would inject thickness / dt of velocity and keep piles jittering
-            s = max(gap, -max_push) / w * -c_side[k]
-            for axis in range(3):
-                p[v, axis] += s * inv_mass[v] * normal[axis]
-                p[a, axis] -= s * wa * inv_mass[a] * normal[axis]
-                p[b, axis] -= s * wb * inv_mass[b] * normal[axis]
-                p[c, axis] -= s * wc * inv_mass[c] * normal[axis]
-        rel_n = 0.0  # relative motion of the pair along the normal this substep
-        for axis in range(3):
-            rel_n += normal[axis] * ((p[v, axis] - x_prev[v, axis]) - (wa * (p[a, axis] - x_prev[a, axis])
-                                                                      + wb * (p[b, axis] - x_prev[b, axis])
-                                                                      + wc * (p[c, axis] - x_prev[c, axis])))
-        if c_side[k] * rel_n >= 0.0:
-            continue  # separating: an inelastic contact only stops approach, it does not glue
-        s = contact_damping * rel_n / w
-        for axis in range(3):
-            p[v, axis] -= s * inv_mass[v] * normal[axis]
-            p[a, axis] += s * wa * inv_mass[a] * normal[axis]
-            p[b, axis] += s * wb * inv_mass[b] * normal[axis]
-            p[c, axis] += s * wc * inv_mass[c] * normal[axis]
+            _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, max(gap, -max_push) / w * -c_side[k])
+        pressed = min(-gap, max_push) if gap < 0.0 else 0.0  # how far the pair was pushed apart
+        rel = _offset(p, v, a, b, c, wa, wb, wc)  # relative motion of the pair this substep
+        prev = _offset(x_prev, v, a, b, c, wa, wb, wc)
+        rel = (rel[0] - prev[0], rel[1] - prev[1], rel[2] - prev[2])
+        rel_n = _dot(rel, normal)
+        if c_side[k] * rel_n < 0.0:  # approaching: an inelastic contact stops it; it does not glue
+            _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, -(contact_damping * rel_n / w))
+            pressed += abs(contact_damping * rel_n)
+        # as on the table: sliding under friction * pressed is cancelled, faster sliding slowed by it
+        slide = (rel[0] - rel_n * normal[0], rel[1] - rel_n * normal[1], rel[2] - rel_n * normal[2])
+        length = np.sqrt(_dot(slide, slide))
+        if pressed == 0.0 or length < 1e-12:
+            continue
+        _push(p, inv_mass, v, a, b, c, wa, wb, wc, slide, -(min(friction * pressed / length, 1.0) / w))
+
+
+@numba.njit(cache=True, inline="always")
+def _push(p, inv_mass, v, a, b, c, wa, wb, wc, direction, s):
+    """Move vertex v by ``s`` along ``direction`` and the triangle's point (wa, wb, wc) the other
+    way, each by its share of inverse mass (momentum is kept)."""
+    for axis in range(3):
+        p[v, axis] += s * inv_mass[v] * direction[axis]
+        p[a, axis] -= s * wa * inv_mass[a] * direction[axis]
+        p[b, axis] -= s * wb * inv_mass[b] * direction[axis]
+        p[c, axis] -= s * wc * inv_mass[c] * direction[axis]
 
 
 @numba.njit(cache=True)
@@ -658,7 +670,7 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
         _solve_distance(p, inv_mass, bends, bend_rest, alpha_bend)
         _solve_tethers(p, inv_mass, anchors, tether)
         _solve_contacts(p, x, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
-                        contact_damping)
+                        contact_damping, friction)
         _solve_ground(p, x, inv_mass, 0.5 * thickness, friction)
         for i in range(n):
             for axis in range(3):

@@ -139,6 +139,26 @@ def test_a_gripper_lets_go_of_cloth_the_other_gripper_would_tear():
     assert not np.isin(cuff, held_right).any()
 
 @pytest.mark.slow
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_a_flat_shirt_lies_still(category):
+    """A shirt laid flat on the table comes to rest and stays there. Inextensible, 6 of these 8
+    trembled, and 4 of them within a tenth of a second threw their sleeves about at over a metre a
+    second: the seams lying on the table left no room for both layers a thickness apart."""
+    for index in range(4):
+        rig = SimRig(garment_set(category, "train", index + 1)[index], seed=index)
+        rig.cloth.set_state(rig.mesh.canonical.copy())
+        fastest = 0.0
+        for _ in range(60):
+            before = rig.positions.copy()
+            rig.cloth.step()
+            speed = np.linalg.norm(rig.positions - before, axis=1) / rig.cloth.config.frame_dt
+            fastest = max(fastest, float(np.percentile(speed, 99)))
+        assert fastest < 0.2, (index, fastest)  # the front layer settling onto the back: ~0.1 m/s
+        assert rig.cloth.settle(max_seconds=1.0) < 0.5
+        assert np.abs(rig.positions[:, :2] - rig.mesh.canonical[:, :2]).max() < 0.02
+
+
+@pytest.mark.slow
 def test_crumple_is_finite_bounded_and_deterministic():
     strains = []
     for seed in range(3):
@@ -244,11 +264,10 @@ def test_fold_checks_on_constructed_folds(category):
 @pytest.mark.slow
 def test_expert_folds_flat_shirts():
     """The expert's fold1 then fold2 on canonical flat shirts, front and back up, both
-    categories: each fold passes its check, in at least 3 of the 4 shirts (issue 3). Not all 4:
-    a fold is chaotic in the cloth's contacts (a long sleeve now and then hinges at the elbow,
-    not the shoulder, and one sleeve ends 0.88 rather than 0.9 on the body); the bench measures
-    the rate over 50 crumpled shirts. The full ~2 cm grid: on the coarse test grid the heavier
-    vertices make bending relatively stiff and folded sleeves spring back open."""
+    categories: each fold passes its check (issue 3). Before the layers had friction, one of
+    the 4 failed: a sleeve laid on the body slid off it on the last of its stretch, or a short
+    sleeve sprang back open. The full ~2 cm grid: on the coarse test grid the heavier vertices
+    make bending relatively stiff and folded sleeves spring back open."""
     folded = []
     for category in ("short_sleeve", "long_sleeve"):
         for side in ("front_up", "back_up"):
@@ -263,16 +282,16 @@ def test_expert_folds_flat_shirts():
                 assert outcome.ok, outcome.reason
                 passed.append(getattr(rig.metrics(), check))
             folded.append(all(passed) and rig.metrics().fold1)  # fold2 keeps the sleeves on the body
-    assert sum(folded) >= 3, folded
+    assert all(folded), folded
 
 
 @pytest.mark.slow
 def test_expert_pulls_out_long_sleeves_after_a_fling():
-    """Seed 1's long-sleeve shirt lands from the first fling with a flat body and a sleeve
-    bunched beside it (coverage ~0.73); flinging again lays it the same way. The expert pulls
-    the sleeve out by pick-and-place instead, which opens it (coverage +0.07)."""
-    rig = SimRig(garment_set("long_sleeve", "train", 2)[1], seed=1)
-    assert rig.reset()[0] == "random_lift"  # as in bench/sim_speed.py's episode 1
+    """Seed 3's long-sleeve shirt lands from the first fling with its body flat but short of
+    smooth (coverage 0.75); rather than fling again, the expert pulls the worst-placed part of
+    each side out by pick-and-place, which opens it (coverage +0.08, to 0.84)."""
+    rig = SimRig(garment_set("long_sleeve", "train", 4)[3], seed=3)
+    assert rig.reset()[0] == "random_lift"  # as in bench/sim_speed.py's episode 3
     first = expert_action(rig, rig.observe(), 0)
     assert first.action_type.value == "fling"
     assert execute(rig, first).ok
