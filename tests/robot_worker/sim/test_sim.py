@@ -142,8 +142,8 @@ def test_a_gripper_lets_go_of_cloth_the_other_gripper_would_tear():
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
 def test_a_flat_shirt_lies_still(category):
     """A shirt laid flat on the table comes to rest and stays there. Inextensible, 6 of these 8
-    trembled, and 4 of them within a tenth of a second threw their sleeves about at over a metre a
-    second: the seams lying on the table left no room for both layers a thickness apart."""
+    trembled, and 4 of them soon threw their sleeves about at over a metre a second: the seams
+    lying on the table left no room for both layers a thickness apart."""
     for index in range(4):
         rig = SimRig(garment_set(category, "train", index + 1)[index], seed=index)
         rig.cloth.set_state(rig.mesh.canonical.copy())
