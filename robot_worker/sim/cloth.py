@@ -50,7 +50,7 @@ class ClothConfig:
     # XPBD compliance (inverse stiffness, m/N). Stretch gives a little (~330 N/m an edge, stiff
     # as cotton): an inextensible shirt lying flat cannot fit both layers a thickness apart
     # between seams that lie on the table, and Gauss-Seidel fighting that set flat shirts
-    # trembling until they threw their sleeves about (some seeds, at any substep count)
+    # trembling until they threw their sleeves about (6 of 8 flat shirts; some still at 24 substeps)
     stretch_compliance: float = 3e-3
     bend_compliance: float = 3.0  # stiffer bending springs short sleeves folded onto the body back open
     # collision thickness between cloth sheets and the radius of a vertex on the table
@@ -547,11 +547,12 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
         if gap >= 0.5 * thickness:
             continue
         w = inv_mass[v] + wa * wa * inv_mass[a] + wb * wb * inv_mass[b] + wc * wc * inv_mass[c]
+        pressed = 0.0  # this substep's normal correction (push, then approach removed): friction's load
         if gap < 0.0:
             # resolve deep contacts over several substeps: a full push of a sandwiched vertex
             # each substep would inject thickness / dt of velocity and keep piles jittering
-            _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, max(gap, -max_push) / w * -c_side[k])
-        pressed = min(-gap, max_push) if gap < 0.0 else 0.0  # how far the pair was pushed apart
+            pressed = min(-gap, max_push)
+            _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, pressed / w * c_side[k])
         rel = _offset(p, v, a, b, c, wa, wb, wc)  # relative motion of the pair this substep
         prev = _offset(x_prev, v, a, b, c, wa, wb, wc)
         rel = (rel[0] - prev[0], rel[1] - prev[1], rel[2] - prev[2])
@@ -559,12 +560,21 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
         if c_side[k] * rel_n < 0.0:  # approaching: an inelastic contact stops it; it does not glue
             _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, -(contact_damping * rel_n / w))
             pressed += abs(contact_damping * rel_n)
-        # as on the table: sliding under friction * pressed is cancelled, faster sliding slowed by it
         slide = (rel[0] - rel_n * normal[0], rel[1] - rel_n * normal[1], rel[2] - rel_n * normal[2])
         length = np.sqrt(_dot(slide, slide))
         if pressed == 0.0 or length < 1e-12:
             continue
-        _push(p, inv_mass, v, a, b, c, wa, wb, wc, slide, -(min(friction * pressed / length, 1.0) / w))
+        _push(p, inv_mass, v, a, b, c, wa, wb, wc, slide, -(_friction_share(friction, pressed, length) / w))
+
+
+@numba.njit(cache=True, inline="always")
+def _friction_share(friction, pressed, slide):
+    """Share of this substep's ``slide`` that Coulomb friction takes away, for the table and for
+    cloth on cloth alike: all of it while it is under ``friction * pressed`` (static), else that
+    much (kinetic). ``pressed`` is the substep's normal correction, which in a position-based
+    solver stands for the normal force."""
+    limit = friction * pressed
+    return 1.0 if slide <= limit else limit / slide
 
 
 @numba.njit(cache=True, inline="always")
@@ -580,8 +590,8 @@ def _push(p, inv_mass, v, a, b, c, wa, wb, wc, direction, s):
 
 @numba.njit(cache=True)
 def _solve_ground(p, x_prev, inv_mass, radius, friction):
-    """Keep vertices above the table; Coulomb friction as a positional correction (XPBD paper):
-    tangential motion under ``friction * depth`` is cancelled, faster motion is slowed by it."""
+    """Keep vertices above the table, with Coulomb friction as a positional correction (XPBD
+    paper) loaded by how deep the vertex was (``_friction_share``)."""
     for i in range(p.shape[0]):
         if inv_mass[i] == 0.0 or p[i, 2] >= radius:
             continue
@@ -590,8 +600,7 @@ def _solve_ground(p, x_prev, inv_mass, radius, friction):
         tx = p[i, 0] - x_prev[i, 0]
         ty = p[i, 1] - x_prev[i, 1]
         slide = np.sqrt(tx * tx + ty * ty)
-        limit = friction * depth
-        scale = 1.0 if slide <= limit else limit / slide
+        scale = _friction_share(friction, depth, slide)
         p[i, 0] -= scale * tx
         p[i, 1] -= scale * ty
 

@@ -264,10 +264,10 @@ def test_fold_checks_on_constructed_folds(category):
 @pytest.mark.slow
 def test_expert_folds_flat_shirts():
     """The expert's fold1 then fold2 on canonical flat shirts, front and back up, both
-    categories: each fold passes its check (issue 3). Before the layers had friction, one of
-    the 4 failed: a sleeve laid on the body slid off it on the last of its stretch, or a short
-    sleeve sprang back open. The full ~2 cm grid: on the coarse test grid the heavier vertices
-    make bending relatively stiff and folded sleeves spring back open."""
+    categories: each fold passes its check (issue 3). Before the layers had friction and the
+    cloth a little stretch, the back-up long sleeve's fold1 failed (0.88 of its sleeve vertices
+    on the body against the 0.9 rule). The full ~2 cm grid: on the coarse test grid the heavier
+    vertices make bending relatively stiff and folded sleeves spring back open."""
     folded = []
     for category in ("short_sleeve", "long_sleeve"):
         for side in ("front_up", "back_up"):
