@@ -63,6 +63,31 @@ class RoundStatus(str, enum.Enum):
     aborted = "aborted"
 
 
+class InitRecipe(str, enum.Enum):
+    """How an episode's initial garment state is made (the paper's two recipes): a random
+    lift and drop of one point, or one corner of a flat garment picked and placed elsewhere."""
+
+    random_lift = "random_lift"
+    corner_pick_and_place = "corner_pick_and_place"
+
+
+# the paper's mix of initial states, defined once: 70 % random lift, 30 % corner pick-and-place
+INIT_RECIPE_WEIGHTS: dict[InitRecipe, float] = {InitRecipe.random_lift: 0.7, InitRecipe.corner_pick_and_place: 0.3}
+
+
+def draw_init_recipe(uniform: float) -> InitRecipe:
+    """The recipe a uniform draw in [0, 1) picks by ``INIT_RECIPE_WEIGHTS`` (one draw, the way
+    ``random.choices`` spends it, so the store's and the simulator's streams stay as they were)."""
+    if not 0.0 <= uniform < 1.0:
+        raise ValueError(f"a uniform draw must lie in [0, 1), got {uniform}")
+    total, threshold = sum(INIT_RECIPE_WEIGHTS.values()), 0.0
+    for recipe, weight in INIT_RECIPE_WEIGHTS.items():
+        threshold += weight / total
+        if uniform < threshold:
+            return recipe
+    return recipe  # rounding left the last threshold a hair under 1
+
+
 class EpisodeStatus(str, enum.Enum):
     pending = "pending"
     running = "running"

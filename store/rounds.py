@@ -16,15 +16,11 @@ from sqlalchemy.orm import Session
 
 from store import audit
 from store.db import Database
-from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundStatus
+from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundStatus, draw_init_recipe
 from store.errors import Conflict, InvalidInput, NotFound
 from store.models import CollectionRound, Episode, Garment, WorkerHeartbeat, utcnow
 
 log = logging.getLogger(__name__)
-
-# The paper's initial states: 70 % random lift-and-drop, 30 % one corner of a flat garment
-# picked and placed elsewhere.
-INIT_RECIPES: tuple[tuple[str, float], ...] = (("random_lift", 0.7), ("corner_pick_place", 0.3))
 
 _TRANSITIONS: dict[str, tuple[set[RoundStatus], RoundStatus]] = {
     "pause": ({RoundStatus.running}, RoundStatus.paused),
@@ -73,7 +69,6 @@ def start_round(
         )
         session.add(collection_round)
         session.flush()
-        kinds, weights = zip(*INIT_RECIPES)
         for index in range(target_episodes):
             session.add(
                 Episode(
@@ -81,7 +76,7 @@ def start_round(
                     index=index,
                     garment_id=garments[index % len(garments)].id,
                     seed=rng.randrange(2**31),
-                    init_recipe={"kind": rng.choices(kinds, weights)[0]},
+                    init_recipe={"kind": draw_init_recipe(rng.random()).value},
                 )
             )
         audit.record(session, actor, "round.start", "round", collection_round.id, user_id=user_id,

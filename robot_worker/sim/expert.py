@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robot_worker.rig import Frame
 from robot_worker.sim.garment import (
     GarmentMesh,
     GarmentTemplate,
@@ -26,7 +27,6 @@ from robot_worker.sim.rig import (
     GRIPPER_RADIUS,
     PLACE_HEIGHT,
     REACH,
-    Observation,
     Outcome,
     SimRig,
 )
@@ -52,8 +52,10 @@ UNFOLDING = (ActionType.fling, ActionType.drag, ActionType.pick_and_place)
 
 @dataclass(frozen=True)
 class ExpertAction:
-    """``points`` (K, 3) world frame: fling [p1, p2]; pick_and_place, fold1, fold2 and drag
-    [p1, q1, p2, q2]; done: empty. ``pick_nocs`` (P, 3) ground-truth NOCS of the pick points."""
+    """``points`` (K, 3) world frame in the store's order (``store.payloads.POINT_COUNTS``):
+    fling [left, right]; pick_and_place, fold1, fold2 and drag [left pick, right pick, left place,
+    right place], left being the arm at smaller x (``ARM_BASES[0]``); done: empty.
+    ``pick_nocs`` (P, 3) ground-truth NOCS of the pick points, in the same order."""
 
     action_type: ActionType
     points: np.ndarray
@@ -62,7 +64,7 @@ class ExpertAction:
 
 @dataclass(frozen=True)
 class StepRecord:
-    observation: Observation
+    observation: Frame
     action: ExpertAction
     outcome: Outcome | None  # None for done
     before: Metrics
@@ -79,12 +81,12 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
                       np.linalg.norm(a - left) + np.linalg.norm(b - right)))
 
 
-def _nearest_visible(obs: Observation, nocs_xy: np.ndarray) -> int:
+def _nearest_visible(obs: Frame, nocs_xy: np.ndarray) -> int:
     """Index of the observed point whose NOCS (x, y) is nearest to ``nocs_xy``."""
     return int(np.argmin(np.linalg.norm(obs.points_nocs[:, :2] - nocs_xy, axis=1)))
 
 
-def _pick(obs: Observation, targets_nocs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _pick(obs: Frame, targets_nocs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     idx = [_nearest_visible(obs, t) for t in targets_nocs]
     return obs.points_xyz[idx].astype(np.float64), obs.points_nocs[idx]
 
@@ -94,7 +96,7 @@ def _template_nocs(template: GarmentTemplate, point_2d: np.ndarray) -> np.ndarra
     return (np.asarray(point_2d) - mins) / (maxs - mins)
 
 
-def _fling(rig: SimRig, obs: Observation) -> ExpertAction:
+def _fling(rig: SimRig, obs: Frame) -> ExpertAction:
     kp = rig.mesh.keypoints
     best = None
     for names in FLING_PAIRS:
@@ -110,6 +112,7 @@ def _fling(rig: SimRig, obs: Observation) -> ExpertAction:
         idx = [int(np.argmin(obs.points_xyz[:, 0])), int(np.argmax(obs.points_xyz[:, 0]))]
     else:
         idx = best[1]
+    idx = sorted(idx, key=lambda i: obs.points_xyz[i, 0])  # left arm's grasp first
     return ExpertAction(ActionType.fling, obs.points_xyz[idx].astype(np.float64), obs.points_nocs[idx])
 
 
@@ -160,7 +163,7 @@ def _body_fit(rig: SimRig) -> tuple[float, np.ndarray, np.ndarray, float]:
     return min(fits, key=lambda fit: fit[0])
 
 
-def _pull(rig: SimRig, obs: Observation) -> ExpertAction | None:
+def _pull(rig: SimRig, obs: Frame) -> ExpertAction | None:
     """Pick-and-place that pulls the worst-placed part of each side of the garment to where it
     belongs beside the collar half, or None when the collar half is not flat (fling instead) or
     everything seen lies near its place.
@@ -182,18 +185,27 @@ def _pull(rig: SimRig, obs: Observation) -> ExpertAction | None:
     near = np.linalg.norm(rig.positions[vertices, None] - rig.positions[None], axis=2) < GRIPPER_RADIUS  # (S, V)
     foreign = np.linalg.norm(mesh.rest_2d[vertices, None] - mesh.rest_2d[None], axis=2) > 3 * GRIPPER_RADIUS
     single = np.isin(seen, vertices[~(near & foreign).any(axis=1)])  # (N,)
-    points, nocs = [], []
+    picks, places, nocs = [], [], []
     for side in (mesh.rest_2d[seen, 0] < 0, mesh.rest_2d[seen, 0] >= 0):
         candidates = np.flatnonzero(side & single)
         if len(candidates) == 0:
             return None
         i = int(candidates[np.argmax(off[candidates])])
-        points += [obs.points_xyz[i].astype(np.float64), np.array([*home[seen[i]], PLACE_HEIGHT])]
+        picks.append(obs.points_xyz[i].astype(np.float64))
+        places.append(np.array([*home[seen[i]], PLACE_HEIGHT]))
         nocs.append(obs.points_nocs[i])
-    if max(np.linalg.norm(points[0][:2] - points[1][:2]), np.linalg.norm(points[2][:2] - points[3][:2])) \
-            < PULL_DISTANCE:
+    if max(np.linalg.norm(p[:2] - q[:2]) for p, q in zip(picks, places)) < PULL_DISTANCE:
         return None
-    return ExpertAction(ActionType.pick_and_place, np.array(points), np.array(nocs))
+    return _two_arm(ActionType.pick_and_place, picks, places, nocs)
+
+
+def _two_arm(action: ActionType, picks: list[np.ndarray], places: list[np.ndarray],
+             nocs: list[np.ndarray]) -> ExpertAction:
+    """An action of two (pick, place) pairs in the store's order: the pick at smaller x is the
+    left arm's, and points are [left pick, right pick, left place, right place]."""
+    order = sorted(range(2), key=lambda k: picks[k][0])
+    points = [picks[k] for k in order] + [places[k] for k in order]
+    return ExpertAction(action, np.array(points, dtype=np.float64), np.array([nocs[k] for k in order]))
 
 
 def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np.ndarray]:
@@ -207,22 +219,21 @@ def _fold_targets(rig: SimRig, action: ActionType) -> tuple[list[np.ndarray], np
     return [_template_nocs(t, p) for p in picks], np.column_stack([world, np.full(len(world), PLACE_HEIGHT)])
 
 
-def _fold(rig: SimRig, obs: Observation, action: ActionType) -> ExpertAction:
+def _fold(rig: SimRig, obs: Frame, action: ActionType) -> ExpertAction:
     pick_nocs, places = _fold_targets(rig, action)
     picks, nocs = _pick(obs, pick_nocs)
-    points = np.array([picks[0], places[0], picks[1], places[1]])
-    return ExpertAction(action, points, nocs)
+    return _two_arm(action, list(picks), list(places), list(nocs))
 
 
-def _drag_if_needed(rig: SimRig, obs: Observation, action: ExpertAction) -> ExpertAction:
+def _drag_if_needed(rig: SimRig, obs: Frame, action: ExpertAction) -> ExpertAction:
     """Replace an action whose points are out of reach by a drag towards the robots."""
     points = action.points
     shortfall = max(float(np.min(np.linalg.norm(ARM_BASES[:, :2] - p[:2], axis=1))) - REACH for p in points)
     if shortfall <= 0:
         return action
-    picks = points[:2] if action.action_type is ActionType.fling else points[0::2]
+    picks = points[:2]  # every action's first two points are its (left, right) grasps
     shift = min(shortfall + 0.1, 0.5)
-    drag_points, drag_nocs = [], []
+    starts, ends, drag_nocs = [], [], []
     for pick in picks:
         base = ARM_BASES[int(np.argmin(np.linalg.norm(ARM_BASES[:, :2] - pick[:2], axis=1)))]
         direction = (base - pick)[:2] / np.linalg.norm((base - pick)[:2])
@@ -231,12 +242,13 @@ def _drag_if_needed(rig: SimRig, obs: Observation, action: ExpertAction) -> Expe
         spot = pick[:2] + direction * reach_gap
         i = int(np.argmin(np.linalg.norm(obs.points_xyz[:, :2] - spot, axis=1)))
         start = obs.points_xyz[i].astype(np.float64)
-        drag_points += [start, np.array([*(start[:2] + direction * shift), PLACE_HEIGHT])]
+        starts.append(start)
+        ends.append(np.array([*(start[:2] + direction * shift), PLACE_HEIGHT]))
         drag_nocs.append(obs.points_nocs[i])
-    return ExpertAction(ActionType.drag, np.array(drag_points), np.array(drag_nocs))
+    return _two_arm(ActionType.drag, starts, ends, drag_nocs)
 
 
-def expert_action(rig: SimRig, obs: Observation, folds_done: int) -> ExpertAction:
+def expert_action(rig: SimRig, obs: Frame, folds_done: int) -> ExpertAction:
     """The expert's next action given how many folds (0, 1, 2) are already done."""
     if folds_done >= 2:
         return ExpertAction(ActionType.done, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.float32))
@@ -249,13 +261,13 @@ def expert_action(rig: SimRig, obs: Observation, folds_done: int) -> ExpertActio
 
 def execute(rig: SimRig, action: ExpertAction) -> Outcome | None:
     """Run an expert action on the rig (done runs nothing)."""
-    p = action.points
+    p = action.points  # the store's order: [left pick, right pick, left place, right place]
     if action.action_type is ActionType.fling:
         return rig.fling(p[0], p[1])
     if action.action_type is ActionType.drag:
-        return rig.drag(*p)
+        return rig.drag(p[0], p[2], p[1], p[3])
     if action.action_type in (ActionType.fold1, ActionType.fold2, ActionType.pick_and_place):
-        return rig.pick_and_place(*p)
+        return rig.pick_and_place(p[0], p[2], p[1], p[3])
     return None
 
 

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
-
 import numpy as np
 
+from robot_worker.rig import Frame
 from robot_worker.sim.camera import Camera, back_project, render, shade, vertex_colours
 from robot_worker.sim.cloth import Cloth, ClothConfig
 from robot_worker.sim.garment import GarmentTemplate
 from robot_worker.sim.metrics import Metrics, canonical_distances, coverage, fold_states, iou
+from store.enums import InitRecipe, draw_init_recipe
 
 ARM_BASES = np.array([[-0.45, -0.75, 0.0], [0.45, -0.75, 0.0]])  # arm 0 takes the smaller x
 REACH = 1.2  # horizontal reach of each arm from its base (m)
@@ -30,25 +30,6 @@ MAX_FLING_WIDTH = 0.9
 FOLD_LIFT_FRACTION, MIN_FOLD_LIFT, MAX_FOLD_LIFT = 0.4, 0.05, 0.3  # fold arc height: of the distance, m, m
 PLACE_HEIGHT = 0.02  # grippers open this high above the table
 CARRY_SECONDS_PER_M, MIN_CARRY_SECONDS = 2.0, 0.6  # carry duration: per metre moved, at least
-
-InitialRecipe = Literal["random_lift", "corner_pick_and_place"]
-
-
-@dataclass(frozen=True)
-class Observation:
-    """One camera frame. Images are (H, W); points are the masked pixels back-projected to the
-    world frame, with the ground-truth NOCS and vertex id of the surface seen at each."""
-
-    rgb: np.ndarray  # (H, W, 3) uint8
-    depth: np.ndarray  # (H, W) float32 metres
-    mask: np.ndarray  # (H, W) bool
-    points_xyz: np.ndarray  # (N, 3) float32 world frame
-    points_rgb: np.ndarray  # (N, 3) uint8
-    points_nocs: np.ndarray  # (N, 3) float32
-    points_vertex: np.ndarray  # (N,) int32
-    intrinsics: np.ndarray  # (3, 3)
-    extrinsics: np.ndarray  # (4, 4) camera-to-world
-
 
 @dataclass(frozen=True)
 class Outcome:
@@ -81,20 +62,22 @@ class SimRig:
         """(V, 3) world-frame vertex positions."""
         return self.cloth.x
 
-    def reset(self, recipe: InitialRecipe | None = None) -> tuple[InitialRecipe, Outcome]:
-        """Put the garment in a new initial state: a random lift and drop (70 %) or one corner
-        of a flat garment picked and placed (30 %), unless ``recipe`` names one."""
+    def reset(self, recipe: InitRecipe | str | None = None) -> tuple[InitRecipe, Outcome]:
+        """Put the garment in a new initial state: a random lift and drop or one corner of a
+        flat garment picked and placed (drawn by ``INIT_RECIPE_WEIGHTS``), unless ``recipe``
+        names one."""
         start = time.perf_counter()
         if recipe is None:
-            recipe = "random_lift" if self.rng.random() < 0.7 else "corner_pick_and_place"
+            recipe = draw_init_recipe(self.rng.random())
+        elif recipe not in {r.value for r in InitRecipe}:
+            raise ValueError(f"unknown initial recipe {recipe!r}; choose {', '.join(r.value for r in InitRecipe)}")
+        recipe = InitRecipe(recipe)
         self.cloth.set_state(self._random_flat_pose())
         self.cloth.sim_time = 0.0
-        if recipe == "random_lift":
+        if recipe is InitRecipe.random_lift:
             self._random_lift()
-        elif recipe == "corner_pick_and_place":
-            self._corner_pick_and_place()
         else:
-            raise ValueError(f"unknown initial recipe {recipe!r}")
+            self._corner_pick_and_place()
         return recipe, Outcome(True, "", self.cloth.sim_time, time.perf_counter() - start)
 
     def _random_flat_pose(self) -> np.ndarray:
@@ -125,7 +108,7 @@ class SimRig:
         self._carry([start], [target], lift=0.15)
 
     # ---- observation and metrics -----------------------------------------------------------
-    def observe(self) -> Observation:
+    def observe(self) -> Frame:
         """Render the camera's RGB-D frame and the partial point cloud with ground truth."""
         out = render(self.cloth.x, self.mesh.faces, self.camera)
         rgb = shade(out, self.mesh.faces, self.colours, self.camera)
@@ -137,7 +120,7 @@ class SimRig:
         weights = out.bary[mask]  # (N, 3)
         nocs = (self.mesh.nocs[corners] * weights[:, :, None]).sum(axis=1)
         vertex = corners[np.arange(len(corners)), weights.argmax(axis=1)]
-        return Observation(
+        return Frame(
             rgb=rgb, depth=depth, mask=mask,
             points_xyz=back_project(depth, mask, self.camera).astype(np.float32),
             points_rgb=rgb[mask], points_nocs=nocs.astype(np.float32),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from factories import make_garment
 
-from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundStatus
+from store.enums import Backend, EpisodeStatus, GarmentCategory, InitRecipe, RoundStatus
 from store.errors import Conflict, InvalidInput, NotFound
 from store.models import CollectionRound
 from store.rounds import change_round, claim_next_episode, finish_episode, start_round
@@ -37,7 +37,7 @@ def test_episodes_carry_seeds_and_the_papers_initial_state_mix(any_db):
         kinds = [episode.init_recipe["kind"] for episode in episodes]
         assert len({episode.seed for episode in episodes}) > 190
     assert 0.6 < kinds.count("random_lift") / len(kinds) < 0.8
-    assert set(kinds) == {"random_lift", "corner_pick_place"}
+    assert set(kinds) == {recipe.value for recipe in InitRecipe}
 
 
 def test_a_paused_round_hands_out_nothing_until_resumed(any_db):
