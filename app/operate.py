@@ -8,9 +8,7 @@ included) with the same data the page shows, and every action validates the same
 from __future__ import annotations
 
 import datetime as dt
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 from flask import Blueprint, flash, jsonify, render_template, url_for
@@ -21,33 +19,22 @@ from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, posted_list, refused
 from store.db import Database
-from store.enums import Backend, CheckpointStatus, GarmentCategory, LeaseStatus, RoundStatus
+from store.enums import Backend, CheckpointStatus, GarmentCategory, LeaseStatus, RoundPolicy, RoundStatus
 from store.errors import FoldLoopError, InvalidInput, NotFound
 from store.models import Checkpoint, CollectionRound, Episode, Garment, Lease, Sample, WorkerHeartbeat, utcnow
-from store.rounds import change_round, start_round
+from store.rounds import RoundSpec, change_round, start_round
 
 bp = Blueprint("operate", __name__, url_prefix="/operate")
 
 # a worker silent for longer than this is shown as stale
 HEARTBEAT_STALE_SECONDS = 60
-MAX_EPISODES_PER_ROUND = 10_000
 ROUNDS_SHOWN = 50
 LIVE = frozenset(s.value for s in (RoundStatus.pending, RoundStatus.running, RoundStatus.paused))
-
-
-
-
-@dataclass(frozen=True)
-class RoundRequest:
-    """A validated "start a round" form."""
-
-    name: str
-    category: GarmentCategory
-    garment_ids: list[int]
-    target_episodes: int
-    pinned_checkpoint_version: int | None
-    exploration_rate: float
-    backend: Backend
+# the form's words for each policy
+POLICY_LABELS = {
+    RoundPolicy.checkpoint: "UFONet from a checkpoint",
+    RoundPolicy.expert: "scripted expert (simulator only): demonstrations",
+}
 
 
 def _choice(enum_class: type, value: Any, what: str, problems: list[str]) -> Any:
@@ -67,52 +54,30 @@ def _integer(value: Any, what: str, problems: list[str]) -> int | None:
     return number
 
 
-def parse_round_request(data: Mapping[str, Any], garment_ids: list[Any], db: Database) -> RoundRequest:
-    """Check every field of the form against the database; InvalidInput lists all problems."""
+def _fraction(value: Any, what: str, problems: list[str]) -> float | None:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        problems.append(f"{what} must be a fraction within [0, 1] (0.05 is 5 %), got {value!r}")
+        return None
+
+
+def parse_round_spec(data: Mapping[str, Any], garment_ids: list[Any]) -> RoundSpec:
+    """Turn the form's strings (or a script's JSON) into a round spec; InvalidInput lists every
+    value that does not parse. The rules of a round are checked by ``start_round``."""
     problems: list[str] = []
     category = _choice(GarmentCategory, data.get("category"), "category", problems)
-    backend = _choice(Backend, data.get("backend", "sim"), "backend", problems)
+    backend = _choice(Backend, data.get("backend", Backend.sim.value), "backend", problems)
+    policy = _choice(RoundPolicy, data.get("policy", RoundPolicy.checkpoint.value), "policy", problems)
     episodes = _integer(data.get("episodes", ""), "episodes", problems)
-    if episodes is not None and not 0 < episodes <= MAX_EPISODES_PER_ROUND:
-        problems.append(f"episodes must be between 1 and {MAX_EPISODES_PER_ROUND}, got {episodes}")
-    try:
-        exploration = float(data.get("exploration_rate", 0.05))
-    except (TypeError, ValueError):
-        exploration = math.nan
-    if not 0.0 <= exploration <= 1.0:  # NaN fails this too
-        problems.append(f"exploration rate must be a fraction within [0, 1] (0.05 is 5 %), got {data.get('exploration_rate')!r}")
+    exploration = _fraction(data.get("exploration_rate", 0.05), "exploration rate", problems)
     ids = [number for number in (_integer(g, "a garment id", problems) for g in garment_ids) if number is not None]
-    if not garment_ids:
-        problems.append("choose at least one garment")
     checkpoint = str(data.get("checkpoint", "latest")).strip() or "latest"
     pinned = None if checkpoint == "latest" else _integer(checkpoint, 'checkpoint ("latest" or a version)', problems)
-    with db.session() as session:
-        garments = {g.id: g for g in session.scalars(select(Garment).where(Garment.id.in_(ids)))}
-        for garment_id in ids:
-            if garment_id not in garments:
-                problems.append(f"unknown garment {garment_id}")
-            elif category is not None and garments[garment_id].category is not category:
-                problems.append(f"garment {garments[garment_id].name} is {garments[garment_id].category.value}, not {category.value}")
-        if pinned is not None:
-            pinned_row = session.scalar(select(Checkpoint).where(Checkpoint.version == pinned))
-            if pinned_row is None or pinned_row.status is not CheckpointStatus.published:
-                problems.append(f"checkpoint v{pinned} is not a published checkpoint")
-            elif category is not None and pinned_row.category is not category:
-                problems.append(f"checkpoint v{pinned} is for {pinned_row.category.value}, not {category.value}")
-    name = str(data.get("name", "")).strip()
-    if len(name) > 128:
-        problems.append("a round name has at most 128 characters")
     if problems:
         raise InvalidInput("; ".join(problems))
-    return RoundRequest(
-        name=name or f"{category.value} {utcnow():%Y-%m-%d %H:%M}",
-        category=category,
-        garment_ids=ids,
-        target_episodes=episodes,
-        pinned_checkpoint_version=pinned,
-        exploration_rate=exploration,
-        backend=backend,
-    )
+    return RoundSpec(name=str(data.get("name", "")), category=category, garment_ids=ids, target_episodes=episodes,
+                     backend=backend, policy=policy, pinned_checkpoint_version=pinned, exploration_rate=exploration)
 
 
 def round_dict(collection_round: CollectionRound, counts: Mapping[str, int]) -> dict[str, Any]:
@@ -123,6 +88,7 @@ def round_dict(collection_round: CollectionRound, counts: Mapping[str, int]) -> 
         "status": collection_round.status.value,
         "target_episodes": collection_round.target_episodes,
         "episodes": dict(counts),
+        "policy": collection_round.policy.value,
         "checkpoint": collection_round.pinned_checkpoint_version or "latest",
         "exploration_rate": collection_round.exploration_rate,
         "backend": collection_round.backend.value,
@@ -203,7 +169,8 @@ def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int
     snapshot = console_snapshot(database())
     return (
         render_template("operate/index.html", live=LIVE, form=form, chosen=set(garment_ids),
-                        categories=list(GarmentCategory), backends=list(Backend), **snapshot),
+                        categories=list(GarmentCategory), backends=list(Backend), policies=POLICY_LABELS,
+                        **snapshot),
         status,
     )
 
@@ -222,11 +189,7 @@ def start():
     data = posted()
     garment_ids = posted_list(data, "garment_ids")
     try:
-        wanted = parse_round_request(data, garment_ids, database())
-        collection_round = start_round(database(), name=wanted.name, category=wanted.category,
-                                       garment_ids=wanted.garment_ids, target_episodes=wanted.target_episodes,
-                                       backend=wanted.backend, exploration_rate=wanted.exploration_rate,
-                                       pinned_checkpoint_version=wanted.pinned_checkpoint_version, **actor())
+        collection_round = start_round(database(), parse_round_spec(data, garment_ids), **actor())
     except FoldLoopError as error:
         if wants_json():
             raise

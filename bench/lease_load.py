@@ -15,7 +15,7 @@ from store.db import Database
 from store.enums import Backend, GarmentCategory, Role, Split
 from store.leasing import lease_next_sample, release_lease, submit_annotation
 from store.models import Garment, Sample
-from store.rounds import claim_next_episode, start_round
+from store.rounds import RoundSpec, claim_next_episode, start_round
 
 ANSWER = {"action": "fling", "action_points": [[0.1, 0.2, 0.0], [0.4, 0.2, 0.0]], "best_vs_all": False}
 
@@ -36,8 +36,8 @@ def seed_pool(db: Database, samples: int, annotators: int, *, needed: int = 1) -
     with db.transaction() as session:
         garment = Garment(name="load", category=GarmentCategory.long_sleeve, split=Split.train, width_m=0.7, length_m=0.8)
         session.add(garment)
-    start_round(db, name="load", category=garment.category, garment_ids=[garment.id], target_episodes=1,
-                backend=Backend.sim, actor="bench")
+    start_round(db, RoundSpec(name="load", category=garment.category, garment_ids=[garment.id], target_episodes=1,
+                              backend=Backend.sim), actor="bench")
     episode = claim_next_episode(db, "bench")
     with db.transaction() as session:
         session.execute(

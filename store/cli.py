@@ -15,7 +15,7 @@ from sqlalchemy import func, select
 from store import accounts, rounds
 from store.config import load_settings
 from store.db import Database, open_database
-from store.enums import Backend, EpisodeStatus, GarmentCategory, Role, RoundStatus, Split
+from store.enums import Backend, EpisodeStatus, GarmentCategory, Role, RoundPolicy, RoundStatus, Split
 from store.errors import InvalidInput
 from store.models import CollectionRound, CurrentCheckpoint, Episode, Garment, Sample
 
@@ -199,17 +199,19 @@ def rounds_group() -> None:
 
 
 @rounds_group.command("start")
-@click.option("--name", default=None, help="Defaults to '<category> round'.")
+@click.option("--name", default="", help="Defaults to '<category> <UTC date and time>'.")
 @click.option("--category", type=CATEGORY_CHOICE, required=True)
 @click.option("--garment", "garment_names", multiple=True, help="Garment name; repeat. Default: all train garments of the category.")
 @click.option("--episodes", type=int, required=True)
+@click.option("--policy", type=click.Choice([policy.value for policy in RoundPolicy]), default="checkpoint",
+              show_default=True, help="UFONet from --checkpoint, or the simulator's scripted expert (demonstrations).")
 @click.option("--checkpoint", default="latest", show_default=True, help="'latest' or a pinned version number.")
 @click.option("--exploration", type=float, default=0.05, show_default=True)
 @click.option("--backend", type=click.Choice([backend.value for backend in Backend]), default="sim", show_default=True)
 @click.option("--seed", type=int, default=None)
-def rounds_start(name: str | None, category: str, garment_names: tuple[str, ...], episodes: int,
+def rounds_start(name: str, category: str, garment_names: tuple[str, ...], episodes: int, policy: str,
                  checkpoint: str, exploration: float, backend: str, seed: int | None) -> None:
-    """Start a collection round; workers claim its episodes."""
+    """Start a collection round; workers claim its episodes. The store checks the round."""
     database = _db()
     garment_category = GarmentCategory(category)
     pinned = _pinned_version(checkpoint)
@@ -226,12 +228,13 @@ def rounds_start(name: str | None, category: str, garment_names: tuple[str, ...]
     if not found:
         raise InvalidInput(f"no {category} train garments; add one with 'foldloop garments add'")
     ids = [found[garment_name] for garment_name in garment_names] if garment_names else sorted(found.values())
-    collection_round = rounds.start_round(
-        database, name=name or f"{category} round", category=garment_category, garment_ids=ids,
-        target_episodes=episodes, backend=Backend(backend), exploration_rate=exploration,
-        pinned_checkpoint_version=pinned, actor="cli", seed=seed,
+    spec = rounds.RoundSpec(
+        name=name, category=garment_category, garment_ids=ids, target_episodes=episodes, backend=Backend(backend),
+        policy=RoundPolicy(policy), pinned_checkpoint_version=pinned, exploration_rate=exploration, seed=seed,
     )
-    click.echo(f"round {collection_round.id} running: {episodes} episodes of {category} on {len(ids)} garments")
+    collection_round = rounds.start_round(database, spec, actor="cli")
+    click.echo(f"round {collection_round.id} running: {episodes} episodes of {category} on {len(ids)} garments"
+               f" ({policy})")
 
 
 def _pinned_version(checkpoint: str) -> int | None:

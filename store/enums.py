@@ -55,6 +55,15 @@ class Backend(str, enum.Enum):
     real = "real"
 
 
+class RoundPolicy(str, enum.Enum):
+    """Who chooses a round's actions: UFONet from a checkpoint (the latest published one or a
+    pinned version), or the simulator's scripted expert, whose samples are the demonstrations.
+    The expert reads the simulator's ground truth, so it runs only on the ``sim`` backend."""
+
+    checkpoint = "checkpoint"
+    expert = "expert"
+
+
 class RoundStatus(str, enum.Enum):
     pending = "pending"
     running = "running"

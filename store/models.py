@@ -40,6 +40,7 @@ from store.enums import (
     GarmentCategory,
     LeaseStatus,
     Role,
+    RoundPolicy,
     RoundStatus,
     Split,
 )
@@ -158,7 +159,9 @@ class CollectionRound(Base):
     name: Mapped[str] = mapped_column(String(128))
     category: Mapped[GarmentCategory] = mapped_column(_enum(GarmentCategory))
     target_episodes: Mapped[int]
-    # None means "latest published for the category"; a version pins it
+    # who acts: UFONet from a checkpoint, or the simulator's scripted expert (demonstrations)
+    policy: Mapped[RoundPolicy] = mapped_column(_enum(RoundPolicy), default=RoundPolicy.checkpoint)
+    # None means "latest published for the category"; a version pins it (checkpoint policy only)
     pinned_checkpoint_version: Mapped[Optional[int]]
     exploration_rate: Mapped[float] = mapped_column(Float, default=0.05)
     backend: Mapped[Backend] = mapped_column(_enum(Backend))

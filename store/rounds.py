@@ -8,8 +8,10 @@ so two workers never run the same episode.
 from __future__ import annotations
 
 import logging
+import math
 import random
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
@@ -17,10 +19,14 @@ from sqlalchemy.orm import Session
 from store import audit
 from store.db import Database
 from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundStatus, draw_init_recipe
+from store.enums import CheckpointStatus, RoundPolicy
 from store.errors import Conflict, InvalidInput, NotFound
-from store.models import CollectionRound, Episode, Garment, WorkerHeartbeat, utcnow
+from store.models import Checkpoint, CollectionRound, Episode, Garment, WorkerHeartbeat, utcnow
 
 log = logging.getLogger(__name__)
+
+MAX_EPISODES_PER_ROUND = 10_000
+ROUND_NAME_LENGTH = CollectionRound.name.type.length
 
 _TRANSITIONS: dict[str, tuple[set[RoundStatus], RoundStatus]] = {
     "pause": ({RoundStatus.running}, RoundStatus.paused),
@@ -29,39 +35,53 @@ _TRANSITIONS: dict[str, tuple[set[RoundStatus], RoundStatus]] = {
 }
 
 
-def start_round(
-    db: Database,
-    *,
-    name: str,
-    category: GarmentCategory,
-    garment_ids: Sequence[int],
-    target_episodes: int,
-    backend: Backend,
-    exploration_rate: float = 0.05,
-    pinned_checkpoint_version: int | None = None,
-    actor: str,
-    user_id: int | None = None,
-    seed: int | None = None,
-) -> CollectionRound:
-    """Create a running round with ``target_episodes`` pending episodes. Garments are used in
-    turn; each episode gets its own seed and initial-state recipe, drawn from ``seed``."""
-    if target_episodes <= 0:
-        raise InvalidInput(f"a round needs at least one episode, got {target_episodes}")
-    if not 0.0 <= exploration_rate <= 1.0:
-        raise InvalidInput(f"exploration rate must be within [0, 1], got {exploration_rate}")
-    if not garment_ids:
-        raise InvalidInput("a round needs at least one garment")
-    rng = random.Random(seed)
+@dataclass(frozen=True)
+class RoundSpec:
+    """What an operator asks for when starting a collection round. The web form, ``foldloop
+    rounds start`` and scripts only parse their input into one; ``start_round`` checks it
+    against the store, so every client is held to the same rules.
+
+    Args:
+        category: the garment category; every garment and a pinned checkpoint must be of it.
+        garment_ids: the garments, used in turn by the episodes.
+        target_episodes: how many episodes (1 to ``MAX_EPISODES_PER_ROUND``).
+        backend: where the episodes run.
+        policy: UFONet from a checkpoint, or the scripted expert (simulator only).
+        pinned_checkpoint_version: a published checkpoint to use; None is the latest published
+            one at each episode. Only for the checkpoint policy.
+        exploration_rate: the share of exploratory actions, in [0, 1].
+        name: shown to operators; empty gives "<category> <UTC date and time>".
+        seed: draws each episode's seed and initial-state recipe; None draws afresh.
+    """
+
+    category: GarmentCategory
+    garment_ids: Sequence[int]
+    target_episodes: int
+    backend: Backend = Backend.sim
+    policy: RoundPolicy = RoundPolicy.checkpoint
+    pinned_checkpoint_version: int | None = None
+    exploration_rate: float = 0.05
+    name: str = ""
+    seed: int | None = None
+
+
+def start_round(db: Database, spec: RoundSpec, *, actor: str, user_id: int | None = None) -> CollectionRound:
+    """Create a running round with ``spec.target_episodes`` pending episodes. Garments are used
+    in turn; each episode gets its own seed and initial-state recipe, drawn from ``spec.seed``.
+    InvalidInput lists every problem of the spec at once."""
+    rng = random.Random(spec.seed)
     now = utcnow()
+    target_episodes, category = spec.target_episodes, spec.category
     with db.transaction() as session:
-        garments = _garments_of(session, garment_ids, category)
+        garments = _check_round(session, spec)
         collection_round = CollectionRound(
-            name=name,
+            name=spec.name.strip() or f"{category.value} {now:%Y-%m-%d %H:%M}",
             category=category,
             target_episodes=target_episodes,
-            pinned_checkpoint_version=pinned_checkpoint_version,
-            exploration_rate=exploration_rate,
-            backend=backend,
+            policy=spec.policy,
+            pinned_checkpoint_version=spec.pinned_checkpoint_version,
+            exploration_rate=spec.exploration_rate,
+            backend=spec.backend,
             status=RoundStatus.running,
             created_by_id=user_id,
             started_at=now,
@@ -80,22 +100,62 @@ def start_round(
                 )
             )
         audit.record(session, actor, "round.start", "round", collection_round.id, user_id=user_id,
-                     episodes=target_episodes, category=category.value)
-        log.info("round %d started: %d episodes of %s", collection_round.id, target_episodes, category.value)
+                     episodes=target_episodes, category=category.value, policy=spec.policy.value)
+        log.info("round %d started: %d episodes of %s by %s", collection_round.id, target_episodes, category.value,
+                 spec.policy.value)
         return collection_round
 
 
-def _garments_of(session: Session, garment_ids: Sequence[int], category: GarmentCategory) -> list[Garment]:
-    garments = list(session.scalars(select(Garment).where(Garment.id.in_(garment_ids))))
-    found = {garment.id for garment in garments}
-    missing = [garment_id for garment_id in garment_ids if garment_id not in found]
-    if missing:
-        raise NotFound(f"no garment with id {', '.join(map(str, missing))}")
-    wrong = [garment.name for garment in garments if garment.category is not category]
-    if wrong:
-        raise InvalidInput(f"garments {', '.join(wrong)} are not {category.value}")
-    order = {garment_id: position for position, garment_id in enumerate(garment_ids)}
-    return sorted(garments, key=lambda garment: order[garment.id])
+def _check_round(session: Session, spec: RoundSpec) -> list[Garment]:
+    """The round's garments in the spec's order, once every rule holds; else InvalidInput
+    naming every problem (a form shows them all at once)."""
+    problems: list[str] = []
+    if not 0 < spec.target_episodes <= MAX_EPISODES_PER_ROUND:
+        problems.append(f"episodes must be between 1 and {MAX_EPISODES_PER_ROUND}, got {spec.target_episodes}")
+    if math.isnan(spec.exploration_rate) or not 0.0 <= spec.exploration_rate <= 1.0:
+        problems.append(f"exploration rate must be a fraction within [0, 1] (0.05 is 5 %), got {spec.exploration_rate}")
+    if len(spec.name.strip()) > ROUND_NAME_LENGTH:
+        problems.append(f"a round name has at most {ROUND_NAME_LENGTH} characters")
+    garments = _garments_of(session, spec, problems)
+    problems += _policy_problems(session, spec)
+    if problems:
+        raise InvalidInput("; ".join(problems))
+    return garments
+
+
+def _garments_of(session: Session, spec: RoundSpec, problems: list[str]) -> list[Garment]:
+    """The spec's garments in its order; a problem for each unknown or wrong-category one."""
+    if not spec.garment_ids:
+        problems.append("choose at least one garment")
+    garments = {garment.id: garment for garment in session.scalars(select(Garment).where(Garment.id.in_(spec.garment_ids)))}
+    for garment_id in spec.garment_ids:
+        garment = garments.get(garment_id)
+        if garment is None:
+            problems.append(f"unknown garment {garment_id}")
+        elif garment.category is not spec.category:
+            problems.append(f"garment {garment.name} is {garment.category.value}, not {spec.category.value}")
+    return [garments[garment_id] for garment_id in spec.garment_ids if garment_id in garments]
+
+
+def _policy_problems(session: Session, spec: RoundSpec) -> list[str]:
+    """The expert needs the simulator's ground truth and no checkpoint; a pinned checkpoint
+    must be published and of the round's category."""
+    if spec.policy is RoundPolicy.expert:
+        problems = []
+        if spec.backend is not Backend.sim:
+            problems.append(f"the scripted expert runs only in the simulator (backend sim), not on {spec.backend.value}")
+        if spec.pinned_checkpoint_version is not None:
+            problems.append("an expert round uses no checkpoint; leave the checkpoint at latest")
+        return problems
+    version = spec.pinned_checkpoint_version
+    if version is None:
+        return []
+    pinned = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
+    if pinned is None or pinned.status is not CheckpointStatus.published:
+        return [f"checkpoint v{version} is not a published checkpoint"]
+    if pinned.category is not spec.category:
+        return [f"checkpoint v{version} is for {pinned.category.value}, not {spec.category.value}"]
+    return []
 
 
 def change_round(db: Database, round_id: int, verb: str, *, actor: str, user_id: int | None = None) -> CollectionRound:

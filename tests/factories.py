@@ -12,13 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from policy.types import Prediction
+from policy.types import POINT_ACTIONS, Prediction, pick_place_fields
 from store.accounts import create_user
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import ActionType, Backend, GarmentCategory, Role, Split
 from store.models import Garment, Sample, User
-from store.rounds import claim_next_episode, start_round
+from store.rounds import RoundSpec, claim_next_episode, start_round
 from store.samples import SampleFields, log_sample
 
 PASSWORD = "correct-horse-battery"
@@ -84,19 +84,19 @@ def render(xyz: np.ndarray, rgb: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
-    """A fling prediction with K candidates on the cloud and K×K scores, as the worker logs it
-    (``Prediction.to_dict()``)."""
+    """A fling prediction with K candidates on the cloud, K×K scores and pick/place points of
+    every action on the cloud, as the worker logs it (``Prediction.to_dict()``)."""
     candidates = xyz[rng.choice(len(xyz), k, replace=False)]
     r_c = rng.normal(0, 1, (k, k)).astype(np.float32)
     r_a = rng.normal(0, 1, (k, k)).astype(np.float32)
     r_c, r_a = (r_c + r_c.T) / 2, (r_a + r_a.T) / 2
-    r_ca = 0.3 * r_c + 0.7 * r_a
+    r_ca = 0.7 * r_c + 0.3 * r_a  # alignment_weight 0.3, as UFONetConfig
     unsafe = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1) < 0.15
     for matrix in (r_c, r_a, r_ca):
         np.fill_diagonal(matrix, np.nan)
     scores = np.where(unsafe | np.eye(k, dtype=bool), -np.inf, np.nan_to_num(r_ca, nan=-np.inf))
     i, j = sorted(np.unravel_index(np.argmax(scores), scores.shape))
-    fold = xyz[rng.choice(len(xyz), 4, replace=False)]
+    points = xyz[rng.choice(len(xyz), (len(POINT_ACTIONS), 2, 2))]  # (action, pick/place, arm, xyz)
     return Prediction(
         action_type=ActionType.fling.value,
         action_probabilities={"fling": 0.8, "drag": 0.1, "pick_and_place": 0.1},
@@ -110,10 +110,8 @@ def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
         unsafe=unsafe | np.eye(k, dtype=bool),
         best_pair=(int(i), int(j)),
         best_pair_xyz=candidates[[i, j]],
-        fold1_pick=fold[:2],
-        fold1_place=fold[2:],
-        fold2_pick=fold[2:],
-        fold2_place=fold[:2],
+        **pick_place_fields(points),
+        sample_seed=int(rng.integers(2**31)),
     ).to_dict()
 
 
@@ -130,8 +128,8 @@ def make_samples(
     """One running round, one claimed episode, ``count`` logged fling samples."""
     rng = np.random.default_rng(seed)
     garment = garment or make_garment(db)
-    start_round(db, name="test round", category=garment.category, garment_ids=[garment.id],
-                target_episodes=1, backend=Backend.sim, actor="test", seed=seed)
+    start_round(db, RoundSpec(name="test round", category=garment.category, garment_ids=[garment.id],
+                              target_episodes=1, backend=Backend.sim, seed=seed), actor="test")
     episode = claim_next_episode(db, worker)
     assert episode is not None
     samples = []

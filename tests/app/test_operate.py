@@ -2,7 +2,7 @@ from factories import make_garment, make_samples
 from sqlalchemy import func, select
 
 from store.accounts import create_token
-from store.enums import GarmentCategory, RoundStatus
+from store.enums import GarmentCategory, RoundPolicy, RoundStatus
 from store.models import AuditEvent, CollectionRound
 from store.rounds import heartbeat
 
@@ -59,6 +59,7 @@ def test_operator_starts_a_round_from_the_form(client, auth, accounts, db):
         event = session.scalars(select(AuditEvent).where(AuditEvent.action == "round.start")).one()
     assert (created.name, created.target_episodes, created.exploration_rate) == ("morning", 3, 0.1)
     assert created.pinned_checkpoint_version is None and event.actor == "operator"
+    assert created.policy is RoundPolicy.checkpoint and b'<option value="expert"' in page.data
     detail = client.get(response.headers["Location"])
     assert b"Round 1: morning" in detail.data and detail.data.count(b"ls-train-000") >= 3
     assert b'href="/rounds/1/export.mcap"' in detail.data  # the download button
@@ -73,6 +74,8 @@ BAD_ROUND_FORMS = [
     ({"checkpoint": "7"}, b"checkpoint v7 is not a published checkpoint"),
     ({"category": "short_sleeve"}, b"is long_sleeve, not short_sleeve"),
     ({"backend": "hologram"}, b"unknown backend 'hologram'"),
+    ({"policy": "oracle"}, b"unknown policy 'oracle'"),
+    ({"policy": "expert", "backend": "real"}, b"scripted expert runs only in the simulator (backend sim), not on real"),
 ]
 
 
@@ -102,12 +105,16 @@ def test_scripts_start_and_steer_rounds_with_json_and_a_token(client, accounts, 
     assert conflict.status_code == 409 and "it is paused" in conflict.get_json()["error"]
     assert client.post(f"/operate/rounds/{round_id}/resume", headers=headers).status_code == 200
     assert client.post(f"/operate/rounds/{round_id}/abort", headers=headers).status_code == 200
+    expert = client.post("/operate/rounds", headers=headers, json={
+        "category": "short_sleeve", "garment_ids": [garment.id], "episodes": 2, "policy": "expert"})
+    assert expert.status_code == 201
+    assert client.get("/operate/", headers=headers).get_json()["rounds"][0]["policy"] == "expert"
     with db.session() as session:
         assert session.get(CollectionRound, round_id).status is RoundStatus.aborted
     bad = client.post("/operate/rounds", headers=headers, json={"category": "short_sleeve", "garment_ids": [garment.id],
                                                                  "episodes": 2, "exploration_rate": 1.5})
     assert bad.status_code == 422 and "exploration rate" in bad.get_json()["error"]
-    assert _round_count(db) == 1
+    assert _round_count(db) == 2
 
 
 def test_console_shows_rounds_steps_workers_and_backlog(client, auth, accounts, db, app_blobs):

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import pytest
+from alembic.script import ScriptDirectory
 from click.testing import CliRunner
 from sqlalchemy import select
 
 from foldloop.cli import main
-from store.models import ApiToken
+from store.migrate import alembic_config
+from store.enums import RoundPolicy
+from store.models import ApiToken, CollectionRound
 
 
 @pytest.fixture
@@ -22,9 +25,10 @@ def run(db, tmp_path, monkeypatch):
     return invoke
 
 
-def test_db_upgrade_reports_the_revision(run):
+def test_db_upgrade_reports_the_revision(run, db):
+    head = ScriptDirectory.from_config(alembic_config(db.url)).get_current_head()
     result = run("db", "upgrade")
-    assert result.exit_code == 0 and "revision 0001" in result.output
+    assert result.exit_code == 0 and f"revision {head}\n" in result.output
 
 
 def test_users_lifecycle(run):
@@ -89,3 +93,26 @@ def test_a_round_started_from_the_cli_shows_in_status(run):
     status = run("status").output
     assert "1 running" in status and "4 pending" in status and "none published yet" in status
     assert "is paused" in run("rounds", "pause", "1").output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--checkpoint", "99"], "checkpoint v99 is not a published checkpoint"),
+        (["--episodes", "0"], "episodes must be between 1 and"),
+        (["--policy", "expert", "--backend", "real"], "scripted expert runs only in the simulator"),
+    ],
+)
+def test_the_cli_is_held_to_the_stores_round_rules(run, args, message):
+    run("garments", "add", "ls-1", "--category", "long_sleeve", "--width", "0.7", "--length", "0.8")
+    result = run("rounds", "start", "--category", "long_sleeve", "--episodes", "4", *args)
+    assert result.exit_code == 1 and message in result.output and "Traceback" not in result.output
+    assert "round" not in run("rounds", "list").output
+
+
+def test_an_expert_round_from_the_cli(run, db):
+    run("garments", "add", "ls-1", "--category", "long_sleeve", "--width", "0.7", "--length", "0.8")
+    result = run("rounds", "start", "--category", "long_sleeve", "--episodes", "2", "--policy", "expert")
+    assert result.exit_code == 0 and "(expert)" in result.output
+    with db.session() as session:
+        assert session.scalar(select(CollectionRound.policy)) is RoundPolicy.expert

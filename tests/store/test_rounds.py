@@ -5,16 +5,18 @@ from __future__ import annotations
 import pytest
 from factories import make_garment
 
-from store.enums import Backend, EpisodeStatus, GarmentCategory, InitRecipe, RoundStatus
-from store.errors import Conflict, InvalidInput, NotFound
+from store.checkpoints import add_checkpoint, publish_checkpoint
+from store.enums import Backend, EpisodeStatus, GarmentCategory, InitRecipe, RoundPolicy, RoundStatus
+from store.errors import Conflict, InvalidInput
 from store.models import CollectionRound
-from store.rounds import change_round, claim_next_episode, finish_episode, start_round
+from store.rounds import RoundSpec, change_round, claim_next_episode, finish_episode, start_round
 
 
 def _round(db, episodes=3, **kwargs):
     garment = make_garment(db)
-    return start_round(db, name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id],
-                       target_episodes=episodes, backend=Backend.sim, actor="test", seed=1, **kwargs)
+    spec = RoundSpec(name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id],
+                     target_episodes=episodes, backend=Backend.sim, seed=1, **kwargs)
+    return start_round(db, spec, actor="test")
 
 
 def _finish(db, episode, worker):
@@ -71,20 +73,65 @@ def test_abort_stops_pending_episodes(any_db):
     assert claim_next_episode(any_db, "w2") is None
 
 
+def test_an_expert_round_runs_in_the_simulator_without_a_checkpoint(any_db):
+    collection_round = _round(any_db, policy=RoundPolicy.expert)
+    with any_db.session() as session:
+        stored = session.get(CollectionRound, collection_round.id)
+        assert (stored.policy, stored.pinned_checkpoint_version) == (RoundPolicy.expert, None)
+
+
+def _checkpoint(db, blobs, category, publish=True):
+    checkpoint = add_checkpoint(db, blobs, b"weights", category=category, config_name="tiny")
+    if publish:
+        publish_checkpoint(db, checkpoint.version, actor="t")
+    return checkpoint.version
+
+
+def test_a_round_pins_a_published_checkpoint_of_its_category(db, blobs):
+    version = _checkpoint(db, blobs, GarmentCategory.long_sleeve)
+    collection_round = _round(db, pinned_checkpoint_version=version)
+    assert (collection_round.pinned_checkpoint_version, collection_round.policy) == (version, RoundPolicy.checkpoint)
+
+
 @pytest.mark.parametrize(
-    ("changes", "error", "message"),
+    ("changes", "message"),
     [
-        ({"target_episodes": 0}, InvalidInput, "at least one episode"),
-        ({"exploration_rate": 1.5}, InvalidInput, "exploration rate"),
-        ({"garment_ids": [999]}, NotFound, "no garment"),
-        ({"category": GarmentCategory.short_sleeve}, InvalidInput, "are not short_sleeve"),
+        ({"target_episodes": 0}, "episodes must be between 1 and 10000, got 0"),
+        ({"target_episodes": 10_001}, "episodes must be between 1 and 10000"),
+        ({"exploration_rate": 1.5}, r"exploration rate must be a fraction within \[0, 1\]"),
+        ({"exploration_rate": float("nan")}, "exploration rate"),
+        ({"name": "x" * 129}, "at most 128 characters"),
+        ({"garment_ids": []}, "choose at least one garment"),
+        ({"garment_ids": [999]}, "unknown garment 999"),
+        ({"category": GarmentCategory.short_sleeve}, "garment ls-train-000 is long_sleeve, not short_sleeve"),
+        ({"pinned_checkpoint_version": 99}, "checkpoint v99 is not a published checkpoint"),
+        ({"pinned_checkpoint_version": "candidate"}, r"checkpoint v\d+ is not a published checkpoint"),
+        ({"pinned_checkpoint_version": "short_sleeve"}, r"checkpoint v\d+ is for short_sleeve, not long_sleeve"),
+        ({"policy": RoundPolicy.expert, "backend": Backend.real}, "scripted expert runs only in the simulator"),
+        ({"policy": RoundPolicy.expert, "backend": Backend.replay}, "not on replay"),
+        ({"policy": RoundPolicy.expert, "pinned_checkpoint_version": 1}, "an expert round uses no checkpoint"),
     ],
 )
-def test_bad_rounds_are_refused(db, changes, error, message):
+def test_bad_rounds_are_refused(db, blobs, changes, message):
+    """Every rule of a round is the store's, so the CLI, the form and scripts are refused alike."""
     garment = make_garment(db)
+    pinned = changes.get("pinned_checkpoint_version")
+    if pinned == "candidate":
+        changes["pinned_checkpoint_version"] = _checkpoint(db, blobs, GarmentCategory.long_sleeve, publish=False)
+    elif pinned == "short_sleeve":
+        changes["pinned_checkpoint_version"] = _checkpoint(db, blobs, GarmentCategory.short_sleeve)
     arguments = dict(name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id], target_episodes=2,
-                     backend=Backend.sim, actor="t") | changes
-    with pytest.raises(error, match=message):
-        start_round(db, **arguments)
+                     backend=Backend.sim) | changes
+    with pytest.raises(InvalidInput, match=message):
+        start_round(db, RoundSpec(**arguments), actor="t")
     with db.session() as session:
         assert session.query(CollectionRound).count() == 0
+
+
+def test_a_refusal_names_every_problem_at_once(db):
+    garment = make_garment(db)
+    spec = RoundSpec(category=GarmentCategory.long_sleeve, garment_ids=[garment.id, 999], target_episodes=0,
+                     exploration_rate=-1.0, policy=RoundPolicy.expert, backend=Backend.real)
+    with pytest.raises(InvalidInput) as refused:
+        start_round(db, spec, actor="t")
+    assert str(refused.value).count("; ") == 3  # episodes, exploration, garment 999, the expert's backend
