@@ -1,0 +1,122 @@
+"""Hand-made store contents for the learner's tests: expert (demonstration) episodes and annotated
+samples, logged through ``store.samples.log_sample`` exactly as contract 3 of the team sheet says a
+worker logs them, on a flat shirt-shaped cloud with a made-up but consistent ground-truth NOCS."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from factories import prediction, tshirt_cloud
+from policy.config import TINY
+from store.blobs import BlobStore
+from store.db import Database
+from store.enums import ActionType, AnnotationAction, Backend, GarmentCategory, RoundPolicy, Split
+from store.models import Annotation, Episode, Garment, Sample
+from store.rounds import RoundSpec, claim_next_episode, start_round
+from store.samples import SampleFields, log_sample
+
+# the tiny preset on fewer points, so a forward/backward pass takes tens of milliseconds
+CONFIG = dataclasses.replace(TINY, num_points=512, num_presample=3000, min_points=100, attention_keys=128)
+CATEGORY = GarmentCategory.long_sleeve
+CLOUD_POINTS = 3000
+
+
+def add_garment(db: Database, name: str, split: Split) -> Garment:
+    with db.transaction() as session:
+        garment = Garment(name=name, category=CATEGORY, split=split, width_m=0.7, length_m=0.75)
+        session.add(garment)
+    return garment
+
+
+def shirt_nocs(xyz: np.ndarray) -> np.ndarray:
+    """A consistent ground truth: NOCS x, y from the cloud's extent, front layer (z = 1)."""
+    lo, hi = np.array([-0.55, -0.35]), np.array([0.55, 0.30])
+    xy = (xyz[:, :2] - lo) / (hi - lo)
+    return np.column_stack([1.0 - xy[:, 0], xy[:, 1], np.ones(len(xyz))]).astype(np.float32)
+
+
+def metrics(canonicalisation: float, alignment: float, coverage: float) -> dict:
+    return {"coverage": coverage, "iou": coverage - 0.1, "canonicalisation": canonicalisation,
+            "alignment": alignment, "fold1": False, "fold2": False}
+
+
+def start_episodes(db: Database, garments: Sequence[Garment], episodes: int, policy: RoundPolicy) -> list[Episode]:
+    start_round(db, RoundSpec(category=CATEGORY, garment_ids=[g.id for g in garments], target_episodes=episodes,
+                              backend=Backend.sim, policy=policy, seed=1), actor="test")
+    claimed = [claim_next_episode(db, "sim-test") for _ in range(episodes)]
+    assert all(claimed)
+    return claimed  # type: ignore[return-value]
+
+
+# what the expert does at each step of a hand-made episode: fling twice, then fold1, fold2
+EXPERT_STEPS = (ActionType.fling, ActionType.fling, ActionType.fold1, ActionType.fold2)
+
+
+def log_expert_episode(db: Database, blobs: BlobStore, episode: Episode, rng: np.random.Generator) -> list[Sample]:
+    """Steps of an expert episode: flings on the shoulders (R_C > 0), then the two folds."""
+    samples = []
+    canon = 0.6
+    for step, action in enumerate(EXPERT_STEPS):
+        xyz, rgb = tshirt_cloud(rng, CLOUD_POINTS)
+        nocs = shirt_nocs(xyz)
+        shoulders = xyz[[np.argmin(np.abs(nocs[:, 0] - x) + np.abs(nocs[:, 1] - 0.9)) for x in (0.8, 0.2)]]
+        if action is ActionType.fling:
+            points = shoulders.tolist()
+        else:  # left pick, right pick, left place, right place
+            points = np.concatenate([shoulders, shoulders - [0.0, 0.3, 0.0]]).tolist()
+        samples.append(log_sample(db, blobs, episode.id, step, {
+            "xyz": xyz, "rgb": rgb, "nocs": nocs, "vertex": np.arange(len(xyz), dtype=np.int32),
+        }, SampleFields(action_type=action, action_points=points,
+                        metrics_before=metrics(canon, 0.3, 0.5 + 0.1 * step),
+                        metrics_after=metrics(canon - 0.1, 0.25, 0.6 + 0.1 * step))))
+        canon -= 0.1
+    return samples
+
+
+def log_policy_sample(db: Database, blobs: BlobStore, episode: Episode, step: int,
+                      rng: np.random.Generator) -> Sample:
+    """A step of a UFONet round, with its logged prediction (K = 8 candidates)."""
+    xyz, rgb = tshirt_cloud(rng, CLOUD_POINTS)
+    predicted = prediction(xyz, rng)
+    i, j = predicted["best_pair"]
+    return log_sample(db, blobs, episode.id, step, {"xyz": xyz, "rgb": rgb}, SampleFields(
+        prediction=predicted, action_type=ActionType.fling,
+        action_points=[predicted["candidates_xyz"][i], predicted["candidates_xyz"][j]]))
+
+
+def pair(prediction_dict: dict, i: int, j: int) -> dict:
+    c = prediction_dict["candidates_xyz"]
+    return {"xyz": [c[i], c[j]], "candidates": [i, j]}
+
+
+def annotate(db: Database, sample: Sample, user_id: int, labels: Sequence[str], *,
+             action: AnnotationAction = AnnotationAction.fling, best_vs_all: bool = False,
+             points: list | None = None) -> Annotation:
+    """An annotation row as the web app stores it: ranking comparisons on candidate pairs
+    (0,1) vs (2,3), (0,2) vs (1,3), ...; with ``best_vs_all`` the annotator's pair expanded into
+    "first better" comparisons against every other candidate pair, as the app derives them."""
+    pred = sample.prediction
+    own = points if points is not None else [pred["candidates_xyz"][0], pred["candidates_xyz"][1]]
+    comparisons = [{"first": pair(pred, 0, n + 1), "second": pair(pred, n + 2, n + 3), "label": label,
+                    "shown_first": "first", "source": "ranking"} for n, label in enumerate(labels)]
+    if best_vs_all:
+        comparisons += [{"first": {"xyz": own, "candidates": None}, "second": pair(pred, i, j),
+                         "label": "first_better", "shown_first": "first", "source": "best_vs_all"}
+                        for i in range(8) for j in range(i + 1, 8)]
+    with db.transaction() as session:
+        row = Annotation(sample_id=sample.id, user_id=user_id, action=action,
+                         action_points=own if action is AnnotationAction.fling else (points or []),
+                         comparisons=comparisons, best_vs_all=best_vs_all if action is AnnotationAction.fling else None,
+                         idempotency_key=f"k-{sample.id}-{user_id}-{len(labels)}-{rng_key()}")
+        session.add(row)
+    return row
+
+
+_counter = iter(range(10**9))
+
+
+def rng_key() -> int:
+    return next(_counter)
