@@ -103,6 +103,8 @@ class EpisodeStatus(str, enum.Enum):
     succeeded = "succeeded"
     failed = "failed"
     aborted = "aborted"
+    # its worker went silent mid-episode: samples kept, a fresh pending copy runs instead
+    abandoned = "abandoned"
 
 
 class CheckpointStatus(str, enum.Enum):

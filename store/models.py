@@ -355,7 +355,10 @@ class WorkerHeartbeat(Base):
     backend: Mapped[Optional[Backend]] = mapped_column(_enum(Backend))
     state: Mapped[str] = mapped_column(String(32), default="idle")
     episode_id: Mapped[Optional[int]] = mapped_column(ForeignKey("episodes.id", ondelete="SET NULL"))
+    step: Mapped[Optional[int]]  # the step of that episode in flight
     checkpoint_version: Mapped[Optional[int]]
+    # what the operator should know, e.g. a checkpoint that failed to load ("" when all is well)
+    message: Mapped[str] = mapped_column(String(256), default="")
     last_seen: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

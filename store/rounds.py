@@ -265,6 +265,8 @@ def heartbeat(
     backend: Backend | None = None,
     episode_id: int | None = None,
     checkpoint_version: int | None = None,
+    step: int | None = None,
+    message: str = "",
 ) -> None:
     """Say this worker is alive and what it is doing (one row per worker, overwritten)."""
     with db.transaction() as session:
@@ -278,4 +280,6 @@ def heartbeat(
         row.backend = backend
         row.episode_id = episode_id
         row.checkpoint_version = checkpoint_version
+        row.step = step
+        row.message = message[:256]
         row.last_seen = utcnow()
