@@ -13,6 +13,8 @@ from collections.abc import Iterable
 import torch
 import torch.nn.functional as F
 
+from policy import keys
+from policy.types import POINT_ACTIONS
 from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS
 from store.enums import ActionType, ComparisonLabel
 
@@ -29,7 +31,7 @@ ACTION_CODES: dict[ActionType, int] = {a: i for i, a in enumerate(ActionType)}
 # Relative weights (the authors': cls 0.1, keypoints 100, NOCS 100, offsets 10, R_A 0.2).
 DEFAULT_WEIGHTS: dict[str, float] = {
     "variety_nocs": 100.0, "variety_xyz": 10.0, "candidate_bce": 0.1, "nocs": 100.0,
-    "fold_points": 10.0, "classification": 0.1, "reward_c": 1.0, "reward_a": 0.2, "preference": 1.0,
+    "action_points": 10.0, "classification": 0.1, "reward_c": 1.0, "reward_a": 0.2, "preference": 1.0,
 }
 
 
@@ -166,40 +168,52 @@ def preference_loss(r_ca1: torch.Tensor, r_ca2: torch.Tensor, labels: torch.Tens
     return -(mu * logp).sum() / keep.sum().clamp(min=1)
 
 
+def action_points_loss(points: torch.Tensor, target: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """Point regression of each sample's own action: ``points`` (B, len(POINT_ACTIONS), 2, 2, 3)
+    from UFONet, ``target`` (B, 2, 2, 3) pick/place x left/right, ``action`` (B,) ACTION_CODES.
+    Samples whose action has no points (fling, done) are left out."""
+    slot = _stage_index(action, POINT_ACTIONS)  # (B,) position in POINT_ACTIONS or -1
+    mine = points[torch.arange(points.shape[0]), slot.clamp(min=0)]  # (B, 2, 2, 3)
+    return point_regression_loss(mine, target, slot >= 0)
+
+
 def ufonet_losses(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
                   weights: dict[str, float] | None = None) -> dict[str, torch.Tensor]:
     """Every loss whose targets are present, plus ``total`` = their weighted sum.
 
-    Targets (all optional, batch-first): ``action`` (B,) ACTION_CODES and ``smoothed`` (B,) 0/1;
-    ``nocs`` (B, N, 3); ``fling_nocs`` / ``fling_xyz`` (B, 2, 3) left/right (fling samples only);
-    ``fold_points`` (B, 2, 2, 2, 3) (fold1 samples train index 0, fold2 samples index 1);
-    ``sim_pairs`` (B, P, 2, 3) with ``sim_r_c`` / ``sim_r_a`` (B, P); ``pref_pairs1`` /
-    ``pref_pairs2`` (B, P, 2, 3) with ``pref_labels`` (B, P) COMPARISON_CODES.
+    Keys are ``policy.keys``'. Targets (all optional, batch-first): ``ACTION`` (B,) ACTION_CODES
+    and ``SMOOTHED`` (B,) 0/1; ``NOCS_TARGET`` (B, N, 3); ``FLING_NOCS`` / ``FLING_XYZ`` (B, 2, 3)
+    left/right (fling samples only); ``POINTS_TARGET`` (B, 2, 2, 3) pick/place x left/right of the
+    sample's own action (with ``ACTION``; trains that action's slot of ``ACTION_POINTS``);
+    ``SIM_PAIRS`` (B, P, 2, 3) with ``SIM_R_C_TARGET`` / ``SIM_R_A_TARGET`` (B, P);
+    ``PREF_PAIRS1`` / ``PREF_PAIRS2`` (B, P, 2, 3) with ``PREF_LABELS`` (B, P) COMPARISON_CODES.
+    An unknown target key is a ``ValueError`` (a misspelt target would otherwise train nothing).
     """
+    unknown = sorted(set(targets) - keys.TARGETS)
+    if unknown:
+        raise ValueError(f"unknown targets {unknown}; known: {sorted(keys.TARGETS)}")
     w = {**DEFAULT_WEIGHTS, **(weights or {})}
     losses: dict[str, torch.Tensor] = {}
-    action = targets.get("action")
-    if action is not None and "smoothed" in targets:
-        losses["classification"] = classification_loss(out["unfold_logits"], out["fold_logits"],
-                                                       out["smoothed_logit"], action, targets["smoothed"])
-    if "nocs" in targets:
-        losses["nocs"] = symmetric_nocs_loss(out["nocs"], targets["nocs"])
+    action = targets.get(keys.ACTION)
+    if action is not None and keys.SMOOTHED in targets:
+        losses["classification"] = classification_loss(
+            out[keys.UNFOLD_LOGITS], out[keys.FOLD_LOGITS], out[keys.SMOOTHED_LOGIT], action,
+            targets[keys.SMOOTHED])
+    if keys.NOCS_TARGET in targets:
+        losses["nocs"] = symmetric_nocs_loss(out[keys.NOCS], targets[keys.NOCS_TARGET])
     is_fling = None if action is None else action == ACTION_CODES[ActionType.fling]
-    if "fling_nocs" in targets:
-        losses["variety_nocs"], winners = variety_loss(out["candidates_nocs"], targets["fling_nocs"], is_fling)
-        losses["candidate_bce"] = candidate_bce_loss(out["candidate_logits"], winners, is_fling)
-    if "fling_xyz" in targets:
-        losses["variety_xyz"], _ = variety_loss(out["candidates_xyz"], targets["fling_xyz"], is_fling)
-    if "fold_points" in targets and action is not None:
-        losses["fold_points"] = sum(
-            point_regression_loss(out["fold_points"][:, i], targets["fold_points"][:, i],
-                                  action == ACTION_CODES[a])
-            for i, a in enumerate((ActionType.fold1, ActionType.fold2)))
-    if "sim_r_c" in targets:
-        losses["reward_c"] = reward_regression_loss(out["sim_r_c"], targets["sim_r_c"])
-        losses["reward_a"] = reward_regression_loss(out["sim_r_a"], targets["sim_r_a"])
-    if "pref_labels" in targets:
-        losses["preference"] = preference_loss(out["pref_r_ca1"], out["pref_r_ca2"], targets["pref_labels"])
+    if keys.FLING_NOCS in targets:
+        losses["variety_nocs"], winners = variety_loss(out[keys.CANDIDATES_NOCS], targets[keys.FLING_NOCS], is_fling)
+        losses["candidate_bce"] = candidate_bce_loss(out[keys.CANDIDATE_LOGITS], winners, is_fling)
+    if keys.FLING_XYZ in targets:
+        losses["variety_xyz"], _ = variety_loss(out[keys.CANDIDATES_XYZ], targets[keys.FLING_XYZ], is_fling)
+    if keys.POINTS_TARGET in targets and action is not None:
+        losses["action_points"] = action_points_loss(out[keys.ACTION_POINTS], targets[keys.POINTS_TARGET], action)
+    if keys.SIM_R_C_TARGET in targets:
+        losses["reward_c"] = reward_regression_loss(out[keys.SIM_R_C], targets[keys.SIM_R_C_TARGET])
+        losses["reward_a"] = reward_regression_loss(out[keys.SIM_R_A], targets[keys.SIM_R_A_TARGET])
+    if keys.PREF_LABELS in targets:
+        losses["preference"] = preference_loss(out[keys.PREF_R_CA1], out[keys.PREF_R_CA2], targets[keys.PREF_LABELS])
     if not losses:
         raise ValueError(f"no loss applies to targets {sorted(targets)}")
     losses["total"] = sum(w[name] * value for name, value in losses.items())

@@ -10,7 +10,8 @@ import torch
 from policy.checkpoint import load_checkpoint
 from policy.config import UFONetConfig
 from policy.preprocess import sample_points
-from policy.types import Observation, Prediction
+from policy import keys
+from policy.types import Observation, Prediction, pick_place_fields
 from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
 
 
@@ -29,47 +30,53 @@ class Policy:
                 seed: int | None = None) -> Prediction | list[Prediction]:
         """Predict for one observation, or for a list in one batch (returns a list then).
 
-        ``seed`` fixes the point sampling (tests, replay); ``None`` samples afresh.
+        ``seed`` fixes the point sampling (tests, replay); ``None`` draws one. Observation i of a
+        batch is sampled with ``seed + i``, recorded as its ``Prediction.sample_seed``.
         """
         single = isinstance(observation, Observation)
         batch = [observation] if single else list(observation)
         if not batch or not all(isinstance(o, Observation) for o in batch):
             raise TypeError("predict takes an Observation or a non-empty list of Observations")
-        rng = np.random.default_rng(seed)
-        xyz = np.stack([o.xyz[sample_points(o.xyz, self.config, rng)] for o in batch])  # (B, N, 3)
+        base = int(np.random.default_rng().integers(2**31)) if seed is None else int(seed)
+        seeds = [base + i for i in range(len(batch))]
+        index = [sample_points(o.xyz, self.config, rng=s) for o, s in zip(batch, seeds)]
+        xyz = np.stack([o.xyz[i] for o, i in zip(batch, index)])  # (B, N, 3)
         with torch.inference_mode():
-            out = self.model({"xyz": torch.from_numpy(xyz)})
-        preds = [self._prediction({k: v[i].numpy() for k, v in out.items()}) for i in range(len(batch))]
+            out = self.model({keys.XYZ: torch.from_numpy(xyz)})
+        preds = [self._prediction({k: v[b].numpy() for k, v in out.items()}, seeds[b], index[b])
+                 for b in range(len(batch))]
         return preds[0] if single else preds
 
-    def _prediction(self, out: dict[str, np.ndarray]) -> Prediction:
+    def _prediction(self, out: dict[str, np.ndarray], seed: int, index: np.ndarray) -> Prediction:
         cfg = self.config
-        smoothed = float(1.0 / (1.0 + np.exp(-out["smoothed_logit"])))
+        smoothed = float(1.0 / (1.0 + np.exp(-out[keys.SMOOTHED_LOGIT])))
         is_smoothed = smoothed > cfg.smoothed_threshold
-        actions, logits = ((FOLDING_ACTIONS, out["fold_logits"]) if is_smoothed
-                           else (UNFOLDING_ACTIONS, out["unfold_logits"]))
+        actions, logits = ((FOLDING_ACTIONS, out[keys.FOLD_LOGITS]) if is_smoothed
+                           else (UNFOLDING_ACTIONS, out[keys.UNFOLD_LOGITS]))
         probs = np.exp(logits - logits.max())
         probs /= probs.sum()
-        cand = out["candidates_xyz"]  # (K, 3)
+        cand = out[keys.CANDIDATES_XYZ]  # (K, 3)
         dist = np.linalg.norm(cand[:, None] - cand[None], axis=-1)  # (K, K)
         unsafe = dist < cfg.min_pair_distance
         np.fill_diagonal(unsafe, True)
-        masked = {name: _mask_diagonal(out[name]) for name in ("r_c", "r_a", "r_ca")}
-        best = _best_pair(masked["r_ca"], unsafe, dist)
-        fold = out["fold_points"]  # (fold, pick/place, arm, xyz)
+        masked = {name: _mask_diagonal(out[name]) for name in (keys.R_C, keys.R_A, keys.R_CA)}
+        best = _best_pair(masked[keys.R_CA], unsafe, dist)
         return Prediction(
             action_type=actions[int(np.argmax(probs))].value,
             action_probabilities={a.value: float(p) for a, p in zip(actions, probs)},
             smoothed_score=smoothed, is_smoothed=bool(is_smoothed),
-            candidates_xyz=cand, candidates_nocs=out["candidates_nocs"],
+            candidates_xyz=cand, candidates_nocs=out[keys.CANDIDATES_NOCS],
             unsafe=unsafe, best_pair=best, best_pair_xyz=cand[list(best)],
-            fold1_pick=fold[0, 0], fold1_place=fold[0, 1], fold2_pick=fold[1, 0], fold2_place=fold[1, 1],
+            **pick_place_fields(out[keys.ACTION_POINTS]),
+            alignment_weight=_mask_diagonal(out[keys.ALIGNMENT_WEIGHT]) if cfg.learned_beta else None,
+            sample_seed=seed, point_nocs=out[keys.NOCS], point_index=index,
             **masked,
         )
 
 
 def _mask_diagonal(m: np.ndarray) -> np.ndarray:
-    out = m.astype(np.float32, copy=True)
+    """(K, K) -> exactly symmetric float32 with a NaN diagonal (the scorer is symmetric up to rounding)."""
+    out = ((m + m.T) / 2).astype(np.float32)
     np.fill_diagonal(out, np.nan)
     return out
 

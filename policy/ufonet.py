@@ -17,8 +17,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from policy import keys
 from policy.backbone import SparseResUNet
 from policy.config import UFONetConfig
+from policy.types import POINT_ACTIONS
 from store.enums import ActionType
 
 # Classification heads: the unfolding stage picks among these, the folding stage among those.
@@ -26,8 +28,9 @@ UNFOLDING_ACTIONS: tuple[ActionType, ...] = (ActionType.fling, ActionType.drag,
                                              ActionType.pick_and_place)
 FOLDING_ACTIONS: tuple[ActionType, ...] = (ActionType.drag, ActionType.fold1, ActionType.fold2,
                                            ActionType.done)
-# fold_points axes: (fold1/fold2, pick/place, left/right arm, xyz)
-FOLD_POINTS_SHAPE = (2, 2, 2, 3)
+# keys.ACTION_POINTS axes: (POINT_ACTIONS, pick/place, left/right arm, xyz), one attention + offset head
+ACTION_POINTS_SHAPE = (len(POINT_ACTIONS), 2, 2, 3)
+_POINT_COUNT = len(POINT_ACTIONS) * 2 * 2
 
 
 def mlp(widths: list[int], *, last_activation: bool = False) -> nn.Sequential:
@@ -119,7 +122,8 @@ class PairScorer(nn.Module):
             beta = torch.full_like(r_c, self.beta)
         else:
             beta = torch.sigmoid(self.beta_mlp(e).squeeze(-1).view(2, b, p).mean(0))
-        return {"r_c": r_c, "r_a": r_a, "beta": beta, "r_ca": (1 - beta) * r_c + beta * r_a}
+        return {keys.R_C: r_c, keys.R_A: r_a, keys.ALIGNMENT_WEIGHT: beta,
+                keys.R_CA: (1 - beta) * r_c + beta * r_a}
 
 
 class UFONet(nn.Module):
@@ -137,24 +141,24 @@ class UFONet(nn.Module):
         self.nocs_head = mlp([fd, h, 3])
         # fling voting on [F_d, predicted NOCS]: K attention logits, K offsets (NOCS), K score logits
         self.fling_head = mlp([fd + 3, h, 5 * k])
-        # fold1/fold2 x pick/place x left/right: 8 points by attention + offset in task space
-        self.fold_head = mlp([fd, h, 4 * 8])
+        # POINT_ACTIONS x pick/place x left/right: 16 points by attention + offset in task space
+        self.points_head = mlp([fd, h, 4 * _POINT_COUNT])
         self.pair_scorer = PairScorer(c)
 
     def forward(self, batch: dict[str, torch.Tensor],
                 targets: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-        """Run UFONet on ``batch["xyz"]`` (B, N, 3), world frame.
+        """Run UFONet on ``batch[keys.XYZ]`` (B, N, 3), world frame. Every key is named in ``policy.keys``.
 
-        Returns tensors: ``dense`` (B, N, F_d), ``global`` (B, F_g), ``unfold_logits`` (B, 3),
-        ``fold_logits`` (B, 4), ``smoothed_logit`` (B,), ``nocs`` (B, N, 3), ``candidates_nocs`` /
-        ``candidates_xyz`` (B, K, 3), ``candidate_logits`` (B, K), ``fold_points`` (B, 2, 2, 2, 3) and
-        the candidate pair matrices ``r_c``, ``r_a``, ``r_ca``, ``beta`` (B, K, K) (diagonal not
-        masked here). With ``targets``: ``sim_r_c`` / ``sim_r_a`` (B, P) for ``targets["sim_pairs"]``
-        and ``pref_r_ca1`` / ``pref_r_ca2`` (B, P) for ``targets["pref_pairs1"/"pref_pairs2"]``
-        (each (B, P, 2, 3)); the preference pairs see detached features unless
-        ``config.preference_reaches_backbone``.
+        Returns tensors: ``DENSE`` (B, N, F_d), ``GLOBAL`` (B, F_g), ``UNFOLD_LOGITS`` (B, 3),
+        ``FOLD_LOGITS`` (B, 4), ``SMOOTHED_LOGIT`` (B,), ``NOCS`` (B, N, 3), ``CANDIDATES_NOCS`` /
+        ``CANDIDATES_XYZ`` (B, K, 3), ``CANDIDATE_LOGITS`` (B, K), ``ACTION_POINTS`` (B, 4, 2, 2, 3)
+        (``POINT_ACTIONS`` x pick/place x left/right x xyz) and the candidate pair matrices ``R_C``,
+        ``R_A``, ``R_CA``, ``ALIGNMENT_WEIGHT`` (B, K, K) (diagonal not masked here). With
+        ``targets``: ``SIM_R_C`` / ``SIM_R_A`` (B, P) for ``targets[SIM_PAIRS]`` and ``PREF_R_CA1`` /
+        ``PREF_R_CA2`` (B, P) for ``targets[PREF_PAIRS1 / PREF_PAIRS2]`` (each (B, P, 2, 3)); the
+        preference pairs see detached features unless ``config.preference_reaches_backbone``.
         """
-        xyz = batch["xyz"]
+        xyz = batch[keys.XYZ]
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"batch['xyz'] must be (B, N, 3) world-frame points, got {tuple(xyz.shape)}")
         b = xyz.shape[0]
@@ -163,13 +167,13 @@ class UFONet(nn.Module):
         glob = self.global_mlp(dense).amax(dim=1)  # (B, F_g); amax: ~40x faster than max(), no indices
         nocs = self.nocs_head(dense)  # (B, N, 3)
         out = {
-            "dense": dense, "global": glob, "nocs": nocs,
-            "unfold_logits": self.unfold_cls(glob), "fold_logits": self.fold_cls(glob),
-            "smoothed_logit": self.smoothed_cls(glob).squeeze(-1),
+            keys.DENSE: dense, keys.GLOBAL: glob, keys.NOCS: nocs,
+            keys.UNFOLD_LOGITS: self.unfold_cls(glob), keys.FOLD_LOGITS: self.fold_cls(glob),
+            keys.SMOOTHED_LOGIT: self.smoothed_cls(glob).squeeze(-1),
         }
         out.update(self._fling(dense, nocs, xyz))
-        out["fold_points"] = self._fold(dense, xyz)
-        cand = out["candidates_xyz"]  # (B, K, 3)
+        out[keys.ACTION_POINTS] = self._action_points(dense, xyz)
+        cand = out[keys.CANDIDATES_XYZ]  # (B, K, 3)
         grid = torch.stack([cand[:, :, None].expand(b, k, k, 3), cand[:, None].expand(b, k, k, 3)], dim=3)
         scores = self.pair_scorer(dense, nocs, xyz, grid.reshape(b, k * k, 2, 3))
         out.update({name: v.view(b, k, k) for name, v in scores.items()})
@@ -187,31 +191,31 @@ class UFONet(nn.Module):
         offsets = raw[..., k : 4 * k].view(b, n, k, 3)  # (B, N, K, 3)
         cand_nocs = (att[..., None] * (c[:, :, None] + offsets)).sum(dim=1)  # (B, K, 3)
         w = interpolation_weights(cand_nocs, c, self.config.nocs_alpha)  # (B, K, N)
-        return {"candidates_nocs": cand_nocs, "candidates_xyz": w @ xyz,
-                "candidate_logits": raw[..., 4 * k :].mean(dim=1)}  # logits (B, K)
+        return {keys.CANDIDATES_NOCS: cand_nocs, keys.CANDIDATES_XYZ: w @ xyz,
+                keys.CANDIDATE_LOGITS: raw[..., 4 * k :].mean(dim=1)}  # logits (B, K)
 
-    def _fold(self, dense: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
-        """fold1/fold2 pick/place points by attention + offset regression in task space."""
+    def _action_points(self, dense: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """Pick and place points of every POINT_ACTIONS action by attention + offset regression in
+        task space (the fling voting's form, one softmax over the points per predicted point)."""
         b, n, _ = dense.shape
-        raw = self.fold_head(dense)  # (B, N, 32)
-        att = torch.softmax(raw[..., :8], dim=1)  # (B, N, 8)
-        offsets = raw[..., 8:].view(b, n, 8, 3)
-        pts = (att[..., None] * (xyz[:, :, None] + offsets)).sum(dim=1)  # (B, 8, 3)
-        return pts.view(b, *FOLD_POINTS_SHAPE)
+        raw = self.points_head(dense)  # (B, N, 4 * P)
+        att = torch.softmax(raw[..., :_POINT_COUNT], dim=1)  # (B, N, P)
+        offsets = raw[..., _POINT_COUNT:].view(b, n, _POINT_COUNT, 3)
+        pts = (att[..., None] * (xyz[:, :, None] + offsets)).sum(dim=1)  # (B, P, 3)
+        return pts.view(b, *ACTION_POINTS_SHAPE)
 
     def _target_pairs(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor,
                       targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out: dict[str, torch.Tensor] = {}
-        if "sim_pairs" in targets:
-            s = self.pair_scorer(dense, nocs.detach(), xyz, _check_pairs(targets["sim_pairs"], xyz))
-            out["sim_r_c"], out["sim_r_a"] = s["r_c"], s["r_a"]
-        if "pref_pairs1" in targets:
+        if keys.SIM_PAIRS in targets:
+            s = self.pair_scorer(dense, nocs.detach(), xyz, _check_pairs(targets[keys.SIM_PAIRS], xyz))
+            out[keys.SIM_R_C], out[keys.SIM_R_A] = s[keys.R_C], s[keys.R_A]
+        if keys.PREF_PAIRS1 in targets:
             if not self.config.preference_reaches_backbone:
                 dense = dense.detach()
             nocs = nocs.detach()
-            for i in (1, 2):
-                pairs = _check_pairs(targets[f"pref_pairs{i}"], xyz)
-                out[f"pref_r_ca{i}"] = self.pair_scorer(dense, nocs, xyz, pairs)["r_ca"]
+            for pairs_key, out_key in ((keys.PREF_PAIRS1, keys.PREF_R_CA1), (keys.PREF_PAIRS2, keys.PREF_R_CA2)):
+                out[out_key] = self.pair_scorer(dense, nocs, xyz, _check_pairs(targets[pairs_key], xyz))[keys.R_CA]
         return out
 
 

@@ -6,10 +6,12 @@ import pytest
 import torch
 
 from learner.losses import (
-    ACTION_CODES, COMPARISON_CODES, candidate_bce_loss, classification_loss, encode_comparisons,
+    ACTION_CODES, COMPARISON_CODES, action_points_loss, candidate_bce_loss, classification_loss, encode_comparisons,
     point_regression_loss, preference_loss, reward_regression_loss, symmetric_nocs_loss,
     ufonet_losses, variety_loss,
 )
+from policy import keys
+from policy.types import POINT_ACTIONS
 from store.enums import ActionType, ComparisonLabel
 
 
@@ -133,3 +135,23 @@ def test_comparison_encoding():
 def test_ufonet_losses_needs_some_target():
     with pytest.raises(ValueError, match="no loss applies"):
         ufonet_losses({}, {})
+
+
+def test_action_points_loss_trains_each_samples_own_action():
+    points = torch.zeros(3, len(POINT_ACTIONS), 2, 2, 3)
+    points[0, POINT_ACTIONS.index(ActionType.drag)] = 0.2  # the drag sample's own slot is off by 0.2
+    points[0, POINT_ACTIONS.index(ActionType.fold1)] = 5.0  # another action's slot: not its business
+    points[2] = 9.0  # a fling sample has no points to learn
+    target = torch.zeros(3, 2, 2, 3)
+    action = torch.tensor([ACTION_CODES[a] for a in (ActionType.drag, ActionType.pick_and_place, ActionType.fling)])
+    # smooth-L1 of 0.2 everywhere for sample 0, 0 for sample 1, sample 2 excluded: mean over 2 samples
+    one = point_regression_loss(torch.full((1, 2, 2, 3), 0.2), torch.zeros(1, 2, 2, 3)).item()
+    assert action_points_loss(points, target, action).item() == pytest.approx(one / 2, rel=1e-6)
+    out = {keys.ACTION_POINTS: points}
+    got = ufonet_losses(out, {keys.POINTS_TARGET: target, keys.ACTION: action})
+    assert got["action_points"].item() == pytest.approx(one / 2, rel=1e-6)
+
+
+def test_unknown_target_keys_are_refused_by_name():
+    with pytest.raises(ValueError, match="unknown targets \\['fold_points'\\]"):
+        ufonet_losses({}, {"fold_points": torch.zeros(1)})

@@ -19,10 +19,10 @@ def test_shapes_for_n_4000_and_k_8(tiny_model, cloud):
     assert shapes["candidates_xyz"] == shapes["candidates_nocs"] == (2, 8, 3)
     assert shapes["r_ca"] == shapes["r_c"] == shapes["r_a"] == (2, 8, 8)
     assert shapes["unfold_logits"] == (2, 3) and shapes["fold_logits"] == (2, 4)
-    assert shapes["fold_points"] == (2, 2, 2, 2, 3) and shapes["smoothed_logit"] == (2,)
+    assert shapes["action_points"] == (2, 4, 2, 2, 3) and shapes["smoothed_logit"] == (2,)
     # pair scores do not depend on which arm is listed first; beta is the fixed 0.7
     assert torch.allclose(out["r_ca"], out["r_ca"].transpose(1, 2), atol=1e-5)
-    assert torch.allclose(out["beta"], torch.full((2, 8, 8), 0.7))
+    assert torch.allclose(out["alignment_weight"], torch.full((2, 8, 8), 0.7))
     # candidates in task space are convex combinations of cloud points
     lo, hi = out["candidates_xyz"].amin((0, 1)), out["candidates_xyz"].amax((0, 1))
     assert (lo >= batch_of([cloud])["xyz"].amin((0, 1)) - 1e-5).all()
@@ -51,7 +51,7 @@ def test_preference_gradient_reaches_backbone_only_when_switched_on(tiny_model, 
     assert not any(v for n, v in detached.items() if n.startswith(("backbone.", "transformer.")))
     assert any(v for n, v in through.items() if n.startswith("backbone."))
     # heads the preference loss has nothing to do with never get a gradient
-    assert not any(v for n, v in through.items() if n.startswith(("fold_head.", "unfold_cls.", "nocs_head.")))
+    assert not any(v for n, v in through.items() if n.startswith(("points_head.", "unfold_cls.", "nocs_head.")))
 
 
 def test_nocs_loss_trains_nocs_head_and_backbone_not_fling_head(tiny_model, cloud):
@@ -61,4 +61,4 @@ def test_nocs_loss_trains_nocs_head_and_backbone_not_fling_head(tiny_model, clou
     grads = {n: p.grad is not None and bool(p.grad.abs().sum() > 0) for n, p in tiny_model.named_parameters()}
     assert all(grads[n] for n in grads if n.startswith("nocs_head."))
     assert any(grads[n] for n in grads if n.startswith("backbone."))
-    assert not any(grads[n] for n in grads if n.startswith(("fling_head.", "pair_scorer.", "fold_head.")))
+    assert not any(grads[n] for n in grads if n.startswith(("fling_head.", "pair_scorer.", "points_head.")))
