@@ -14,7 +14,7 @@ from functools import wraps
 from typing import Any, TypeVar
 from urllib.parse import urlparse
 
-from flask import Blueprint, Flask, abort, flash, redirect, render_template, request, url_for
+from flask import Blueprint, Flask, abort, flash, g, redirect, render_template, request, url_for
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import CSRFProtect
@@ -49,10 +49,22 @@ class SessionUser(UserMixin):
         return cls(user.id, user.username, user.role)
 
 
+def token_user() -> SessionUser | None:
+    """The user of this request's ``Authorization: Bearer`` token when the token is valid
+    (looked up once per request). A request with a valid token acts as that user and its
+    cookie is ignored; an invalid token authenticates nothing, so the cookie session (and its
+    CSRF check) applies as if there were no header."""
+    if "token_user" not in g:
+        header = request.headers.get("Authorization", "")
+        user = accounts.user_for_token(database(), header[len("Bearer "):].strip()) if header.startswith("Bearer ") else None
+        g.token_user = SessionUser.of(user) if user is not None else None
+    return g.token_user
 
 
 @login_manager.user_loader
 def _load_user(user_id: str) -> SessionUser | None:
+    if token_user() is not None:
+        return None  # the token wins; Flask-Login then asks the request loader
     with database().session() as session:
         user = session.get(User, int(user_id))
     # a disabled account loses its open sessions on the next request
@@ -60,12 +72,8 @@ def _load_user(user_id: str) -> SessionUser | None:
 
 
 @login_manager.request_loader
-def _load_token_user(req: Any) -> SessionUser | None:
-    header = req.headers.get("Authorization", "")
-    if not header.startswith("Bearer "):
-        return None
-    user = accounts.user_for_token(database(), header[len("Bearer "):].strip())
-    return SessionUser.of(user) if user is not None else None
+def _load_token_user(_req: Any) -> SessionUser | None:
+    return token_user()
 
 
 @login_manager.unauthorized_handler
@@ -130,8 +138,9 @@ def logout():
 
 def init_app(app: Flask) -> None:
     login_manager.init_app(app)
-    # Token-authenticated requests carry no cookie and need no CSRF check; browser requests
-    # (forms and the annotation page's fetch calls, which send X-CSRFToken) always get one.
+    # Requests authenticated by a valid token need no CSRF check (a browser cannot be made to
+    # send one); every other unsafe request, cookie session or not, gets one, so a cookie
+    # plus a made-up Authorization header is checked like a cookie alone.
     app.config.setdefault("WTF_CSRF_CHECK_DEFAULT", False)
     csrf.init_app(app)
 
@@ -139,7 +148,7 @@ def init_app(app: Flask) -> None:
     def _csrf_unless_token() -> None:
         if request.method in {"GET", "HEAD", "OPTIONS"} or not app.config.get("WTF_CSRF_ENABLED", True):
             return
-        if request.headers.get("Authorization", "").startswith("Bearer "):
+        if token_user() is not None:
             return
         csrf.protect()
 
