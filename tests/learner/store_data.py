@@ -120,3 +120,28 @@ _counter = iter(range(10**9))
 
 def rng_key() -> int:
     return next(_counter)
+
+
+def make_demonstrations(db: Database, blobs: BlobStore, episodes: int = 5, seed: int = 0) -> list[Episode]:
+    """``episodes`` expert episodes alternating between a train and a test garment."""
+    rng = np.random.default_rng(seed)
+    train, test = add_garment(db, f"ls-train-{seed}", Split.train), add_garment(db, f"ls-test-{seed}", Split.test)
+    made = start_episodes(db, [train, test], episodes, RoundPolicy.expert)
+    for episode in made:
+        log_expert_episode(db, blobs, episode, rng)
+    return made
+
+
+def make_feedback(db: Database, blobs: BlobStore, annotator: int, samples: int = 6, seed: int = 1,
+                  episodes: int = 1) -> list[Sample]:
+    """``samples`` UFONet steps per episode on a train garment, each annotated by ``annotator``
+    (fling on its candidates 0 and 1, two ranking comparisons, best-vs-all yes)."""
+    rng = np.random.default_rng(seed)
+    garment = add_garment(db, f"ls-fb-{seed}", Split.train)
+    logged = []
+    for episode in start_episodes(db, [garment], episodes, RoundPolicy.checkpoint):
+        for step in range(samples):
+            sample = log_policy_sample(db, blobs, episode, step, rng)
+            annotate(db, sample, annotator, ["first_better", "second_better"], best_vs_all=True)
+            logged.append(sample)
+    return logged
