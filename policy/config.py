@@ -38,8 +38,11 @@ class UFONetConfig:
         num_candidates: K fling keypoint candidates.
         nocs_alpha: sharpness of exp(-alpha * |p_nocs - c_n|) mapping NOCS candidates to task space.
         feature_alpha: sharpness of exp(-alpha * |x_n - p|) interpolating features at a point (1/m).
-        beta: fixed R_CA = (1 - beta) R_C + beta R_A weight.
-        learned_beta: predict beta per pair with a small MLP squashed into [0, 1] (real-world fine-tuning).
+        alignment_weight: the paper's beta, the weight of the alignment head in
+            R_CA = (1 - beta) R_C + beta R_A. 0.3, so canonicalisation weighs 0.7, as the authors'
+            released code (``(1 - w) R_A + w R_C`` with w = 0.7).
+        learn_alignment_weight: predict beta per pair with a small MLP squashed into [0, 1]
+            (the paper's real-world fine-tuning).
         smoothed_threshold: sigmoid(smoothed logit) above this sends the episode to folding.
         min_pair_distance: metres; candidate pairs closer than this are unsafe for two arms.
         preference_reaches_backbone: whether the preference loss trains the backbone or only the
@@ -70,8 +73,8 @@ class UFONetConfig:
     num_candidates: int = 8
     nocs_alpha: float = 50.0
     feature_alpha: float = 50.0
-    beta: float = 0.7
-    learned_beta: bool = False
+    alignment_weight: float = 0.3
+    learn_alignment_weight: bool = False
     # decisions
     smoothed_threshold: float = 0.1
     min_pair_distance: float = 0.15
@@ -118,8 +121,8 @@ class UFONetConfig:
             p.append(f"attention_keys={self.attention_keys} must be in 1..num_points={self.num_points}")
         if self.num_candidates < 2:
             p.append(f"num_candidates={self.num_candidates} must be >= 2 to form a pair")
-        if not 0.0 <= self.beta <= 1.0:
-            p.append(f"beta={self.beta} must lie in [0, 1]")
+        if not 0.0 <= self.alignment_weight <= 1.0:
+            p.append(f"alignment_weight={self.alignment_weight} must lie in [0, 1]")
         if not 0.0 < self.smoothed_threshold < 1.0:
             p.append(f"smoothed_threshold={self.smoothed_threshold} must lie in (0, 1)")
         if self.nocs_alpha <= 0 or self.feature_alpha <= 0 or self.min_pair_distance < 0:
@@ -148,7 +151,8 @@ class UFONetConfig:
 
 
 # The authors' released configuration (ResUNet3D CHANNELS 64-64-128-256, transformer d=64 x 2 layers,
-# fea_channels [64, 128, 128], global_nn_channels [128, 256, 1024], K = 8, alpha = 50, beta = 0.7).
+# fea_channels [64, 128, 128], global_nn_channels [128, 256, 1024], K = 8, alpha = 50, and
+# R_CA = 0.7 R_C + 0.3 R_A: their deformable_weight 0.7 multiplies R_C, so the paper's beta is 0.3).
 PAPER = UFONetConfig()
 
 # Same code path, well under 1 M parameters: for tests, CI and the CPU demo (predict p50 <= 50 ms at N = 4,000

@@ -68,7 +68,7 @@ class Policy:
             candidates_xyz=cand, candidates_nocs=out[keys.CANDIDATES_NOCS],
             unsafe=unsafe, best_pair=best, best_pair_xyz=cand[list(best)],
             **pick_place_fields(out[keys.ACTION_POINTS]),
-            alignment_weight=_mask_diagonal(out[keys.ALIGNMENT_WEIGHT]) if cfg.learned_beta else None,
+            alignment_weight=_mask_diagonal(out[keys.ALIGNMENT_WEIGHT]) if cfg.learn_alignment_weight else None,
             sample_seed=seed, point_nocs=out[keys.NOCS], point_index=index,
             **masked,
         )

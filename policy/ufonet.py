@@ -94,7 +94,8 @@ class PointTransformer(nn.Module):
 
 
 class PairScorer(nn.Module):
-    """R_C, R_A (and beta) of an unordered point pair from interpolated features, xyz and NOCS."""
+    """R_C, R_A, the alignment weight beta and R_CA = (1 - beta) R_C + beta R_A of an unordered point
+    pair, from features and NOCS interpolated at its two ends and their xyz."""
 
     def __init__(self, config: UFONetConfig) -> None:
         super().__init__()
@@ -103,8 +104,8 @@ class PairScorer(nn.Module):
         e = config.pair_channels[-1]
         self.r_c = mlp([e, e, 1])
         self.r_a = mlp([e, e, 1])
-        self.beta_mlp = mlp([e, e, 1]) if config.learned_beta else None
-        self.beta = config.beta
+        self.alignment_mlp = mlp([e, e, 1]) if config.learn_alignment_weight else None
+        self.alignment_weight = config.alignment_weight
         self.alpha = config.feature_alpha
 
     def forward(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor,
@@ -118,10 +119,10 @@ class PairScorer(nn.Module):
         e = self.embed(torch.cat([point.flatten(2), point.flip(2).flatten(2)], dim=0))  # (2B, P, E)
         r_c = self.r_c(e).squeeze(-1).view(2, b, p).mean(0)
         r_a = self.r_a(e).squeeze(-1).view(2, b, p).mean(0)
-        if self.beta_mlp is None:
-            beta = torch.full_like(r_c, self.beta)
+        if self.alignment_mlp is None:
+            beta = torch.full_like(r_c, self.alignment_weight)
         else:
-            beta = torch.sigmoid(self.beta_mlp(e).squeeze(-1).view(2, b, p).mean(0))
+            beta = torch.sigmoid(self.alignment_mlp(e).squeeze(-1).view(2, b, p).mean(0))
         return {keys.R_C: r_c, keys.R_A: r_a, keys.ALIGNMENT_WEIGHT: beta,
                 keys.R_CA: (1 - beta) * r_c + beta * r_a}
 

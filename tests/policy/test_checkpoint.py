@@ -41,8 +41,8 @@ def test_other_configuration_is_refused_by_name(tiny_model):
     data = checkpoint_bytes(tiny_model)
     with pytest.raises(InvalidInput, match="different UFONet configuration.*encoder_channels"):
         load_checkpoint(data, PAPER)
-    with pytest.raises(InvalidInput, match="beta: checkpoint 0.7 vs requested 0.5"):
-        load_checkpoint(data, dataclasses.replace(TINY, beta=0.5))
+    with pytest.raises(InvalidInput, match="alignment_weight: checkpoint 0.3 vs requested 0.5"):
+        load_checkpoint(data, dataclasses.replace(TINY, alignment_weight=0.5))
 
 
 def test_corrupt_or_foreign_bytes_are_refused(tiny_model):

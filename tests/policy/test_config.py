@@ -23,12 +23,13 @@ def test_paper_preset_carries_the_released_numbers():
     assert (PAPER.feature_dim, PAPER.attention_layers, PAPER.dense_channels) == (64, 2, (128, 128))
     assert PAPER.global_channels == (256, 1024) and PAPER.num_candidates == 8
     assert (PAPER.num_points, PAPER.num_presample, PAPER.voxel_size) == (4000, 20000, 0.002)
-    assert (PAPER.nocs_alpha, PAPER.beta, PAPER.smoothed_threshold) == (50.0, 0.7, 0.1)
+    # R_CA = 0.7 R_C + 0.3 R_A, as the authors' released code: the alignment head weighs 0.3
+    assert (PAPER.nocs_alpha, PAPER.alignment_weight, PAPER.smoothed_threshold) == (50.0, 0.3, 0.1)
 
 
 @pytest.mark.parametrize("change, message", [
     ({"num_points": 100}, "min_points <= num_points"),
-    ({"beta": 1.5}, "beta=1.5"),
+    ({"alignment_weight": 1.5}, "alignment_weight=1.5"),
     ({"backbone_voxel_size": 0.0}, "backbone_voxel_size=0.0"),
     ({"first_kernel": 4}, "first_kernel=4"),
     ({"backbone": "minkowski"}, "backbone='minkowski'"),
@@ -43,6 +44,6 @@ def test_bad_values_are_named(change, message):
 
 def test_dict_round_trip_and_differences():
     assert UFONetConfig.from_dict(TINY.to_dict()) == TINY
-    assert set(TINY.differences(dataclasses.replace(TINY, beta=0.5))) == {"beta"}
+    assert set(TINY.differences(dataclasses.replace(TINY, alignment_weight=0.5))) == {"alignment_weight"}
     with pytest.raises(ValueError, match="unknown UFONetConfig fields: \\['colour'\\]"):
         UFONetConfig.from_dict({"colour": 1})

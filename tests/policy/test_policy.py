@@ -86,7 +86,7 @@ def test_every_point_action_has_points_and_per_point_arrays_stay_out_of_the_dict
 
 def test_learned_alignment_weight_is_logged_per_pair(cloud):
     torch.manual_seed(0)
-    p = Policy(UFONet(dataclasses.replace(TINY, learned_beta=True)).eval()).predict(Observation(cloud), seed=0)
+    p = Policy(UFONet(dataclasses.replace(TINY, learn_alignment_weight=True)).eval()).predict(Observation(cloud), seed=0)
     w = p.alignment_weight
     assert w.shape == (8, 8) and np.isnan(np.diag(w)).all()
     off = ~np.eye(8, dtype=bool)

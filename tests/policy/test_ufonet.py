@@ -20,9 +20,9 @@ def test_shapes_for_n_4000_and_k_8(tiny_model, cloud):
     assert shapes["r_ca"] == shapes["r_c"] == shapes["r_a"] == (2, 8, 8)
     assert shapes["unfold_logits"] == (2, 3) and shapes["fold_logits"] == (2, 4)
     assert shapes["action_points"] == (2, 4, 2, 2, 3) and shapes["smoothed_logit"] == (2,)
-    # pair scores do not depend on which arm is listed first; beta is the fixed 0.7
+    # pair scores do not depend on which arm is listed first; the alignment weight is the fixed 0.3
     assert torch.allclose(out["r_ca"], out["r_ca"].transpose(1, 2), atol=1e-5)
-    assert torch.allclose(out["alignment_weight"], torch.full((2, 8, 8), 0.7))
+    assert torch.allclose(out["alignment_weight"], torch.full((2, 8, 8), 0.3))
     # candidates in task space are convex combinations of cloud points
     lo, hi = out["candidates_xyz"].amin((0, 1)), out["candidates_xyz"].amax((0, 1))
     assert (lo >= batch_of([cloud])["xyz"].amin((0, 1)) - 1e-5).all()
