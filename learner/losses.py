@@ -19,6 +19,11 @@ from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS
 from store.enums import ActionType, ComparisonLabel
 
 HUBER_DELTA = 0.1
+# Smooth-L1 of pick/place points switches from quadratic to linear at 2 cm. PyTorch's default
+# beta (1 m) on errors of centimetres is MSE / 2 throughout, so an annotator's stray click pulled
+# as hard as it was wrong. The paper says Smooth-L1 without a beta and the authors' released code
+# uses MSE on x, y; 2 cm is our choice, at the scale of a grasp's tolerance.
+POINT_SMOOTH_L1_BETA_M = 0.02
 
 # Preference labels as ints: the position in ComparisonLabel (first_better 0, second_better 1,
 # equal 2, cant_tell 3). Soft targets (P[first], P[second]); cant_tell has none: it is excluded.
@@ -99,10 +104,11 @@ def symmetric_nocs_loss(pred: torch.Tensor, target: torch.Tensor,
 
 def point_regression_loss(pred: torch.Tensor, target: torch.Tensor,
                           weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Smooth-L1 on pick/place points: pred, target (B, ..., 3); mean per sample, masked over B."""
+    """Smooth-L1 (beta ``POINT_SMOOTH_L1_BETA_M``) on pick/place points: pred, target (B, ..., 3)
+    in metres; mean per sample, masked over B."""
     if pred.shape != target.shape:
         raise ValueError(f"point shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
-    per = F.smooth_l1_loss(pred, target, reduction="none").flatten(1).mean(dim=1)
+    per = F.smooth_l1_loss(pred, target, reduction="none", beta=POINT_SMOOTH_L1_BETA_M).flatten(1).mean(dim=1)
     return _masked_mean(per, weights)
 
 

@@ -78,12 +78,22 @@ def test_symmetric_nocs_loss_matches_direct_per_sample_min():
     assert symmetric_nocs_loss(pred, target).item() == pytest.approx(total / 3, rel=1e-5)
 
 
-def test_point_and_reward_regression_are_smooth_l1():
-    pred, target = torch.tensor([[0.0, 2.0, 0.5]]), torch.tensor([[0.5, 0.0, 0.5]])
-    expect = (0.5 * 0.25 + 1.5 + 0.0) / 3
-    assert point_regression_loss(pred, target).item() == pytest.approx(expect)
-    assert reward_regression_loss(pred, target).item() == pytest.approx(expect)
+def smooth_l1(d: float, beta: float) -> float:
+    return 0.5 * d * d / beta if abs(d) < beta else abs(d) - 0.5 * beta
+
+
+def test_point_regression_is_smooth_l1_with_a_2_cm_beta():
+    """Caught: beta back at PyTorch's 1 m (the 5 cm error would cost 0.00125, not 0.04)."""
+    pred, target = torch.tensor([[0.01, 0.05, 0.5]]), torch.tensor([[0.0, 0.0, 0.5]])
+    expect = (smooth_l1(0.01, 0.02) + smooth_l1(0.05, 0.02) + 0.0) / 3  # (0.0025 + 0.04) / 3
+    assert point_regression_loss(pred, target).item() == pytest.approx(expect, rel=1e-5)
     assert point_regression_loss(pred, target, torch.tensor([0.0])).item() == 0.0
+
+
+def test_reward_regression_is_smooth_l1_with_beta_1_as_the_authors():
+    pred, target = torch.tensor([[0.0, 2.0, 0.5]]), torch.tensor([[0.5, 0.0, 0.5]])
+    expect = (smooth_l1(0.5, 1.0) + smooth_l1(2.0, 1.0) + 0.0) / 3
+    assert reward_regression_loss(pred, target).item() == pytest.approx(expect)
 
 
 def test_classification_uses_the_stage_head():
