@@ -28,11 +28,13 @@ COMMANDS: dict[str, str] = {
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
     "sim": "robot_worker.sim.cli:sim",
+    "worker": "robot_worker.cli:worker",
     "garments": "store.cli:garments",
     "rounds": "store.cli:rounds_group",
     "web": "app.cli:web",
     "export": "export.cli:export",
     "import": "export.cli:import_",
+    "annotate-sim": "learner.sim_annotator:annotate_sim",
 }
 
 

@@ -1,0 +1,499 @@
+"""A simulated annotator: a client of the web app's JSON API that answers as a person would,
+from simulator ground truth (``foldloop annotate-sim``).
+
+It takes exactly a person's path (``app/api.py``): a bearer token, one lease at a time,
+heartbeats while it thinks, the page's payload, an idempotency key per answer that a retry
+reuses, and retries with backoff when the network fails. What a person sees, it rebuilds:
+``GET /api/sim/sample`` (``app/sim_api.py``) gives the leased sample's garment template, the
+cloth's vertex positions at the step and the ground-truth NOCS of every observed point.
+
+- Best action type and points: the scripted expert's choice for that state
+  (``robot_worker.sim.expert.expert_action``), in the store's point order.
+- Each fling-pair comparison: by the expected outcome of both pairs, either from a fork of the
+  simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
+  result, cached per pair within a sample) or from the keypoint proxy (``keypoints``: closeness
+  of both grasps to the shoulders, ``fling_pair_score``). Within a margin the pairs are "equal".
+- "My pair beats every predicted pair" (best-vs-all, fling answers only): the expert's own pair
+  against the pairs it was shown, by the same oracle.
+- Like a person, it is sometimes wrong (``noise``: a definite label replaced by another) and
+  sometimes unsure (``cant_tell``).
+
+At the end it prints throughput and how often its submitted labels agree with the rollout
+oracle (with ``keypoints``, on every ``audit_every``-th sample it also runs the rollouts).
+"""
+
+from __future__ import annotations
+
+import base64
+import http.client
+import io
+import json
+import logging
+import random
+import threading
+import time
+import urllib.error
+import urllib.request
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import click
+import numpy as np
+
+from store.enums import ActionType, ComparisonLabel
+from store.errors import FoldLoopError
+
+log = logging.getLogger(__name__)
+
+OracleKind = Literal["rollout", "keypoints"]
+# rollout: R_CA rewards (units of metrics.REWARD_SCALE) closer than this are "equal"
+ROLLOUT_EQUAL_MARGIN = 0.25
+# keypoints: summed NOCS (x, y) distances to the shoulders closer than this are "equal"
+KEYPOINT_EQUAL_MARGIN = 0.03
+SIM_ARRAYS = "sim_state,xyz,rgb,nocs,vertex,image,depth,mask"
+RETRY_STATUSES = frozenset({502, 503, 504})
+MAX_BACKOFF_SECONDS = 10.0
+DEFINITE = (ComparisonLabel.first_better, ComparisonLabel.second_better, ComparisonLabel.equal)
+
+
+class ApiError(FoldLoopError):
+    """The web app refused a request (4xx) or could not be reached after every retry."""
+
+    def __init__(self, status: int | None, message: str) -> None:
+        super().__init__(f"{message} (HTTP {status})" if status else message)
+        self.status = status
+
+
+class ApiClient:
+    """JSON over HTTP with a bearer token. Network errors and 502/503/504 are retried with
+    exponential backoff and jitter; any other refusal raises ``ApiError`` at once."""
+
+    def __init__(self, url: str, token: str, *, retries: int = 5, backoff: float = 0.5, timeout: float = 60.0,
+                 rng: random.Random | None = None) -> None:
+        if not url.startswith(("http://", "https://")):
+            raise ApiError(None, f"--url must start with http:// or https://, got {url!r}")
+        self.url = url.rstrip("/")
+        self.token = token
+        self.retries = retries
+        self.backoff = backoff
+        self.timeout = timeout
+        self.rng = rng or random.Random()
+
+    def get(self, path: str, headers: dict[str, str] | None = None) -> dict[str, Any]:
+        return self.request("GET", path, None, headers)
+
+    def post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
+        return self.request("POST", path, body)
+
+    def request(self, method: str, path: str, body: dict[str, Any] | None = None,
+                headers: dict[str, str] | None = None) -> dict[str, Any]:
+        attempt = 0
+        while True:
+            try:
+                return self._send(method, path, body, headers)
+            except _Retryable as error:
+                if attempt == self.retries:
+                    raise ApiError(error.status, f"{method} {path}: no answer from {self.url} after "
+                                                 f"{attempt + 1} tries ({error})") from None
+                delay = min(self.backoff * 2 ** attempt, MAX_BACKOFF_SECONDS) * self.rng.uniform(0.5, 1.5)
+                attempt += 1
+                log.warning("%s %s failed (%s); retry %d/%d in %.1f s", method, path, error, attempt,
+                            self.retries, delay)
+                time.sleep(delay)
+
+    def _send(self, method: str, path: str, body: dict[str, Any] | None,
+              headers: dict[str, str] | None) -> dict[str, Any]:
+        """One request; a failure worth retrying raises ``_Retryable``."""
+        data = None if body is None else json.dumps(body).encode()
+        all_headers = {"Authorization": f"Bearer {self.token}", "Accept": "application/json",
+                       "Content-Type": "application/json", **(headers or {})}
+        request = urllib.request.Request(self.url + path, data=data, method=method, headers=all_headers)
+        try:
+            with urllib.request.urlopen(request, timeout=self.timeout) as response:
+                return json.load(response)
+        except urllib.error.HTTPError as error:
+            with error:
+                message = _error_message(error)
+            if error.code in RETRY_STATUSES:
+                raise _Retryable(f"HTTP {error.code}: {message}", error.code) from None
+            raise ApiError(error.code, f"{method} {path}: {message}") from None
+        except (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError) as error:
+            raise _Retryable(str(getattr(error, "reason", None) or error or type(error).__name__)) from None
+
+
+class _Retryable(Exception):
+    """A network failure or a gateway's 502/503/504: the request may succeed if sent again."""
+
+    def __init__(self, reason: str, status: int | None = None) -> None:
+        super().__init__(reason)
+        self.status = status
+
+
+def _error_message(error: urllib.error.HTTPError) -> str:
+    try:
+        return str(json.load(error).get("error", error.reason))
+    except (ValueError, AttributeError):
+        return str(error.reason)
+
+
+# ---- the sample as the simulator sees it ---------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimSample:
+    """A leased sample rebuilt in the simulator: the rig with the cloth as it was at the step,
+    the state itself (to fork from), and the camera frame the worker logged."""
+
+    sample_id: int
+    rig: Any  # robot_worker.sim.rig.SimRig
+    state: np.ndarray  # (V, 3) float32 cloth vertex positions at observation time
+    frame: Any  # robot_worker.rig.Frame
+
+
+def decode_npy(text: str) -> np.ndarray:
+    return np.load(io.BytesIO(base64.b64decode(text)), allow_pickle=False)
+
+
+def rebuild(truth: dict[str, Any]) -> SimSample:
+    """The simulator at the sample's step, from ``GET /api/sim/sample``'s reply."""
+    from robot_worker.rig import Frame
+    from robot_worker.sim.garment import GarmentTemplate
+    from robot_worker.sim.rig import SimRig
+
+    arrays = {name: decode_npy(text) for name, text in truth["arrays"].items()}
+    camera = truth["camera"] or {}
+    rig = SimRig(GarmentTemplate.from_params(truth["garment"]["template_params"]), int(truth["episode"]["seed"]))
+    rig.cloth.set_state(arrays["sim_state"])
+    frame = Frame(
+        rgb=arrays["image"], depth=arrays["depth"], mask=arrays["mask"], points_xyz=arrays["xyz"],
+        points_rgb=arrays["rgb"], points_nocs=arrays["nocs"], points_vertex=arrays["vertex"],
+        intrinsics=np.asarray(camera.get("intrinsics", np.eye(3))), extrinsics=np.asarray(camera.get("extrinsics", np.eye(4))),
+    )
+    return SimSample(int(truth["sample_id"]), rig, arrays["sim_state"], frame)
+
+
+# ---- oracles -------------------------------------------------------------------------------
+
+
+class PairOracle(Protocol):
+    """How good a fling pair (2, 3) world frame (left, right) is; higher is better. Two pairs
+    closer than ``margin`` are equal."""
+
+    margin: float
+
+    def score(self, pair: np.ndarray) -> float: ...
+
+
+class RolloutOracle:
+    """Fork the simulator state and fling: the pair's R_CA reward, (1 - beta) R_C + beta R_A,
+    with the policy's own beta, so the label says what the scores are trained to rank. A fling
+    the rig refuses (off the cloth, out of reach) is worse than any that runs."""
+
+    margin = ROLLOUT_EQUAL_MARGIN
+
+    def __init__(self, sample: SimSample) -> None:
+        from policy.config import UFONetConfig
+
+        self.sample = sample
+        self.beta = UFONetConfig().alignment_weight
+        self.before = sample.rig.metrics()
+        self._scores: dict[tuple[float, ...], float] = {}
+        self.rollouts = 0
+
+    def score(self, pair: np.ndarray) -> float:
+        from robot_worker.sim.metrics import rewards
+
+        key = tuple(np.round(np.asarray(pair, dtype=float), 5).ravel())
+        if key not in self._scores:
+            rig = self.sample.rig
+            rig.cloth.set_state(self.sample.state)
+            outcome = rig.fling(np.asarray(pair[0], float), np.asarray(pair[1], float))
+            self.rollouts += 1
+            if outcome.ok:
+                r_c, r_a = rewards(self.before, rig.metrics())
+                self._scores[key] = (1 - self.beta) * r_c + self.beta * r_a
+            else:
+                self._scores[key] = -np.inf
+            rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
+        return self._scores[key]
+
+
+class KeypointOracle:
+    """The cheap proxy: how close (in ground-truth NOCS) both grasps are to the shoulders,
+    the semantic points people prefer to fling by (``fling_pair_score``)."""
+
+    margin = KEYPOINT_EQUAL_MARGIN
+
+    def __init__(self, sample: SimSample) -> None:
+        self.sample = sample
+
+    def score(self, pair: np.ndarray) -> float:
+        from robot_worker.sim.expert import fling_pair_score
+
+        frame = self.sample.frame
+        nearest = [int(np.argmin(np.linalg.norm(frame.points_xyz - np.asarray(p), axis=1))) for p in pair]
+        return fling_pair_score(self.sample.rig.mesh, frame.points_nocs[nearest[0]], frame.points_nocs[nearest[1]])
+
+
+def make_oracle(kind: OracleKind, sample: SimSample) -> PairOracle:
+    return RolloutOracle(sample) if kind == "rollout" else KeypointOracle(sample)
+
+
+def judge(oracle: PairOracle, first: np.ndarray, second: np.ndarray) -> ComparisonLabel:
+    """The noiseless label of "first vs second" by ``oracle``."""
+    a, b = oracle.score(first), oracle.score(second)
+    if a == b or abs(a - b) < oracle.margin:  # a == b: two refused flings (-inf)
+        return ComparisonLabel.equal
+    return ComparisonLabel.first_better if a > b else ComparisonLabel.second_better
+
+
+@dataclass
+class Person:
+    """The ways a person departs from the oracle: unsure (can't tell) with probability
+    ``cant_tell``, otherwise wrong (another definite label) with probability ``noise``."""
+
+    noise: float = 0.0
+    cant_tell: float = 0.0
+    rng: random.Random = field(default_factory=random.Random)
+
+    def __post_init__(self) -> None:
+        for name in ("noise", "cant_tell"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be within [0, 1], got {getattr(self, name)}")
+
+    def says(self, truth: ComparisonLabel) -> ComparisonLabel:
+        if self.rng.random() < self.cant_tell:
+            return ComparisonLabel.cant_tell
+        if self.rng.random() < self.noise:
+            return self.rng.choice([label for label in DEFINITE if label is not truth])
+        return truth
+
+
+# ---- one answer ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The payload for ``POST /api/submit`` and the noiseless labels behind its comparisons."""
+
+    annotation: dict[str, Any]
+    truths: list[ComparisonLabel]
+
+
+def _pair(side: dict[str, Any]) -> np.ndarray:
+    return np.asarray(side["xyz"], dtype=float)  # (2, 3)
+
+
+def answer(sample: SimSample, questions: list[dict[str, Any]], oracle: PairOracle, person: Person) -> Answer:
+    """The expert's action for the sample's state, and for a fling the comparisons the page
+    asked (``questions`` from ``GET /api/sample``) and the best-vs-all reply."""
+    from robot_worker.sim.expert import expert_action
+
+    metrics = sample.rig.metrics()
+    folds_done = 2 if metrics.fold2 else 1 if metrics.fold1 else 0
+    expert = expert_action(sample.rig, sample.frame, folds_done)
+    annotation: dict[str, Any] = {
+        "action": expert.action_type.value,
+        "action_points": [[float(value) for value in point] for point in expert.points],
+    }
+    if expert.action_type is not ActionType.fling or not questions:
+        return Answer(annotation, [])
+    truths = [judge(oracle, _pair(q["first"]), _pair(q["second"])) for q in questions]
+    annotation["comparisons"] = [
+        {"first": q["first"], "second": q["second"], "label": person.says(truth).value,
+         "shown_first": q["shown_first"], "source": "ranking"}
+        for q, truth in zip(questions, truths)
+    ]
+    own = np.asarray(expert.points, dtype=float)
+    shown = {tuple(map(tuple, q[side]["xyz"])) for q in questions for side in ("first", "second")}
+    annotation["best_vs_all"] = all(judge(oracle, own, np.asarray(pair)) is ComparisonLabel.first_better
+                                    for pair in shown)
+    return Answer(annotation, truths)
+
+
+# ---- the session ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AnnotatorConfig:
+    url: str
+    token: str
+    oracle: OracleKind = "rollout"
+    noise: float = 0.0
+    cant_tell: float = 0.0
+    max_samples: int | None = None  # stop after this many answers (None: run until stopped)
+    stop_when_empty: bool = False  # stop when the queue is empty instead of waiting for samples
+    audit_every: int = 5  # keypoints oracle: also roll out every n-th sample to measure agreement
+    poll_seconds: float = 5.0
+    seed: int | None = None
+
+
+@dataclass
+class Summary:
+    annotated: int = 0
+    comparisons: int = 0
+    skipped: int = 0
+    rollouts: int = 0
+    audited: int = 0  # comparisons with a rollout label
+    agreed: int = 0  # of those, submitted label == rollout label
+    cant_tell: int = 0  # of those, submitted as can't tell (not counted as agreeing or not)
+    seconds: float = 0.0
+
+    def agreement(self) -> float | None:
+        counted = self.audited - self.cant_tell
+        return self.agreed / counted if counted else None
+
+    def lines(self) -> list[str]:
+        rate = 60.0 * self.annotated / self.seconds if self.seconds else 0.0
+        per = self.seconds / self.annotated if self.annotated else 0.0
+        agreement = self.agreement()
+        return [
+            f"annotated {self.annotated} samples ({self.comparisons} comparisons, {self.skipped} skipped) "
+            f"in {self.seconds:.1f} s: {rate:.1f} samples/min, {per:.1f} s per sample, {self.rollouts} rollouts",
+            "agreement with rollout: "
+            + (f"{agreement:.1%} of {self.audited - self.cant_tell} comparisons ({self.cant_tell} can't tell)"
+               if agreement is not None else "no comparisons audited"),
+        ]
+
+
+@contextmanager
+def heartbeats(client: ApiClient, token: str, every: float) -> Iterator[None]:
+    """Renew the lease every ``every`` seconds while the body runs (a person thinking)."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        while not stop.wait(every):
+            try:
+                client.post("/api/heartbeat", {"token": token})
+            except ApiError as error:
+                log.warning("heartbeat refused: %s", error)
+                return
+
+    thread = threading.Thread(target=beat, name="lease-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
+class SimAnnotator:
+    """One simulated person working through the queue."""
+
+    def __init__(self, config: AnnotatorConfig) -> None:
+        self.config = config
+        rng = random.Random(config.seed)
+        self.client = ApiClient(config.url, config.token, rng=random.Random(rng.random()))
+        self.person = Person(config.noise, config.cant_tell, random.Random(rng.random()))
+        self.summary = Summary()
+        self._unanswerable: set[int] = set()
+
+    def run(self) -> Summary:
+        whoami = self.client.get("/api/whoami")
+        log.info("annotating as %s (%s) on %s with the %s oracle", whoami["username"], whoami["role"],
+                 self.config.url, self.config.oracle)
+        start = time.monotonic()
+        try:
+            while self.config.max_samples is None or self.summary.annotated < self.config.max_samples:
+                if not self._one():
+                    if self.config.stop_when_empty:
+                        break
+                    time.sleep(self.config.poll_seconds)
+        finally:
+            self.summary.seconds = time.monotonic() - start
+        return self.summary
+
+    def _one(self) -> bool:
+        """Lease, answer and submit one sample; False when there was nothing to answer."""
+        lease = self.client.post("/api/lease", {})["lease"]
+        if lease is None:
+            return False
+        token, sample_id = lease["token"], int(lease["sample_id"])
+        if sample_id in self._unanswerable:
+            self.client.post("/api/skip", {"token": token})
+            return False  # only samples it cannot answer are left for it
+        started = time.monotonic()
+        try:
+            with heartbeats(self.client, token, every=max(lease["lease_seconds"] / 3.0, 1.0)):
+                headers = {"X-Lease-Token": token}
+                shown = self.client.get("/api/sample?arrays=", headers)
+                sample = rebuild(self.client.get(f"/api/sim/sample?arrays={SIM_ARRAYS}", headers))
+                reply = self._answer_and_submit(token, sample, shown["comparisons"], started)
+        except ApiError as error:
+            if error.status not in (409, 422):
+                raise
+            log.warning("sample %d skipped: %s", sample_id, error)
+            self._unanswerable.add(sample_id)
+            self.summary.skipped += 1
+            self._release(token)
+            return True
+        log.info("sample %d answered: annotation %d, %d comparisons%s", sample_id, reply["annotation_id"],
+                 reply["comparisons"], " (repeat)" if reply["repeated"] else "")
+        return True
+
+    def _answer_and_submit(self, token: str, sample: SimSample, questions: list[dict[str, Any]],
+                           started: float) -> dict[str, Any]:
+        oracle = make_oracle(self.config.oracle, sample)
+        result = answer(sample, questions, oracle, self.person)
+        result.annotation["seconds_spent"] = time.monotonic() - started
+        self._audit(sample, oracle, questions, result)
+        body = {"token": token, "idempotency_key": uuid.uuid4().hex, "annotation": result.annotation}
+        reply = self.client.post("/api/submit", body)  # the client retries with this same key
+        self.summary.annotated += 1
+        self.summary.comparisons += len(result.truths)
+        return reply
+
+    def _audit(self, sample: SimSample, oracle: PairOracle, questions: list[dict[str, Any]], result: Answer) -> None:
+        """Count how many submitted labels the rollout oracle agrees with."""
+        if not result.truths:
+            return
+        if isinstance(oracle, RolloutOracle):
+            rollout, truths = oracle, result.truths
+        elif self.config.audit_every and self.summary.annotated % self.config.audit_every == 0:
+            rollout = RolloutOracle(sample)
+            truths = [judge(rollout, _pair(q["first"]), _pair(q["second"])) for q in questions]
+        else:
+            return
+        self.summary.rollouts += rollout.rollouts
+        submitted = [ComparisonLabel(c["label"]) for c in result.annotation["comparisons"]]
+        self.summary.audited += len(truths)
+        self.summary.cant_tell += sum(label is ComparisonLabel.cant_tell for label in submitted)
+        self.summary.agreed += sum(label is truth for label, truth in zip(submitted, truths))
+
+    def _release(self, token: str) -> None:
+        try:
+            self.client.post("/api/skip", {"token": token})
+        except ApiError as error:  # an expired lease needs no release
+            log.info("lease not released: %s", error)
+
+
+@click.command("annotate-sim")
+@click.option("--url", required=True, help="The web app, e.g. http://127.0.0.1:5000")
+@click.option("--token", envvar="FOLDLOOP_API_TOKEN", required=True,
+              help="An annotator's API token ('foldloop tokens create'); or set FOLDLOOP_API_TOKEN.")
+@click.option("--oracle", type=click.Choice(["rollout", "keypoints"]), default="rollout", show_default=True)
+@click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Chance a comparison's label is wrong.")
+@click.option("--cant-tell", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Chance a comparison is answered 'can't tell'.")
+@click.option("--max", "max_samples", type=click.IntRange(1), default=None, help="Stop after N answers.")
+@click.option("--stop-when-empty", is_flag=True, help="Stop when the queue is empty instead of waiting.")
+@click.option("--audit-every", type=click.IntRange(0), default=5, show_default=True,
+              help="With --oracle keypoints, roll out every N-th sample too, to measure agreement (0: never).")
+@click.option("--seed", type=int, default=None, help="Seed of the noise and can't-tell draws.")
+def annotate_sim(url: str, token: str, oracle: OracleKind, noise: float, cant_tell: float, max_samples: int | None,
+                 stop_when_empty: bool, audit_every: int, seed: int | None) -> None:
+    """Annotate samples over the web app's JSON API as a person would, from simulator ground truth."""
+    annotator = SimAnnotator(AnnotatorConfig(url=url, token=token, oracle=oracle, noise=noise, cant_tell=cant_tell,
+                                             max_samples=max_samples, stop_when_empty=stop_when_empty,
+                                             audit_every=audit_every, seed=seed))
+    try:
+        annotator.run()
+    except KeyboardInterrupt:
+        click.echo("stopped", err=True)
+    for line in annotator.summary.lines():
+        click.echo(line)

@@ -1,0 +1,256 @@
+"""The simulated annotator against a served web app (waitress on a free port, real HTTP), on
+samples logged from real SimRig frames as the worker logs them (TEAM.md contract 3)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from factories import make_accounts, make_samples, prediction
+from flask import Flask
+from sqlalchemy import select
+from waitress.server import create_server
+
+from app import create_app
+from foldloop.cli import main
+from learner.sim_annotator import AnnotatorConfig, ApiClient, ApiError, Person, SimAnnotator
+from robot_worker.sim.expert import expert_action, fling_pair_score
+from robot_worker.sim.garment import garment_set
+from robot_worker.sim.metrics import rewards
+from robot_worker.sim.rig import SimRig
+from store.accounts import create_token
+from store.blobs import LocalBlobStore
+from store.db import Database
+from store.enums import ActionType, Backend, ComparisonLabel, GarmentCategory, InitRecipe, Split
+from store.models import Annotation, Garment, Sample
+from store.rounds import RoundSpec, claim_next_episode, start_round
+from store.samples import SampleFields, log_sample
+
+SEED = 3  # a random-lift state of the first long-sleeve train garment that the expert flings from
+
+
+@dataclass
+class Served:
+    url: str
+    db: Database
+    blobs: LocalBlobStore
+    token: str
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@contextmanager
+def serving(application: Flask, port: int) -> Iterator[str]:
+    """The app served by waitress on 127.0.0.1:``port`` in a thread, stopped on exit."""
+    server = create_server(application, host="127.0.0.1", port=port, threads=4)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.close()
+        server.task_dispatcher.shutdown()
+        thread.join(timeout=10)
+
+
+def _app(db: Database, blob_dir: Path, lease_seconds: int) -> Flask:
+    return create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(blob_dir),
+                       "SECRET_KEY": "test-secret", "LEASE_SECONDS": lease_seconds, "GOLD_RATE": 0.0})
+
+
+@pytest.fixture
+def served(db: Database, tmp_path: Path) -> Iterator[Served]:
+    """A served app whose leases expire after 2 s unless renewed (rollouts take longer, so an
+    answer only lands if the annotator's heartbeats work), and an annotator's API token."""
+    accounts = make_accounts(db, annotators=1)
+    _, token = create_token(db, accounts.annotators[0].username, "sim annotator")
+    with serving(_app(db, tmp_path / "blobs", lease_seconds=2), _free_port()) as url:
+        yield Served(url, db, LocalBlobStore(tmp_path / "blobs"), token)
+
+
+@dataclass
+class Logged:
+    sample: Sample
+    rig: SimRig  # still at the sample's step
+    frame: object
+
+
+def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED) -> Logged:
+    """A round on a simulator garment and one step logged from a real SimRig frame."""
+    template = garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0]
+    with db.transaction() as session:
+        garment = Garment(name=f"sim-ls-{seed}", category=GarmentCategory.long_sleeve, split=Split.train,
+                          width_m=0.7, length_m=0.8, template_params=template.params)
+        session.add(garment)
+    start_round(db, RoundSpec(category=garment.category, garment_ids=[garment.id], target_episodes=1,
+                              backend=Backend.sim, seed=seed), actor="test")
+    episode = claim_next_episode(db, "sim-test")
+    assert episode is not None
+    rig = SimRig(template, episode.seed)
+    rig.reset(InitRecipe(episode.init_recipe["kind"]))
+    frame = rig.observe()
+    predicted = prediction(frame.points_xyz, np.random.default_rng(seed))
+    arrays = {"xyz": frame.points_xyz, "rgb": frame.points_rgb, "image": frame.rgb, "depth": frame.depth,
+              "mask": frame.mask, "nocs": frame.points_nocs, "vertex": frame.points_vertex,
+              "sim_state": rig.positions.astype(np.float32)}
+    camera = {"intrinsics": frame.intrinsics.tolist(), "extrinsics": frame.extrinsics.tolist()}
+    sample = log_sample(db, blobs, episode.id, 0, arrays,
+                        SampleFields(camera=camera, prediction=predicted, action_type=ActionType.fling,
+                                     action_points=[predicted["candidates_xyz"][i] for i in predicted["best_pair"]],
+                                     metrics_before=rig.metrics().as_dict()))
+    rig.cloth.set_state(rig.positions.astype(np.float32))  # the state exactly as logged
+    return Logged(sample, rig, frame)
+
+
+def _annotation(db: Database, sample_id: int) -> Annotation:
+    with db.session() as session:
+        return session.scalars(select(Annotation).where(Annotation.sample_id == sample_id)).one()
+
+
+def _ranking(annotation: Annotation) -> list[dict]:
+    return [comparison for comparison in annotation.comparisons if comparison["source"] == "ranking"]
+
+
+def _rca(rig: SimRig, state: np.ndarray, pair: list[list[float]]) -> float:
+    """R_CA reward of flinging ``pair`` from ``state`` on a rig of its own."""
+    from policy.config import UFONetConfig
+
+    rig.cloth.set_state(state)
+    before = rig.metrics()
+    assert rig.fling(np.asarray(pair[0]), np.asarray(pair[1])).ok
+    r_c, r_a = rewards(before, rig.metrics())
+    beta = UFONetConfig().alignment_weight
+    return (1 - beta) * r_c + beta * r_a
+
+
+@pytest.mark.slow
+def test_rollout_answers_like_the_expert_and_the_simulated_outcome(served: Served) -> None:
+    logged = log_sim_sample(served.db, served.blobs)
+    expected = expert_action(logged.rig, logged.frame, 0)
+    assert expected.action_type is ActionType.fling  # the state this test is about
+
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="rollout",
+                                           stop_when_empty=True, seed=0)).run()
+
+    assert (summary.annotated, summary.skipped) == (1, 0)  # landed although the lease is 2 s: heartbeats
+    annotation = _annotation(served.db, logged.sample.id)
+    assert annotation.action.value == "fling"
+    np.testing.assert_allclose(annotation.action_points, expected.points, atol=1e-6)
+    ranking = _ranking(annotation)
+    assert ranking and summary.comparisons == len(ranking)
+    assert summary.agreement() == 1.0 and summary.rollouts >= 2
+    # one comparison checked on a rig of the test's own: its label is the outcome of both flings
+    first = next(c for c in ranking if c["label"] != ComparisonLabel.equal.value)
+    check = SimRig(logged.rig.template, 0)
+    state = logged.rig.positions.astype(np.float32)
+    a, b = _rca(check, state, first["first"]["xyz"]), _rca(check, state, first["second"]["xyz"])
+    assert first["label"] == ("first_better" if a > b else "second_better")
+
+
+def test_keypoints_labels_follow_the_shoulder_proxy_and_a_person_says_cant_tell(served: Served) -> None:
+    logged = log_sim_sample(served.db, served.blobs)
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="keypoints",
+                                           audit_every=0, stop_when_empty=True, seed=0)).run()
+    assert summary.annotated == 1 and summary.rollouts == 0
+    frame, mesh = logged.frame, logged.rig.mesh
+
+    def proxy(pair: list[list[float]]) -> float:
+        nearest = [int(np.argmin(np.linalg.norm(frame.points_xyz - np.asarray(p), axis=1))) for p in pair]
+        return fling_pair_score(mesh, frame.points_nocs[nearest[0]], frame.points_nocs[nearest[1]])
+
+    ranking = _ranking(_annotation(served.db, logged.sample.id))
+    assert len(ranking) == summary.comparisons > 0
+    for comparison in ranking:
+        a, b = proxy(comparison["first"]["xyz"]), proxy(comparison["second"]["xyz"])
+        label = "equal" if abs(a - b) < 0.03 else "first_better" if a > b else "second_better"
+        assert comparison["label"] == label
+
+
+def test_a_person_errs_and_hesitates_at_the_configured_rates() -> None:
+    import random
+
+    truth = ComparisonLabel.first_better
+    unsure, wrong = Person(cant_tell=1.0, rng=random.Random(0)), Person(noise=1.0, rng=random.Random(0))
+    assert {unsure.says(truth) for _ in range(50)} == {ComparisonLabel.cant_tell}
+    wrong = {wrong.says(truth) for _ in range(50)}
+    assert wrong == {ComparisonLabel.second_better, ComparisonLabel.equal}
+    person = Person(noise=0.2, cant_tell=0.1, rng=random.Random(1))
+    said = [person.says(truth) for _ in range(4000)]
+    assert said.count(ComparisonLabel.cant_tell) / 4000 == pytest.approx(0.1, abs=0.02)
+    assert 1 - said.count(truth) / 4000 == pytest.approx(0.1 + 0.9 * 0.2, abs=0.03)
+    with pytest.raises(ValueError, match="noise"):
+        Person(noise=1.5)
+
+
+def test_samples_not_from_the_simulator_are_refused_and_skipped(served: Served) -> None:
+    (sample,) = make_samples(served.db, served.blobs, 1)  # a garment without a simulator template
+    client = ApiClient(served.url, served.token, retries=0)
+    lease = client.post("/api/lease", {})["lease"]
+    with pytest.raises(ApiError, match="has no simulator template") as refused:
+        client.get("/api/sim/sample", {"X-Lease-Token": lease["token"]})
+    assert refused.value.status == 409
+    client.post("/api/skip", {"token": lease["token"]})
+
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, stop_when_empty=True)).run()
+    assert (summary.annotated, summary.skipped) == (0, 1)
+    with served.db.session() as session:
+        row = session.get(Sample, sample.id)
+        assert row is not None and row.leases_live == 0 and row.annotations_done == 0
+
+
+def test_the_sim_route_needs_a_token_a_live_lease_and_known_arrays(served: Served) -> None:
+    log_sim_sample(served.db, served.blobs)
+    with pytest.raises(ApiError) as anonymous:
+        ApiClient(served.url, "not-a-token", retries=0).get("/api/sim/sample")
+    assert anonymous.value.status == 401
+    client = ApiClient(served.url, served.token, retries=0)
+    with pytest.raises(ApiError) as no_lease:
+        client.get("/api/sim/sample", {"X-Lease-Token": "nope"})
+    assert no_lease.value.status == 409
+    token = client.post("/api/lease", {})["lease"]["token"]
+    with pytest.raises(ApiError, match="unknown array blobs") as unknown:
+        client.get("/api/sim/sample?arrays=sim_state,blobs", {"X-Lease-Token": token})
+    assert unknown.value.status == 422
+    reply = client.get("/api/sim/sample", {"X-Lease-Token": token})
+    assert set(reply["arrays"]) == {"sim_state", "xyz", "nocs", "vertex"} and reply["garment"]["template_params"]
+
+
+def test_the_client_retries_until_the_server_answers(db: Database, tmp_path: Path) -> None:
+    accounts = make_accounts(db, annotators=1)
+    _, token = create_token(db, accounts.annotators[0].username, "retry test")
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    with pytest.raises(ApiError, match="no answer .* after 2 tries"):
+        ApiClient(url, token, retries=1, backoff=0.01).get("/api/whoami")
+
+    def serve_late(ready: threading.Event, done: threading.Event) -> None:
+        with serving(_app(db, tmp_path / "blobs", lease_seconds=60), port):
+            ready.set()
+            done.wait(30)
+
+    ready, done = threading.Event(), threading.Event()
+    later = threading.Timer(0.5, serve_late, (ready, done))
+    later.start()
+    try:
+        assert ApiClient(url, token, retries=8, backoff=0.1).get("/api/whoami")["username"] == "annotator0"
+        assert ready.is_set()
+    finally:
+        done.set()
+        later.join()
+
+
+def test_bad_command_line_input_is_one_line_and_exit_1() -> None:
+    result = CliRunner().invoke(main, ["annotate-sim", "--url", "ftp://x", "--token", "t"])
+    assert result.exit_code == 1 and "must start with http:// or https://" in result.output
+    assert "Traceback" not in result.output
