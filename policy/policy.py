@@ -7,16 +7,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from policy import keys
 from policy.checkpoint import load_checkpoint
 from policy.config import UFONetConfig
 from policy.preprocess import sample_points
-from policy import keys
 from policy.types import Observation, Prediction, pick_place_fields
 from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
 
 
 class Policy:
-    """Wraps a UFONet for inference: preprocessing, one batched forward pass, numpy results."""
+    """Wraps a UFONet for inference: preprocessing, one batched forward pass, numpy results with
+    every grasp (fling candidates, pick points) on an observed point of the cloth."""
 
     def __init__(self, model: UFONet) -> None:
         self.model = model.eval()
@@ -43,11 +44,13 @@ class Policy:
         xyz = np.stack([o.xyz[i] for o, i in zip(batch, index)])  # (B, N, 3)
         with torch.inference_mode():
             out = self.model({keys.XYZ: torch.from_numpy(xyz)})
-        preds = [self._prediction({k: v[b].numpy() for k, v in out.items()}, seeds[b], index[b])
+        preds = [self._prediction({k: v[b].numpy() for k, v in out.items()}, xyz[b], seeds[b], index[b])
                  for b in range(len(batch))]
         return preds[0] if single else preds
 
-    def _prediction(self, out: dict[str, np.ndarray], seed: int, index: np.ndarray) -> Prediction:
+    def _prediction(self, out: dict[str, np.ndarray], xyz: np.ndarray, seed: int,
+                    index: np.ndarray) -> Prediction:
+        """One observation's outputs (and its N input points ``xyz``) -> Prediction, grasps snapped."""
         cfg = self.config
         smoothed = float(1.0 / (1.0 + np.exp(-out[keys.SMOOTHED_LOGIT])))
         is_smoothed = smoothed > cfg.smoothed_threshold
@@ -55,7 +58,13 @@ class Policy:
                            else (UNFOLDING_ACTIONS, out[keys.UNFOLD_LOGITS]))
         probs = np.exp(logits - logits.max())
         probs /= probs.sum()
-        cand = out[keys.CANDIDATES_XYZ]  # (K, 3)
+        # Grasps go on the cloth. Training keeps the soft exp(-alpha d) mapping, which can land between
+        # two regions of an ambiguous NOCS prediction; here, as the authors' inference, a candidate
+        # is the input point whose predicted NOCS is nearest its NOCS, and a pick point the nearest
+        # input point. Place points stay where predicted (they are not on the cloth by nature).
+        cand = xyz[_nearest(out[keys.CANDIDATES_NOCS], out[keys.NOCS])]  # (K, 3)
+        points = out[keys.ACTION_POINTS].copy()  # (POINT_ACTIONS, pick/place, arm, xyz)
+        points[:, 0] = xyz[_nearest(points[:, 0].reshape(-1, 3), xyz)].reshape(points[:, 0].shape)
         dist = np.linalg.norm(cand[:, None] - cand[None], axis=-1)  # (K, K)
         unsafe = dist < cfg.min_pair_distance
         np.fill_diagonal(unsafe, True)
@@ -67,11 +76,16 @@ class Policy:
             smoothed_score=smoothed, is_smoothed=bool(is_smoothed),
             candidates_xyz=cand, candidates_nocs=out[keys.CANDIDATES_NOCS],
             unsafe=unsafe, best_pair=best, best_pair_xyz=cand[list(best)],
-            **pick_place_fields(out[keys.ACTION_POINTS]),
+            **pick_place_fields(points),
             alignment_weight=_mask_diagonal(out[keys.ALIGNMENT_WEIGHT]) if cfg.learn_alignment_weight else None,
             sample_seed=seed, point_nocs=out[keys.NOCS], point_index=index,
             **masked,
         )
+
+
+def _nearest(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(Q, 3), (N, 3) -> (Q,) index of the nearest point to each query (Euclidean)."""
+    return np.argmin(((queries[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1), axis=1)
 
 
 def _mask_diagonal(m: np.ndarray) -> np.ndarray:

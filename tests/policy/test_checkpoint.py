@@ -33,8 +33,8 @@ def test_file_and_bytes_round_trip_give_the_same_predictions(tiny_model, cloud, 
         # spconv's CPU scatter sums in no fixed order: equal up to float rounding
         after = Policy(ckpt.model).predict(Observation(cloud), seed=1)
         assert np.allclose(before.r_ca, after.r_ca, rtol=1e-3, atol=1e-6, equal_nan=True)
-        # (an untrained NOCS head makes the exp(-50 d) vote sensitive: allow 1 mm)
-        assert np.allclose(before.candidates_xyz, after.candidates_xyz, atol=1e-3)
+        # NOCS, not xyz: a candidate snaps to the nearest-NOCS point, which rounding may flip
+        assert np.allclose(before.candidates_nocs, after.candidates_nocs, atol=1e-4)
 
 
 def test_other_configuration_is_refused_by_name(tiny_model):

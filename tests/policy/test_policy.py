@@ -112,3 +112,15 @@ def test_from_dict_refuses_broken_pair_matrices_and_reads_old_dicts(tiny_model, 
     back = Prediction.from_dict(old)
     assert np.isnan(back.drag_pick).all() and back.sample_seed is None
     assert np.array_equal(back.fold1_pick, np.array(d["fold1_pick"], np.float32))
+
+
+def test_grasps_are_snapped_onto_observed_points(tiny_model, cloud):
+    """Caught: the soft NOCS -> xyz mapping's candidates (and unsnapped pick points) returned as they are."""
+    p = Policy(tiny_model).predict(Observation(cloud), seed=2)
+    seen = cloud[p.point_index]  # (N, 3) the input points
+    # a fling candidate is the input point whose predicted NOCS is nearest the candidate's NOCS
+    nearest = [int(np.argmin(np.linalg.norm(p.point_nocs - c, axis=1))) for c in p.candidates_nocs]
+    assert np.array_equal(p.candidates_xyz, seen[nearest])
+    for action in POINT_ACTIONS:
+        pick, _ = p.pick_place(action)
+        assert all((seen == row).all(axis=1).any() for row in pick), action
