@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "tokens": "store.cli:tokens",
     "status": "store.cli:status",
     "sim": "robot_worker.sim.cli:sim",
+    "worker": "robot_worker.cli:worker",
     "garments": "store.cli:garments",
     "rounds": "store.cli:rounds_group",
     "web": "app.cli:web",

@@ -2,13 +2,43 @@
 
 ``policy.types.Observation`` is what UFONet is handed (a masked point cloud); a ``Frame`` is
 everything the rig's camera gave, from which that observation and the logged sample are made.
+
+A rig is anything with the methods of ``Rig`` (a structural protocol, the shape of LeRobot's
+``robots/robot.py``): ``robot_worker.sim.rig.SimRig`` is one, ``robot_worker.replay.ReplayRig``
+another, and ``tests/robot_worker/mock_rig.py`` a third that the episode loop is tested against.
+
+What a lab implements for its own dual-arm rig (a class with these methods, nothing to inherit):
+
+- ``observe()``: grab an RGB-D frame from the calibrated overhead camera, segment the garment
+  (``robot_worker.segment.segment_garment``: the table plane removed by open3d RANSAC plus
+  depth and colour thresholds; pass your own ``Segmenter`` for a learned one), back-project the
+  mask to world-frame points and return a ``Frame`` with ``points_nocs``/``points_vertex`` None.
+- ``fling(left, right)``, ``pick_and_place(...)``, ``drag(...)``: run the primitive with the left
+  arm (the one at smaller world x) on the first point of each pair; return an ``Outcome``-like
+  object whose ``ok`` is False, with a ``reason``, when the grasp missed or the arm refused.
+- ``reachable(point)``: whether either arm can reach a world-frame point (the worker drags the
+  garment back into reach otherwise).
+- ``reset(recipe)``: on a real rig a person (or a scripted crumple) prepares the garment; return
+  the recipe and an outcome.
+- ``metrics()``: ground truth when the rig has it (the simulator), else None.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from store.enums import ActionType, InitRecipe
+
+# how many world-frame points each executed action carries, in the store's order
+# (store.payloads.POINT_COUNTS): fling (left, right); the others (left pick, right pick, left
+# place, right place). A drag has places too: the rig needs to know where to pull to.
+ACTION_POINT_COUNTS: dict[ActionType, int] = {
+    ActionType.fling: 2, ActionType.drag: 4, ActionType.pick_and_place: 4,
+    ActionType.fold1: 4, ActionType.fold2: 4, ActionType.done: 0,
+}
 
 
 @dataclass(frozen=True)
@@ -27,3 +57,101 @@ class Frame:
     points_vertex: np.ndarray | None  # (N,) int32
     intrinsics: np.ndarray  # (3, 3)
     extrinsics: np.ndarray  # (4, 4) camera-to-world
+
+
+@dataclass(frozen=True)
+class Action:
+    """An action to execute: ``points`` (P, 3) world frame in the store's order
+    (``ACTION_POINT_COUNTS``)."""
+
+    action_type: ActionType
+    points: np.ndarray
+
+    def __post_init__(self) -> None:
+        points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+        want = ACTION_POINT_COUNTS[self.action_type]
+        if len(points) != want or not np.all(np.isfinite(points)):
+            raise ValueError(f"{self.action_type.value} needs {want} finite world-frame points, got {points.tolist()}")
+        object.__setattr__(self, "points", points)
+
+    @property
+    def picks(self) -> np.ndarray:
+        """(2, 3) the left and right grasp points (empty for done)."""
+        return self.points[:2]
+
+
+class Outcome(Protocol):
+    """What a primitive reports: ``ok`` False with a ``reason`` when it did not run."""
+
+    ok: bool
+    reason: str
+
+
+class GroundTruth(Protocol):
+    """A rig's ground-truth state metrics (the simulator's ``Metrics``)."""
+
+    coverage: float
+    iou: float
+    fold1: bool
+    fold2: bool
+
+    def as_dict(self) -> dict[str, Any]: ...
+
+
+@runtime_checkable
+class Rig(Protocol):
+    """The interface every backend implements; see the module docstring for a real rig."""
+
+    def reset(self, recipe: InitRecipe | str | None = None) -> tuple[InitRecipe, Outcome]: ...
+
+    def observe(self) -> Frame: ...
+
+    def reachable(self, point: np.ndarray) -> bool: ...
+
+    def fling(self, p1: np.ndarray, p2: np.ndarray) -> Outcome: ...
+
+    def pick_and_place(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
+                       q2: np.ndarray | None = None) -> Outcome: ...
+
+    def drag(self, p1: np.ndarray, q1: np.ndarray, p2: np.ndarray | None = None,
+             q2: np.ndarray | None = None) -> Outcome: ...
+
+    def metrics(self) -> GroundTruth | None: ...
+
+
+def execute(rig: Rig, action: Action) -> Outcome | None:
+    """Run ``action`` on ``rig`` (``done`` runs nothing and returns None)."""
+    p = action.points  # [left pick, right pick, left place, right place] or [left, right]
+    if action.action_type is ActionType.fling:
+        return rig.fling(p[0], p[1])
+    if action.action_type is ActionType.drag:
+        return rig.drag(p[0], p[2], p[1], p[3])
+    if action.action_type is ActionType.done:
+        return None
+    return rig.pick_and_place(p[0], p[2], p[1], p[3])
+
+
+def camera_fields(frame: Frame) -> dict[str, Any]:
+    """The sample's ``camera`` field: intrinsics (3x3), camera-to-world extrinsics (4x4) and the
+    image size, as the app and the MCAP export read it. Written only here."""
+    height, width = frame.depth.shape
+    return {"intrinsics": np.asarray(frame.intrinsics, dtype=float).tolist(),
+            "extrinsics": np.asarray(frame.extrinsics, dtype=float).tolist(),
+            "width": int(width), "height": int(height)}
+
+
+def frame_arrays(frame: Frame) -> dict[str, np.ndarray]:
+    """The observation arrays of a sample under the names every reader uses (TEAM contract 3):
+    xyz, rgb, image, depth, mask, and in simulation nocs and vertex."""
+    arrays = {
+        "xyz": np.asarray(frame.points_xyz, dtype=np.float32),
+        "rgb": np.asarray(frame.points_rgb, dtype=np.uint8),
+        "image": np.asarray(frame.rgb, dtype=np.uint8),
+        "depth": np.asarray(frame.depth, dtype=np.float32),
+        "mask": np.asarray(frame.mask, dtype=bool),
+    }
+    if frame.points_nocs is not None:
+        arrays["nocs"] = np.asarray(frame.points_nocs, dtype=np.float32)
+    if frame.points_vertex is not None:
+        arrays["vertex"] = np.asarray(frame.points_vertex, dtype=np.int32)
+    return arrays

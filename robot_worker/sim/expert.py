@@ -248,14 +248,20 @@ def _drag_if_needed(rig: SimRig, obs: Frame, action: ExpertAction) -> ExpertActi
     return _two_arm(ActionType.drag, starts, ends, drag_nocs)
 
 
+def fold_action(rig: SimRig, obs: Frame, action: ActionType) -> ExpertAction:
+    """The expert's fold1 or fold2 now, dragging the garment into reach first when needed (the
+    robot worker asks for it once its state machine has moved on to that fold)."""
+    return _drag_if_needed(rig, obs, _fold(rig, obs, action))
+
+
 def expert_action(rig: SimRig, obs: Frame, folds_done: int) -> ExpertAction:
     """The expert's next action given how many folds (0, 1, 2) are already done."""
     if folds_done >= 2:
         return ExpertAction(ActionType.done, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.float32))
     if folds_done == 1:
-        return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold2))
+        return fold_action(rig, obs, ActionType.fold2)
     if rig.metrics().coverage >= SMOOTH_COVERAGE:
-        return _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
+        return fold_action(rig, obs, ActionType.fold1)
     return _drag_if_needed(rig, obs, _pull(rig, obs) or _fling(rig, obs))
 
 
@@ -283,7 +289,7 @@ def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UN
         before = rig.metrics()
         action = expert_action(rig, obs, folds_done)
         if folds_done == 0 and unfold_steps >= smooth_by and action.action_type in UNFOLDING:
-            action = _drag_if_needed(rig, obs, _fold(rig, obs, ActionType.fold1))
+            action = fold_action(rig, obs, ActionType.fold1)
         outcome = execute(rig, action)
         after = rig.metrics() if outcome is not None else before
         records.append(StepRecord(obs, action, outcome, before, after))
