@@ -8,10 +8,15 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from factories import prediction, tshirt_cloud
+from learner.train import TrainConfig
+from policy.checkpoint import checkpoint_bytes
 from policy.config import TINY
+from policy.ufonet import UFONet
 from store.blobs import BlobStore
+from store.checkpoints import add_checkpoint, publish_checkpoint
 from store.db import Database
 from store.enums import ActionType, AnnotationAction, Backend, GarmentCategory, RoundPolicy, Split
 from store.models import Annotation, Episode, Garment, Sample
@@ -145,3 +150,17 @@ def make_feedback(db: Database, blobs: BlobStore, annotator: int, samples: int =
             annotate(db, sample, annotator, ["first_better", "second_better"], best_vs_all=True)
             logged.append(sample)
     return logged
+
+
+def publish_untrained(db: Database, blobs: BlobStore, seed: int = 0) -> int:
+    """Version 1: an untrained tiny UFONet, published, watermark 0 (as if stage 1 had run)."""
+    torch.manual_seed(seed)
+    checkpoint = add_checkpoint(db, blobs, checkpoint_bytes(UFONet(CONFIG)), category=CATEGORY, config_name="tiny",
+                                training_summary={"stage": 1, "annotation_watermark": 0})
+    publish_checkpoint(db, checkpoint.version, actor="test")
+    return checkpoint.version
+
+
+# short stage-2 training for the daemon's tests: state saved every 2 steps
+KILL_TRAIN = TrainConfig(
+    max_steps=5, batch_size=2, save_every=2, lr=3e-4, demo_weight=0.1, accelerator="cpu")

@@ -1,0 +1,124 @@
+"""Scoring a network on held-out data, and the validation gate that decides whether a candidate
+checkpoint is published.
+
+Scores (all on validation data no checkpoint trains on, see ``learner.datasets.SplitRule``):
+``preference_accuracy`` (comparisons with a strict answer whose order R_CA gets right),
+``action_accuracy`` (annotated action types the network's stage head picks), and the mean
+``demo_loss`` (the stage-1 supervised loss on held-out demonstrations).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from learner.datasets import DemonstrationDataset, FeedbackDataset, make_loader
+from learner.hybrid import source_losses
+from learner.losses import ACTION_CODES, COMPARISON_CODES
+from policy import keys
+from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
+from store.enums import ComparisonLabel
+
+# score name -> True when higher is better
+SCORES: dict[str, bool] = {"preference_accuracy": True, "action_accuracy": True, "demo_loss": False}
+_FIRST = COMPARISON_CODES[ComparisonLabel.first_better]
+_SECOND = COMPARISON_CODES[ComparisonLabel.second_better]
+
+
+@torch.no_grad()
+def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 8) -> dict[str, float]:
+    """Mean supervised loss per term (``demo_loss`` is the weighted total) over ``dataset``."""
+    model.eval()
+    sums: dict[str, float] = defaultdict(float)
+    for batch in make_loader(dataset, batch_size):
+        losses = source_losses(model, batch, feedback=False)
+        for name, value in losses.items():
+            sums["demo_loss" if name == "total" else f"demo_{name}"] += float(value) * len(batch[keys.XYZ])
+    return {name: value / max(len(dataset), 1) for name, value in sums.items()}
+
+
+@torch.no_grad()
+def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8) -> dict[str, float]:
+    """Preference and action-type accuracy on held-out annotations, with how many each counted."""
+    model.eval()
+    right_pairs = pairs = right_actions = 0
+    threshold = model.config.smoothed_threshold
+    for batch in make_loader(dataset, batch_size):
+        out = model({keys.XYZ: batch[keys.XYZ]},
+                    {name: batch[name] for name in (keys.PREF_PAIRS1, keys.PREF_PAIRS2)})
+        labels = batch[keys.PREF_LABELS]
+        strict = (labels == _FIRST) | (labels == _SECOND)
+        first_wins = out[keys.PREF_R_CA1] > out[keys.PREF_R_CA2]
+        right_pairs += int((strict & (first_wins == (labels == _FIRST))).sum())
+        pairs += int(strict.sum())
+        right_actions += int((predicted_actions(out, threshold) == batch[keys.ACTION]).sum())
+    scores = {"comparisons": float(pairs), "annotations": float(len(dataset))}
+    if pairs:
+        scores["preference_accuracy"] = right_pairs / pairs
+    if len(dataset):
+        scores["action_accuracy"] = right_actions / len(dataset)
+    return scores
+
+
+def predicted_actions(out: dict[str, torch.Tensor], threshold: float) -> torch.Tensor:
+    """(B,) ACTION_CODES the network chooses, as ``Policy`` does: the folding head once the
+    smoothed score passes the threshold, else the unfolding head."""
+    codes = {name: torch.tensor([ACTION_CODES[a] for a in stage])
+             for name, stage in (("unfold", UNFOLDING_ACTIONS), ("fold", FOLDING_ACTIONS))}
+    unfold = codes["unfold"][out[keys.UNFOLD_LOGITS].argmax(-1).cpu()]
+    fold = codes["fold"][out[keys.FOLD_LOGITS].argmax(-1).cpu()]
+    smoothed = torch.sigmoid(out[keys.SMOOTHED_LOGIT]).cpu() > threshold
+    return torch.where(smoothed, fold, unfold).to(out[keys.UNFOLD_LOGITS].device)
+
+
+def validation_scores(model: UFONet, demo: DemonstrationDataset | None,
+                      feedback: FeedbackDataset | None) -> dict[str, float]:
+    """Every score the gate compares, on whichever held-out data exists."""
+    scores: dict[str, float] = {}
+    if demo is not None and len(demo):
+        scores.update(demo_scores(model, demo))
+    if feedback is not None and len(feedback):
+        scores.update(feedback_scores(model, feedback))
+    return scores
+
+
+@dataclass(frozen=True)
+class GateTolerance:
+    """How much worse than the current checkpoint a candidate may score and still be published:
+    accuracies by an absolute amount, the demonstration loss by a fraction of the current one."""
+
+    accuracy: float = 0.05
+    demo_loss_fraction: float = 0.10
+
+    def __post_init__(self) -> None:
+        if self.accuracy < 0 or self.demo_loss_fraction < 0:
+            raise ValueError(f"tolerances must be >= 0, got {self}")
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def gate(candidate: dict[str, float], current: dict[str, float], tolerance: GateTolerance) -> list[str]:
+    """Why the candidate may not be published (empty: publish). A score either side lacks (no
+    held-out feedback yet) is not compared."""
+    reasons = []
+    for name, higher_is_better in SCORES.items():
+        if name not in candidate or name not in current:
+            continue
+        new, old = candidate[name], current[name]
+        if higher_is_better:
+            worse_by, allowed = old - new, tolerance.accuracy
+        else:
+            worse_by, allowed = new - old, tolerance.demo_loss_fraction * abs(old)
+        if not new == new or worse_by > allowed:  # NaN never passes
+            reasons.append(f"{name} {new:.4g} vs current {old:.4g} (worse by {worse_by:.4g}, "
+                           f"tolerance {allowed:.4g})")
+    return reasons
+
+
+def summary(scores: dict[str, Any]) -> str:
+    """One log line's worth of the gate's scores."""
+    return ", ".join(f"{name} {scores[name]:.4g}" for name in SCORES if name in scores)

@@ -1,0 +1,205 @@
+"""The training loop, on Lightning Fabric: one code path for one CPU, one GPU with mixed
+precision, or several GPUs / machines with data parallelism (launched by Fabric itself or under
+``torchrun``). The loop is nanoGPT-plain: every setting in ``TrainConfig``, a bounded number of
+steps or seconds, and a resumable state saved every ``save_every`` steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning_fabric import Fabric
+from lightning_fabric.strategies import DDPStrategy
+from torch.utils.data import DataLoader, WeightedRandomSampler
+from tqdm import tqdm
+
+from learner.datasets import DemonstrationDataset, FeedbackDataset, make_loader
+from learner.hybrid import HybridObjective, HybridWeights
+from policy.ufonet import UFONet
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Args:
+        max_steps, max_seconds: training stops at whichever comes first.
+        batch_size: per source and per device (a hybrid step sees one batch of each).
+        lr, weight_decay: AdamW.
+        demo_weight, feedback_weight: the hybrid loss's per-source weights (stage 1: feedback 0).
+        recency_half_life: feedback sampling weight halves every this many annotations back.
+        num_workers: blob-reading processes per loader (0: in the training process).
+        save_every: steps between resumable states (0: never).
+        accelerator, devices, precision: Fabric's; ``precision="auto"`` is 16-bit mixed on a GPU
+            and 32-bit on a CPU.
+        seed: weights of nothing here (they come from the parent), but sampling and shuffling.
+    """
+
+    max_steps: int = 200
+    max_seconds: float = 600.0
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    demo_weight: float = 1.0
+    feedback_weight: float = 1.0
+    recency_half_life: float = 200.0
+    num_workers: int = 0
+    save_every: int = 25
+    accelerator: str = "auto"
+    devices: int | str = 1
+    precision: str = "auto"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.max_steps < 1 or not self.max_seconds > 0:
+            problems.append(f"max_steps={self.max_steps} must be >= 1 and max_seconds={self.max_seconds} > 0")
+        if self.batch_size < 1 or self.num_workers < 0 or self.save_every < 0:
+            problems.append(f"batch_size={self.batch_size} must be >= 1, num_workers={self.num_workers} and "
+                            f"save_every={self.save_every} >= 0")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            problems.append(f"lr={self.lr} must be a positive number")
+        if problems:
+            raise ValueError("invalid TrainConfig: " + "; ".join(problems))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    """What a training run did: steps, seconds, mean loss per term over the run, samples/s, and
+    the seconds spent waiting for data (blob reads) versus computing."""
+
+    steps: int
+    seconds: float
+    data_seconds: float
+    losses: dict[str, float]
+    samples_per_second: float
+    resumed_from: int
+
+
+def make_fabric(config: TrainConfig) -> Fabric:
+    """Fabric for this machine: DDP (gloo on CPUs, NCCL on GPUs) whenever more than one device."""
+    cuda = torch.cuda.is_available() and config.accelerator in ("auto", "cuda", "gpu")
+    precision = config.precision if config.precision != "auto" else ("16-mixed" if cuda else "32-true")
+    several = config.devices not in (1, "1")
+    strategy: Any = DDPStrategy(find_unused_parameters=True) if several else "auto"
+    return Fabric(accelerator=config.accelerator, devices=config.devices, precision=precision, strategy=strategy)
+
+
+def _forever(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
+    """Batches without end: a new pass (reshuffled, resampled) whenever one is used up."""
+    while True:
+        yielded = False
+        for batch in loader:
+            yielded = True
+            yield batch
+        if not yielded:
+            raise ValueError("a training dataset is smaller than one batch")
+
+
+def _loaders(demo: DemonstrationDataset | None, feedback: FeedbackDataset | None,
+             config: TrainConfig) -> tuple[DataLoader | None, DataLoader | None]:
+    demo_loader = feedback_loader = None
+    if demo is not None and len(demo) and config.demo_weight > 0:
+        demo_loader = make_loader(demo, min(config.batch_size, len(demo)), shuffle=True,
+                                  num_workers=config.num_workers, drop_last=True)
+    if feedback is not None and len(feedback) and config.feedback_weight > 0:
+        sampler = WeightedRandomSampler(feedback.recency_weights(config.recency_half_life), len(feedback))
+        feedback_loader = make_loader(feedback, min(config.batch_size, len(feedback)), sampler=sampler,
+                                      num_workers=config.num_workers, drop_last=True)
+    if demo_loader is None and feedback_loader is None:
+        raise ValueError("nothing to train on: no demonstrations and no feedback")
+    return demo_loader, feedback_loader
+
+
+def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feedback: FeedbackDataset | None,
+          config: TrainConfig, *, state_path: Path | None = None, state_key: dict[str, Any] | None = None,
+          on_step: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
+    """Train ``model`` in place on the hybrid objective for ``config.max_steps`` or
+    ``config.max_seconds``.
+
+    With ``state_path``, the model, optimiser and step count are saved there every
+    ``save_every`` steps (written beside it, then renamed: a kill never leaves half a state), and
+    a run whose state file carries the same ``state_key`` (e.g. parent version and data
+    watermark) goes on from it instead of starting over. ``on_step(step, losses)`` is called
+    after every step on rank 0 (progress, tests)."""
+    fabric.seed_everything(config.seed + fabric.global_rank)
+    objective = HybridObjective(model, HybridWeights(demo=config.demo_weight, feedback=config.feedback_weight))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    objective, optimizer = fabric.setup(objective, optimizer)
+    demo_loader, feedback_loader = _loaders(demo, feedback, config)
+    loaders = fabric.setup_dataloaders(*[x for x in (demo_loader, feedback_loader) if x is not None])
+    loaders = list(loaders) if isinstance(loaders, (list, tuple)) else [loaders]
+    demo_iter = _forever(loaders.pop(0)) if demo_loader is not None else None
+    feedback_iter = _forever(loaders.pop(0)) if feedback_loader is not None else None
+    state = {"model": objective.model, "optimizer": optimizer, "step": 0, "key": state_key or {}, "elapsed": 0.0}
+    resumed = _resume(fabric, state, state_path)
+    sums: dict[str, float] = defaultdict(float)
+    counted = 0
+    data_seconds = 0.0
+    run_start = time.monotonic()
+    start = run_start - state["elapsed"]
+    objective.train()
+    bar = tqdm(total=config.max_steps, initial=state["step"], desc="training", unit="step",
+               disable=not fabric.is_global_zero or not os.isatty(2), leave=False)
+    while state["step"] < config.max_steps and time.monotonic() - start < config.max_seconds:
+        fetched = time.monotonic()
+        demo_batch = next(demo_iter) if demo_iter is not None else None
+        feedback_batch = next(feedback_iter) if feedback_iter is not None else None
+        data_seconds += time.monotonic() - fetched
+        losses = objective(demo_batch, feedback_batch)
+        optimizer.zero_grad(set_to_none=True)
+        fabric.backward(losses["total"])
+        optimizer.step()
+        state["step"] += 1
+        values = {name: float(value.detach()) for name, value in losses.items()}
+        for name, value in values.items():
+            sums[name] += value
+        counted += 1
+        bar.update(1)
+        if on_step is not None and fabric.is_global_zero:
+            on_step(state["step"], values)
+        if state_path is not None and config.save_every and state["step"] % config.save_every == 0:
+            state["elapsed"] = time.monotonic() - start
+            _save(fabric, state, state_path)
+    bar.close()
+    seconds = time.monotonic() - start
+    samples = counted * config.batch_size * sum(x is not None for x in (demo_iter, feedback_iter)) * fabric.world_size
+    run_seconds = time.monotonic() - run_start
+    return TrainResult(steps=state["step"], seconds=seconds, data_seconds=data_seconds,
+                       losses={name: value / max(counted, 1) for name, value in sums.items()},
+                       samples_per_second=samples / max(run_seconds, 1e-9), resumed_from=resumed)
+
+
+def _save(fabric: Fabric, state: dict[str, Any], path: Path) -> None:
+    """The state beside ``path``, then renamed over it (rank 0 writes; every rank waits)."""
+    partial = path.with_name(path.name + ".partial")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fabric.save(partial, state)
+    if fabric.is_global_zero:
+        os.replace(partial, path)
+    fabric.barrier()
+
+
+def _resume(fabric: Fabric, state: dict[str, Any], path: Path | None) -> int:
+    """Load a saved state whose key matches; the step it resumes from (0: a fresh start)."""
+    if path is None or not path.is_file():
+        return 0
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    if saved.get("key") != state["key"]:
+        log.info("ignoring training state %s: it belongs to %s, not %s", path, saved.get("key"), state["key"])
+        return 0
+    fabric.load(path, state)
+    log.info("resuming training from step %d (%s)", state["step"], path)
+    return int(state["step"])

@@ -1,0 +1,121 @@
+"""The stage-2 daemon: it trains when due, gates, publishes or rejects, and survives SIGKILL."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from learner.daemon import LearnerConfig, due, finish_pending, request_training, run, train_once, watermark_of
+from learner.evaluation import GateTolerance, gate
+from store.checkpoints import current_checkpoint
+from store.enums import CheckpointStatus
+from store.models import AuditEvent, Checkpoint
+from tests.learner.store_data import (
+    CATEGORY,
+    KILL_TRAIN,
+    make_demonstrations,
+    make_feedback,
+    publish_untrained,
+)
+
+HARNESS = Path(__file__).with_name("kill_harness.py")
+LENIENT = GateTolerance(accuracy=1.0, demo_loss_fraction=100.0)
+
+
+@pytest.fixture
+def store(db, blobs, annotators):
+    make_demonstrations(db, blobs, episodes=3)
+    make_feedback(db, blobs, annotators[0], samples=3, episodes=2)  # 6 annotations
+    publish_untrained(db, blobs)
+    return db, blobs
+
+
+def config(tmp_path: Path, **overrides) -> LearnerConfig:
+    return LearnerConfig(CATEGORY, **{"min_new": 4, "train": KILL_TRAIN, "tolerance": LENIENT,
+                                      "state_dir": tmp_path / "state", **overrides})
+
+
+def test_the_gate_compares_every_shared_score_within_its_tolerance():
+    tolerance = GateTolerance(accuracy=0.05, demo_loss_fraction=0.1)
+    current = {"preference_accuracy": 0.70, "action_accuracy": 0.9, "demo_loss": 2.0}
+    assert gate({"preference_accuracy": 0.66, "action_accuracy": 0.9, "demo_loss": 2.19}, current, tolerance) == []
+    reasons = gate({"preference_accuracy": 0.60, "action_accuracy": 0.9, "demo_loss": 2.3}, current, tolerance)
+    assert [r.split()[0] for r in reasons] == ["preference_accuracy", "demo_loss"]
+    assert gate({"demo_loss": 1.0}, current, tolerance) == []  # no held-out feedback: not compared
+    assert gate({**current, "demo_loss": float("nan")}, current, tolerance)
+
+
+def test_the_daemon_trains_when_due_and_publishes_with_its_summary(store, tmp_path):
+    db, blobs = store
+    cfg = config(tmp_path)
+    assert due(db, dataclasses.replace(cfg, min_new=7)) is None  # 6 annotations, 7 asked for
+    assert "6 new annotations" in due(db, cfg)
+    run(db, blobs, cfg, once=True)
+    current = current_checkpoint(db, CATEGORY)
+    assert current.version == 2 and current.parent_version == 1
+    summary = current.training_summary
+    assert summary["steps"] == KILL_TRAIN.max_steps and summary["annotations"] > 0
+    assert watermark_of(current) > 0 and summary["split"]["holdout_every"] == 5
+    assert set(current.validation_metrics["scores"]) >= {"demo_loss", "preference_accuracy", "action_accuracy"}
+    assert current.validation_metrics["gate"] == {"decision": "publish", "reasons": [],
+                                                  "tolerance": LENIENT.to_dict()}
+    assert due(db, cfg) is None  # nothing new since v2
+    assert not cfg.state_path.exists()
+    request_training(db, CATEGORY, actor="operator")  # "train now" on the checkpoints page
+    assert "train now" in due(db, cfg)
+
+
+def test_a_candidate_made_worse_on_purpose_is_rejected_with_its_reason(store, tmp_path):
+    db, blobs = store
+    cfg = config(tmp_path, tolerance=GateTolerance())
+    # a learning rate far too large wrecks the network in five steps
+    outcome = train_once(db, blobs, cfg, train_config=dataclasses.replace(KILL_TRAIN, lr=5.0))
+    assert not outcome.published and any("demo_loss" in reason for reason in outcome.reasons)
+    assert current_checkpoint(db, CATEGORY).version == 1
+    with db.session() as session:
+        rejected = session.scalar(select(Checkpoint).where(Checkpoint.version == outcome.version))
+        event = session.scalar(select(AuditEvent).where(AuditEvent.action == "checkpoint.reject"))
+    assert rejected.status is CheckpointStatus.rejected
+    assert rejected.validation_metrics["gate"]["decision"] == "reject"
+    assert "demo_loss" in event.details["reason"]
+    assert set(outcome.seconds) == {"data", "train", "validation", "publish"}
+
+
+def _kill(db, blobs, tmp_path: Path, when: str) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([".", "tests"])}
+    done = subprocess.run([sys.executable, str(HARNESS), db.url, str(blobs.root), str(tmp_path / "state"), when],
+                          env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[2])
+    assert done.returncode == -signal.SIGKILL, done.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_sigkill_during_training_leaves_no_checkpoint_and_the_restart_resumes(store, tmp_path):
+    db, blobs = store
+    _kill(db, blobs, tmp_path, "train")
+    with db.session() as session:
+        assert session.scalars(select(Checkpoint.version)).all() == [1]  # nothing half-visible
+    cfg = config(tmp_path)
+    assert cfg.state_path.is_file()
+    outcome = train_once(db, blobs, cfg)
+    assert outcome.train.resumed_from == 2 and outcome.train.steps == KILL_TRAIN.max_steps
+    assert outcome.published and current_checkpoint(db, CATEGORY).version == 2
+
+
+@pytest.mark.slow
+def test_sigkill_during_publish_leaves_the_old_current_and_the_restart_finishes(store, tmp_path):
+    db, blobs = store
+    _kill(db, blobs, tmp_path, "publish")
+    assert current_checkpoint(db, CATEGORY).version == 1  # workers still load v1
+    with db.session() as session:
+        left = session.scalar(select(Checkpoint).where(Checkpoint.version == 2))
+    assert left.status is CheckpointStatus.candidate and left.validation_metrics["gate"]["decision"] == "publish"
+    assert finish_pending(db, CATEGORY) == [2]
+    assert current_checkpoint(db, CATEGORY).version == 2
+    assert finish_pending(db, CATEGORY) == []
