@@ -58,9 +58,10 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         app.config["SECRET_KEY"] = settings.secret_key or _instance_secret(Path(app.instance_path))
     else:
         app.config.from_mapping(test_config)
-    store.init_app(app)
-    from app import auth, errors
+    from app import auth, edge, errors
 
+    edge.init_app(app)  # first: bounds every <int:> route and checks requests before any other hook
+    store.init_app(app)
     auth.init_app(app)
     errors.init_app(app)
     for target in BLUEPRINTS:

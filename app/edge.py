@@ -1,0 +1,158 @@
+"""The request's edge: what every request must look like before any view or the store sees it.
+
+One place refuses malformed input with a 4xx JSON error (``app.errors``: 400 for a body that does not parse, 422 for a
+value out of bounds, as the store's InvalidInput), so no view has to
+repeat the checks and no malformed value reaches the database, where it used to become a 500:
+
+- ids in paths are ``<int:...>`` with a 32-bit upper bound (the database's INTEGER): a larger
+  id matches no route, so it is a 404 like any other unknown id;
+- integers in JSON bodies, forms and query strings must fit in 32 bits as well (PostgreSQL
+  overflows on larger ones);
+- JSON bodies nest at most ``MAX_JSON_DEPTH`` deep (Python's parser recurses and raised
+  RecursionError at about 1,000), hold only finite numbers, and a few fields the store bounds
+  (``FIELD_MAX_LENGTH``) are checked for length;
+- no text anywhere (path, query, form, JSON) may contain a NUL character, which PostgreSQL
+  cannot store;
+- the body size is bounded by Flask's ``MAX_CONTENT_LENGTH`` (413).
+
+The JSON body is parsed here once more with the strict rules; views then read it with
+``request.get_json`` as usual, so the edge and the views agree on what was sent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Iterable
+from typing import Any
+
+from flask import Flask, request
+from werkzeug.exceptions import BadRequest, UnprocessableEntity
+from werkzeug.routing import IntegerConverter, Map
+
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+MAX_JSON_DEPTH = 32
+# string fields whose length the store bounds (its columns or its own checks)
+FIELD_MAX_LENGTH = {"idempotency_key": 128, "token": 128, "view": 64}
+# form fields that are secrets, never numbers: a password made of digits is still a password
+SECRET_FIELDS = frozenset({"password", "csrf_token"})
+_DIGITS = re.compile(r"^\s*[-+]?\d+\s*$")
+# a JSON string literal, or a bracket outside one
+_JSON_TOKENS = re.compile(r'"(?:[^"\\]|\\.)*"|[\[\]{}]', re.DOTALL)
+
+
+class Refused(UnprocessableEntity):
+    """A value the edge refuses (422, as the store's InvalidInput). Not a ValueError, so
+    ``get_json(silent=True)`` in a view cannot swallow it."""
+
+
+class Malformed(BadRequest):
+    """A body that is not well-formed JSON, or nested too deep to parse safely (400)."""
+
+
+class Int32Converter(IntegerConverter):
+    """``<int:...>`` as before, but only up to the database's 32-bit INTEGER."""
+
+    def __init__(self, url_map: Map, fixed_digits: int = 0, min: int | None = None,  # noqa: A002
+                 max: int | None = INT32_MAX, signed: bool = False) -> None:  # noqa: A002
+        super().__init__(url_map, fixed_digits=fixed_digits, min=min, max=max, signed=signed)
+
+
+def _checked_int(literal: str) -> int:
+    # Python refuses int() of over 4,300 digits with ValueError; anything past 11 is too big anyway
+    value = int(literal) if len(literal) <= 12 else INT32_MAX + 1
+    if not INT32_MIN <= value <= INT32_MAX:
+        raise Refused(f"integer {literal[:20]}{'...' if len(literal) > 20 else ''} is outside -2^31..2^31-1")
+    return value
+
+
+def _checked_float(literal: str) -> float:
+    value = float(literal)
+    if not math.isfinite(value):
+        raise Refused(f"number {literal[:20]} is non-finite; send finite numbers only")
+    return value
+
+
+def _no_constant(name: str) -> float:
+    raise Refused(f"{name} is non-finite; send finite numbers only")
+
+
+def json_depth(text: str) -> int:
+    """How deep the arrays and objects of a JSON text nest (brackets inside strings ignored)."""
+    depth = deepest = 0
+    for token in _JSON_TOKENS.finditer(text):
+        char = token.group()
+        if char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth -= 1
+    return deepest
+
+
+def _strings(value: Any) -> Iterable[str]:
+    """Every key and string value in a parsed JSON document (its depth is already bounded)."""
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield key
+            yield from _strings(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+
+
+def _check_text(values: Iterable[str], where: str) -> None:
+    if any("\x00" in value for value in values):
+        raise Refused(f"the {where} contains a NUL character")
+
+
+def parse_strict_json(text: str) -> Any:
+    """Parse a JSON body under the edge's rules; ``Refused`` says what is wrong."""
+    if json_depth(text) > MAX_JSON_DEPTH:
+        raise Malformed(f"the JSON body is nested more than {MAX_JSON_DEPTH} levels deep")
+    try:
+        body = json.loads(text, parse_int=_checked_int, parse_float=_checked_float, parse_constant=_no_constant)
+    except ValueError as error:
+        raise Malformed(f"the body is not valid JSON: {error}") from None
+    _check_text(_strings(body), "JSON body")
+    if isinstance(body, dict):
+        for field, limit in FIELD_MAX_LENGTH.items():
+            value = body.get(field)
+            if isinstance(value, str) and len(value) > limit:
+                raise Refused(f"{field!r} is longer than {limit} characters")
+    return body
+
+
+def _check_fields(fields: Iterable[tuple[str, str]], where: str) -> None:
+    """Form fields and query parameters: no NUL, and numbers within 32 bits."""
+    for name, value in fields:
+        _check_text((name, value), where)
+        if name not in SECRET_FIELDS and _DIGITS.match(value):
+            _checked_int(value.strip())
+
+
+def check_request() -> None:
+    """The edge's checks for the current request (a ``before_request`` hook)."""
+    _check_text([request.path], "URL")
+    _check_fields(request.args.items(multi=True), "query string")
+    if request.method in {"GET", "HEAD", "OPTIONS"}:
+        return
+    if request.is_json:
+        data = request.get_data(cache=True)
+        if data:
+            try:
+                text = data.decode("utf-8")
+            except UnicodeDecodeError:
+                raise Malformed("the JSON body is not UTF-8") from None
+            parse_strict_json(text)
+    elif request.mimetype in {"application/x-www-form-urlencoded", "multipart/form-data"}:
+        _check_fields(request.form.items(multi=True), "form")
+
+
+def init_app(app: Flask) -> None:
+    """Install the edge; call before any route is added, so every ``<int:>`` is bounded."""
+    app.url_map.converters["int"] = Int32Converter
+    app.before_request(check_request)
