@@ -103,6 +103,9 @@ def progress_view():
 def lease():
     """The next sample for this annotator in the configured queue order, gold mixed in."""
     body = request.get_json(silent=True) or {}
+    view = str(body["view"]) if isinstance(body, dict) and body.get("view") else None
+    if view is not None:
+        _viewer().check_owner(view, current_user.id)  # refuse before anything is written
     config = current_app.config
     grant = lease_next_sample(
         database(),
@@ -113,8 +116,12 @@ def lease():
     )
     if grant is None:
         return jsonify(lease=None, progress=progress(current_user.id))
-    if isinstance(body, dict) and body.get("view"):
-        _show_in_view(str(body["view"]), grant.token)
+    if view is not None:
+        try:
+            _show_in_view(view, grant.token)
+        except Exception:
+            release_lease(database(), grant.token, current_user.id)  # a refused request holds nothing
+            raise
     return jsonify(
         lease={
             "token": grant.token,

@@ -196,3 +196,21 @@ def test_a_body_over_the_size_limit_is_refused(any_app, any_db):
                                           headers={"Authorization": f"Bearer {token}"})
     assert response.status_code == 413
     assert "error" in response.get_json()
+
+
+# --- (3) a refused request writes nothing ---------------------------------------------------
+
+
+def _live_leases(db: Database) -> int:
+    with db.session() as session:
+        return session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live))
+
+
+def test_lease_for_an_unknown_view_is_refused_before_leasing(app, db, accounts, blobs):
+    """Before: 404, but a live lease had been committed and held the sample for the lease time."""
+    make_samples(db, blobs, 1)
+    _, token = create_token(db, "annotator0", "script")
+    response = app.test_client().post("/api/lease", json={"view": "no-such-view"},
+                                      headers={"Authorization": f"Bearer {token}"})
+    assert response.status_code == 404
+    assert _live_leases(db) == 0
