@@ -35,6 +35,7 @@ COMMANDS: dict[str, str] = {
     "export": "export.cli:export",
     "import": "export.cli:import_",
     "annotate-sim": "learner.sim_annotator:annotate_sim",
+    "up": "foldloop.up:up",
 }
 
 

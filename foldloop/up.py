@@ -1,0 +1,263 @@
+"""``foldloop up``: the whole system on one machine, as child processes of one command.
+
+The web app, N simulator workers, the learner and (optionally) the simulated annotator each
+run as their own ``foldloop`` process, exactly as they would on separate machines: they share
+nothing but the store. This module only supervises them:
+
+- every line a child prints comes out prefixed with its name (``worker-0 | ...``);
+- a child that exits with an error is restarted after a backoff (1 s, 2 s, 4 s, ...), at most
+  ``max_restarts`` times in a row (a child that ran for ``STABLE_SECONDS`` starts counting
+  afresh); then the supervisor says why it gave up (exit code and the child's last lines) and
+  lets the others go on. A child that exits 0 has finished and is not restarted;
+- Ctrl-C or SIGTERM stops them all: SIGINT first (each command finishes or gives back what it
+  holds), SIGTERM after a grace period, SIGKILL last. Each child runs in its own process group,
+  so the supervisor decides the order and a signal reaches whatever a child started itself.
+  (Killed with SIGKILL, the supervisor cannot stop them: stop it with Ctrl-C or SIGTERM.)
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import IO
+
+import click
+
+log = logging.getLogger(__name__)
+
+STABLE_SECONDS = 60.0  # a child that ran this long before crashing gets a fresh restart budget
+TAIL_LINES = 5  # of a child's output, quoted when giving up on it
+ANNOTATOR_USER = "sim-annotator"
+
+
+@dataclass(frozen=True)
+class Child:
+    """A command to keep running: its name (the log prefix), argv and extra environment."""
+
+    name: str
+    argv: Sequence[str]
+    env: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Running:
+    child: Child
+    process: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    restarts: int = 0  # consecutive restarts after crashes
+    restart_at: float | None = None  # when a crashed child is due to start again
+    tail: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=TAIL_LINES))
+    reader: threading.Thread | None = None
+
+
+class Supervisor:
+    """Runs ``children``, prefixes their output onto ``out``, restarts crashed ones and stops
+    them all when ``stop()`` is called (from a signal handler or another thread)."""
+
+    def __init__(self, children: Sequence[Child], *, max_restarts: int = 3, backoff: float = 1.0,
+                 grace: float = 10.0, out: IO[str] | None = None) -> None:
+        names = [child.name for child in children]
+        if len(set(names)) != len(names):
+            raise ValueError(f"child names must differ: {names}")
+        self.max_restarts = max_restarts
+        self.backoff = backoff
+        self.grace = grace
+        self.out = out or sys.stdout
+        self.width = max((len(name) for name in names), default=0)
+        self.running = [_Running(child) for child in children]
+        self.gave_up: list[str] = []
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+
+    # ---- output ----------------------------------------------------------------------------
+    def say(self, name: str, line: str) -> None:
+        with self._lock:
+            self.out.write(f"{name:<{self.width}} | {line}\n")
+            self.out.flush()
+
+    def _pump(self, entry: _Running, stream: IO[bytes]) -> None:
+        for raw in stream:
+            line = raw.decode(errors="replace").rstrip("\n")
+            entry.tail.append(line)
+            self.say(entry.child.name, line)
+        stream.close()
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def _start(self, entry: _Running) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **entry.child.env}
+        entry.process = subprocess.Popen(
+            list(entry.child.argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=env, start_new_session=True,
+        )
+        entry.started, entry.restart_at = time.monotonic(), None
+        assert entry.process.stdout is not None
+        entry.reader = threading.Thread(target=self._pump, args=(entry, entry.process.stdout), daemon=True,
+                                        name=f"output-{entry.child.name}")
+        entry.reader.start()
+        self.say("up", f"started {entry.child.name} (pid {entry.process.pid}): {' '.join(entry.child.argv)}")
+
+    def _exited(self, entry: _Running, code: int) -> None:
+        """Decide what happens to a child that exited on its own."""
+        assert entry.reader is not None
+        entry.reader.join(timeout=5)  # its last lines first
+        entry.process = None
+        if code == 0:
+            self.say("up", f"{entry.child.name} finished")
+            return
+        if time.monotonic() - entry.started >= STABLE_SECONDS:
+            entry.restarts = 0
+        if entry.restarts >= self.max_restarts:
+            last = " / ".join(entry.tail) or "(no output)"
+            self.gave_up.append(entry.child.name)
+            self.say("up", f"giving up on {entry.child.name}: it exited with code {code} "
+                           f"{entry.restarts + 1} times in a row; its last lines: {last}")
+            return
+        delay = self.backoff * 2 ** entry.restarts
+        entry.restarts += 1
+        entry.restart_at = time.monotonic() + delay
+        self.say("up", f"{entry.child.name} exited with code {code}; restart {entry.restarts}/{self.max_restarts} "
+                       f"in {delay:.1f} s")
+
+    def run(self, poll: float = 0.2) -> int:
+        """Run until stopped or until no child is left; 1 when any child was given up on."""
+        for entry in self.running:
+            self._start(entry)
+        try:
+            while not self._stopping.is_set():
+                now = time.monotonic()
+                for entry in self.running:
+                    if entry.process is not None and (code := entry.process.poll()) is not None:
+                        self._exited(entry, code)
+                    elif entry.process is None and entry.restart_at is not None and now >= entry.restart_at:
+                        self._start(entry)
+                if all(entry.process is None and entry.restart_at is None for entry in self.running):
+                    break
+                self._stopping.wait(poll)
+        finally:
+            self._stop_all()
+        return 1 if self.gave_up else 0
+
+    def stop(self) -> None:
+        self._stopping.set()
+
+    def _stop_all(self) -> None:
+        """SIGINT to every child's group, then SIGTERM, then SIGKILL, each after ``grace`` s."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            alive = [entry for entry in self.running if entry.process is not None and entry.process.poll() is None]
+            if not alive:
+                break
+            self.say("up", f"stopping {', '.join(entry.child.name for entry in alive)} ({sig.name})")
+            for entry in alive:
+                assert entry.process is not None
+                try:
+                    os.killpg(entry.process.pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + self.grace
+            for entry in alive:
+                assert entry.process is not None
+                try:
+                    entry.process.wait(timeout=max(deadline - time.monotonic(), 0.01))
+                except subprocess.TimeoutExpired:
+                    pass
+        for entry in self.running:
+            if entry.process is not None:
+                entry.process.wait()
+            if entry.reader is not None:
+                entry.reader.join(timeout=5)
+
+
+def foldloop_command() -> list[str]:
+    """How to run ``foldloop`` itself: the console script beside this Python, else the module."""
+    script = shutil.which("foldloop", path=os.path.dirname(sys.executable)) or shutil.which("foldloop")
+    return [script] if script else [sys.executable, "-c", "from foldloop.cli import main; main()"]
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    workers: int = 1
+    with_sim_annotator: bool = False
+    category: str = "long_sleeve"
+    host: str = "127.0.0.1"
+    port: int = 5000
+    viser_port: int = 8080
+
+
+def children(config: UpConfig, annotator_token: str | None = None) -> list[Child]:
+    """The processes of the whole system, each the same command a lab would run on its own."""
+    foldloop = foldloop_command()
+    host = socket.gethostname()
+    listed = [Child("web", [*foldloop, "web", "--host", config.host, "--port", str(config.port),
+                            "--viser-port", str(config.viser_port)])]
+    listed += [Child(f"worker-{i}", [*foldloop, "worker", "--backend", "sim", "--worker-id", f"{host}-up-{i}"])
+               for i in range(config.workers)]
+    listed.append(Child("learner", [*foldloop, "learner", "--category", config.category]))
+    if annotator_token is not None:
+        url = f"http://{config.host}:{config.port}"
+        listed.append(Child("annotator", [*foldloop, "annotate-sim", "--url", url],
+                            env={"FOLDLOOP_API_TOKEN": annotator_token}))
+    return listed
+
+
+def annotator_token(db) -> tuple[int, str]:  # noqa: ANN001 - store.db.Database, imported lazily
+    """A fresh API token for the simulated annotator's account (created once, random password)."""
+    from store import accounts
+    from store.enums import Role
+    from store.errors import NotFound
+
+    try:
+        accounts.get_user(db, ANNOTATOR_USER)
+    except NotFound:
+        accounts.create_user(db, ANNOTATOR_USER, secrets.token_urlsafe(16), Role.annotator, actor="up")
+    token, plaintext = accounts.create_token(db, ANNOTATOR_USER, f"foldloop up {time.strftime('%Y-%m-%d %H:%M')}",
+                                             actor="up")
+    return token.id, plaintext
+
+
+def install_stop_signals(stop: Callable[[], None]) -> None:
+    """Ctrl-C and SIGTERM stop the supervisor (and through it every child)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda _signum, _frame: stop())
+
+
+@click.command()
+@click.option("--workers", type=click.IntRange(0, 64), default=1, show_default=True, help="Simulator workers.")
+@click.option("--with-sim-annotator", is_flag=True, help="Also run the simulated annotator against the web app.")
+@click.option("--category", type=click.Choice(["long_sleeve", "short_sleeve"]), default="long_sleeve",
+              show_default=True, help="The garment category the learner fine-tunes.")
+@click.option("--host", default="127.0.0.1", show_default=True, help="Where the web app listens.")
+@click.option("--port", default=5000, show_default=True, type=click.IntRange(1, 65535))
+@click.option("--viser-port", default=8080, show_default=True, type=click.IntRange(0, 65535))
+@click.option("--max-restarts", type=click.IntRange(0, 100), default=3, show_default=True,
+              help="Restarts in a row after which a crashing child is given up on.")
+def up(workers: int, with_sim_annotator: bool, category: str, host: str, port: int, viser_port: int,
+       max_restarts: int) -> None:
+    """Run the web app, N simulator workers and the learner (and the simulated annotator) as
+    child processes on this machine; Ctrl-C stops them all."""
+    from store.db import open_database
+
+    config = UpConfig(workers, with_sim_annotator, category, host, port, viser_port)
+    database = open_database()
+    token_id, token = annotator_token(database) if with_sim_annotator else (None, None)
+    supervisor = Supervisor(children(config, token), max_restarts=max_restarts)
+    install_stop_signals(supervisor.stop)
+    try:
+        code = supervisor.run()
+    finally:
+        if token_id is not None:
+            from store.accounts import revoke_token
+
+            revoke_token(database, token_id, actor="up")  # the token lives as long as this run
+    if code:
+        raise click.ClickException(f"gave up on {', '.join(supervisor.gave_up)}; see the lines above")
