@@ -50,6 +50,17 @@ services:
       migrate: {condition: service_completed_successfully}
       minio: {condition: service_started}
 
+  # simulator workers: as many as the machine has cores for (docker compose up --scale worker=4);
+  # each names itself after its container, claims episodes of running rounds and logs every step
+  worker:
+    build: .
+    command: foldloop worker --backend sim
+    environment: *foldloop-env
+    stop_grace_period: 60s  # SIGTERM finishes the step in flight and gives the episode back
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      minio: {condition: service_started}
+
 volumes:
   postgres-data:
   minio-data:
