@@ -95,6 +95,9 @@ class User(Base):
     role: Mapped[Role] = mapped_column(_enum(Role))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # raised at logout: session cookies carry the version they were issued with, so a cookie
+    # copied before a logout stops working after it (app.security)
+    session_version: Mapped[int] = mapped_column(default=0)
 
     def set_password(self, password: str) -> None:
         if len(password) < 8:
@@ -105,6 +108,18 @@ class User(Base):
 
     def check_password(self, password: str) -> bool:
         return check_password_hash(self.password_hash, password)
+
+
+class LoginFailure(Base):
+    """One wrong password, kept for the login rate limit (app.security) so that every web
+    process counts the same failures per account and per address."""
+
+    __tablename__ = "login_failures"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    username: Mapped[str] = mapped_column(String(64), index=True)
+    address: Mapped[str] = mapped_column(String(64), index=True)
 
 
 class ApiToken(Base):
