@@ -164,3 +164,18 @@ def publish_untrained(db: Database, blobs: BlobStore, seed: int = 0) -> int:
 # short stage-2 training for the daemon's tests: state saved every 2 steps
 KILL_TRAIN = TrainConfig(
     max_steps=5, batch_size=2, save_every=2, lr=3e-4, demo_weight=0.1, accelerator="cpu")
+
+
+def register_sim_garments(db: Database, per_split: int = 1) -> list[Garment]:
+    """The simulator's seeded garments of CATEGORY, as ``foldloop sim garments`` registers them."""
+    from robot_worker.sim.garment import garment_set
+
+    garments = []
+    with db.transaction() as session:
+        for split in Split:
+            for index, template in enumerate(garment_set(CATEGORY, split, per_split)):
+                garment = Garment(name=f"sim-{split.value}-{index}", category=CATEGORY, split=split, width_m=0.7,
+                                  length_m=0.8, template_params=template.params)
+                session.add(garment)
+                garments.append(garment)
+    return garments

@@ -1,0 +1,173 @@
+"""Evaluating a policy in simulation on fixed held-out garments and seeds, and rolling back a
+published checkpoint that does worse there than its parent.
+
+The episodes run through the worker's own episode loop (``robot_worker.episode.run_episode``)
+on the test-split garments, with exploration off and nothing logged to the store, so an
+evaluation never becomes training data. Scores: mean coverage and IoU when unfolding ended
+(after the last unfolding action), and the success rate (unfolded and both folds taken).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+
+from policy.checkpoint import load_checkpoint
+from policy.policy import Policy
+from robot_worker.decide import Decider, ModelDecider
+from robot_worker.episode import UNFOLDING, EpisodeConfig, Step, run_episode
+from robot_worker.rig import Rig
+from robot_worker.sim.garment import GarmentTemplate
+from robot_worker.sim.rig import SimRig
+from store import audit
+from store.blobs import BlobStore
+from store.checkpoints import current_checkpoint, load_checkpoint_bytes, retire_checkpoint, rollback
+from store.db import Database
+from store.enums import CheckpointStatus, GarmentCategory, Split
+from store.errors import InvalidInput
+from store.models import Checkpoint, Garment
+
+log = logging.getLogger(__name__)
+
+ACTOR = "learner"
+# score name -> how much worse than the parent it may be before a rollback
+SIM_SCORES = ("coverage_after_unfolding", "iou_after_unfolding", "success_rate")
+
+
+@dataclass(frozen=True)
+class SimEvalConfig:
+    """Args:
+        episodes: how many episodes (the held-out garments in turn).
+        seed: episode i runs with seed ``seed + i`` (the garment's initial state and every draw).
+        max_steps: executed actions before an episode fails (the paper's 10).
+        sim_spacing: the cloth grid step (m); None keeps each garment's own (~2 cm).
+        tolerance: how much lower than its parent a checkpoint may score on any of
+            ``SIM_SCORES`` before it is rolled back.
+    """
+
+    episodes: int = 4
+    seed: int = 10_000
+    max_steps: int = 10
+    sim_spacing: float | None = 0.04
+    tolerance: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.max_steps < 1 or self.tolerance < 0:
+            raise ValueError(f"invalid SimEvalConfig: {self}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def held_out_garments(db: Database, category: GarmentCategory) -> list[tuple[str, GarmentTemplate]]:
+    """The simulator's test-split garments of ``category`` (by id): never trained on."""
+    with db.session() as session:
+        rows = session.execute(select(Garment.name, Garment.template_params).where(
+            Garment.category == category, Garment.split == Split.test, Garment.template_params.is_not(None))
+            .order_by(Garment.id)).all()
+    if not rows:
+        raise InvalidInput(f"no simulated {category.value} test garments to evaluate on: run `foldloop sim garments`")
+    return [(name, GarmentTemplate.from_params(params)) for name, params in rows]
+
+
+def evaluate(make_decider: Callable[[Rig], Decider], garments: list[tuple[str, GarmentTemplate]],
+             config: SimEvalConfig) -> dict[str, Any]:
+    """Run ``config.episodes`` episodes, garment ``i % len`` with seed ``seed + i``."""
+    coverage, iou, success = [], [], []
+    for i in range(config.episodes):
+        name, template = garments[i % len(garments)]
+        if config.sim_spacing is not None:
+            template = dataclasses.replace(template, spacing=config.sim_spacing)
+        rig = SimRig(template, config.seed + i)
+        rig.reset()
+        steps: list[Step] = []
+        result = run_episode(rig, make_decider(rig), EpisodeConfig(max_steps=config.max_steps),
+                             np.random.default_rng(config.seed + i), steps.append, lambda: None)
+        unfolded = _after_unfolding(steps) or rig.metrics()
+        coverage.append(float(unfolded.coverage))
+        iou.append(float(unfolded.iou))
+        success.append(bool(result.success))
+        log.info("sim evaluation episode %d (%s, seed %d): coverage %.3f, IoU %.3f, %s", i, name,
+                 config.seed + i, coverage[-1], iou[-1], result.reason)
+    return {"coverage_after_unfolding": float(np.mean(coverage)), "iou_after_unfolding": float(np.mean(iou)),
+            "success_rate": float(np.mean(success)), "episodes": config.episodes,
+            "garments": sorted({name for name, _ in garments[: config.episodes]}), "seed": config.seed,
+            "per_episode": {"coverage": coverage, "iou": iou, "success": success}}
+
+
+def _after_unfolding(steps: list[Step]) -> Any:
+    """The ground truth after the last unfolding action (None if there was none)."""
+    unfolding = [s for s in steps if s.decision.action.action_type in UNFOLDING and s.after is not None]
+    return unfolding[-1].after if unfolding else None
+
+
+def model_decider(policy: Policy, version: int | None) -> Callable[[Rig], Decider]:
+    """UFONet's decisions without exploration (an evaluation takes the best action)."""
+    return lambda _rig: ModelDecider(policy, version, exploration_rate=0.0)
+
+
+def evaluate_checkpoint(db: Database, blobs: BlobStore, version: int, config: SimEvalConfig) -> dict[str, Any]:
+    """Evaluate checkpoint ``version`` on its category's held-out garments and record the scores
+    on the checkpoint (``validation_metrics["sim"]``) with an audit event, in one transaction."""
+    with db.session() as session:
+        category = session.scalar(select(Checkpoint.category).where(Checkpoint.version == version))
+    model = load_checkpoint(load_checkpoint_bytes(db, blobs, version)).model
+    scores = {**evaluate(model_decider(Policy(model), version), held_out_garments(db, category), config),
+              "config": config.to_dict()}
+    with db.transaction() as session:
+        checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version).with_for_update())
+        checkpoint.validation_metrics = {**(checkpoint.validation_metrics or {}), "sim": scores}
+        audit.record(session, ACTOR, "checkpoint.sim_eval", "checkpoint", version,
+                     **{name: scores[name] for name in SIM_SCORES})
+    log.info("checkpoint v%d in simulation: %s", version, ", ".join(f"{n} {scores[n]:.3f}" for n in SIM_SCORES))
+    return scores
+
+
+def _sim_scores(db: Database, blobs: BlobStore, version: int, config: SimEvalConfig) -> dict[str, Any]:
+    """The recorded evaluation of ``version`` under this config, evaluating it if there is none."""
+    with db.session() as session:
+        metrics = session.scalar(select(Checkpoint.validation_metrics).where(Checkpoint.version == version)) or {}
+    recorded = metrics.get("sim")
+    if recorded is not None and recorded.get("config") == config.to_dict():
+        return recorded
+    return evaluate_checkpoint(db, blobs, version, config)
+
+
+def worse_by(child: dict[str, Any], parent: dict[str, Any], tolerance: float) -> list[str]:
+    """The scores on which ``child`` is lower than ``parent`` by more than ``tolerance``."""
+    return [f"{name} {child[name]:.3f} vs parent {parent[name]:.3f}" for name in SIM_SCORES
+            if parent[name] - child[name] > tolerance]
+
+
+def check_current(db: Database, blobs: BlobStore, category: GarmentCategory, config: SimEvalConfig) -> int | None:
+    """Evaluate the current checkpoint and its parent (once each); if the current one is worse
+    than its parent by more than the tolerance, make the parent current again and retire the
+    worse one, with an audit event saying why. The version rolled back to, or None."""
+    current = current_checkpoint(db, category)
+    if current is None:
+        return None
+    child = _sim_scores(db, blobs, current.version, config)
+    parent_version = current.parent_version
+    if parent_version is None:
+        return None
+    with db.session() as session:
+        status = session.scalar(select(Checkpoint.status).where(Checkpoint.version == parent_version))
+    if status is not CheckpointStatus.published:
+        return None  # a retired or rejected parent is no place to go back to
+    reasons = worse_by(child, _sim_scores(db, blobs, parent_version, config), config.tolerance)
+    if not reasons:
+        return None
+    rollback(db, parent_version, actor=ACTOR)
+    retire_checkpoint(db, current.version, actor=ACTOR)
+    with db.transaction() as session:
+        audit.record(session, ACTOR, "checkpoint.sim_rollback", "checkpoint", current.version,
+                     back_to=parent_version, reasons=reasons)
+    log.warning("checkpoint v%d rolled back to v%d: worse in simulation (%s)", current.version, parent_version,
+                "; ".join(reasons))
+    return parent_version

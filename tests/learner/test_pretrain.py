@@ -1,0 +1,83 @@
+"""Stage 1 end to end on the simulator, and the simulation evaluation with its rollback."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import select
+
+from learner.datasets import SplitRule
+from learner.pretrain import PretrainConfig, collect, pretrain
+from learner.sim_eval import SimEvalConfig, check_current, worse_by
+from learner.train import TrainConfig
+from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint
+from store.enums import CheckpointStatus
+from store.errors import Conflict
+from store.models import AuditEvent, Checkpoint
+from tests.learner.store_data import CATEGORY, publish_untrained, register_sim_garments
+
+SIM = SimEvalConfig(episodes=1, max_steps=2, sim_spacing=0.05)
+
+
+@pytest.mark.slow
+def test_stage1_on_a_handful_of_expert_episodes_beats_the_untrained_network(db, blobs, tmp_path):
+    register_sim_garments(db)
+    config = PretrainConfig(CATEGORY, episodes=3, max_steps=6, sim_spacing=0.05, sim_eval=None,
+                            split=SplitRule(holdout_every=3), state_dir=tmp_path,
+                            train=TrainConfig(max_steps=25, batch_size=4, lr=1e-3, save_every=10, accelerator="cpu"))
+    assert collect(db, blobs, config) == 3
+    assert collect(db, blobs, config) == 0  # a restarted pretrain collects only what is missing
+    result = pretrain(db, blobs, config)
+    assert result.version == 1 and current_checkpoint(db, CATEGORY).version == 1
+    assert result.scores["demo_loss"] < result.untrained_scores["demo_loss"]
+    summary = current_checkpoint(db, CATEGORY).training_summary
+    assert summary["stage"] == 1 and summary["steps"] == 25 and summary["demonstrations"] > 0
+    assert summary["held_out"]["demonstrations"] > 0
+    with pytest.raises(Conflict, match="already has checkpoints"):
+        pretrain(db, blobs, config)
+
+
+def _record_sim(db, version: int, score: float) -> None:
+    with db.transaction() as session:
+        row = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
+        row.validation_metrics = {"sim": {"coverage_after_unfolding": score, "iou_after_unfolding": score,
+                                          "success_rate": score, "config": SIM.to_dict()}}
+
+
+def _child_of(db, blobs, parent: int) -> int:
+    data = load_checkpoint_bytes(db, blobs, parent)
+    child = add_checkpoint(db, blobs, data, category=CATEGORY, config_name="tiny", parent_version=parent)
+    publish_checkpoint(db, child.version, actor="test")
+    return child.version
+
+
+@pytest.mark.slow
+def test_a_checkpoint_worse_in_simulation_than_its_parent_is_rolled_back(db, blobs):
+    register_sim_garments(db)
+    parent = publish_untrained(db, blobs)
+    _record_sim(db, parent, 1.0)  # the parent unfolded and folded everything
+    child = _child_of(db, blobs, parent)
+    assert check_current(db, blobs, CATEGORY, SIM) == parent
+    assert current_checkpoint(db, CATEGORY).version == parent
+    with db.session() as session:
+        retired = session.scalar(select(Checkpoint).where(Checkpoint.version == child))
+        event = session.scalar(select(AuditEvent).where(AuditEvent.action == "checkpoint.sim_rollback"))
+    assert retired.status is CheckpointStatus.retired
+    assert retired.validation_metrics["sim"]["episodes"] == 1  # really evaluated, and recorded
+    assert event.details["back_to"] == parent and event.details["reasons"]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_no_worse_than_its_parent_stays(db, blobs):
+    register_sim_garments(db)
+    parent = publish_untrained(db, blobs)
+    _record_sim(db, parent, 0.0)
+    child = _child_of(db, blobs, parent)
+    assert check_current(db, blobs, CATEGORY, SIM) is None
+    assert current_checkpoint(db, CATEGORY).version == child
+
+
+def test_worse_by_names_each_score_beyond_the_tolerance():
+    parent = {"coverage_after_unfolding": 0.8, "iou_after_unfolding": 0.6, "success_rate": 0.5}
+    child = {"coverage_after_unfolding": 0.7, "iou_after_unfolding": 0.58, "success_rate": 0.5}
+    assert [r.split()[0] for r in worse_by(child, parent, 0.05)] == ["coverage_after_unfolding"]
+    assert worse_by(parent, child, 0.05) == []
