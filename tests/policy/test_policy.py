@@ -34,10 +34,7 @@ def test_predict_single_and_batch(tiny_model, cloud):
         assert np.isnan(np.diag(m)).all() and not np.isnan(m[~np.eye(8, dtype=bool)]).any()
     dist = np.linalg.norm(p.candidates_xyz[:, None] - p.candidates_xyz[None], axis=-1)
     assert np.array_equal(p.unsafe[~np.eye(8, dtype=bool)], (dist < 0.15)[~np.eye(8, dtype=bool)])
-    i, j = p.best_pair
-    safe = [(a, b) for a in range(8) for b in range(a + 1, 8) if not p.unsafe[a, b]]
-    if safe:
-        assert (i, j) in safe and p.r_ca[i, j] == max(p.r_ca[a, b] for a, b in safe)
+    i, j = p.best_pair  # which pair wins: test_equations, on inputs where it matters
     assert np.array_equal(p.best_pair_xyz, p.candidates_xyz[[i, j]])
     assert p.fold1_pick.shape == p.fold2_place.shape == (2, 3)
 
