@@ -52,15 +52,19 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         GOLD_RATE=settings.gold_rate,
         SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Lax",
+        SESSION_COOKIE_SECURE=settings.secure_cookies,
+        REMEMBER_COOKIE_SECURE=settings.secure_cookies,
+        PROXY_HOPS=settings.proxy_hops,
         MAX_CONTENT_LENGTH=2 * 1024 * 1024,
     )
     if test_config is None:
         app.config["SECRET_KEY"] = settings.secret_key or _instance_secret(Path(app.instance_path))
     else:
         app.config.from_mapping(test_config)
-    from app import auth, edge, errors
+    from app import auth, edge, errors, security
 
     edge.init_app(app)  # first: bounds every <int:> route and checks requests before any other hook
+    security.init_app(app)
     store.init_app(app)
     auth.init_app(app)
     errors.init_app(app)

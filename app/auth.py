@@ -14,14 +14,14 @@ from functools import wraps
 from typing import Any, TypeVar
 from urllib.parse import urlparse
 
-from flask import Blueprint, Flask, abort, flash, g, redirect, render_template, request, url_for
+from flask import Blueprint, Flask, Response, abort, flash, g, jsonify, redirect, render_template, request, url_for
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import CSRFProtect
 from wtforms import PasswordField, StringField
 from wtforms.validators import DataRequired, Length
 
-from app import database
+from app import database, security
 from store import accounts
 from store.enums import Role
 from store.models import User
@@ -67,8 +67,10 @@ def _load_user(user_id: str) -> SessionUser | None:
         return None  # the token wins; Flask-Login then asks the request loader
     with database().session() as session:
         user = session.get(User, int(user_id))
-    # a disabled account loses its open sessions on the next request
-    return SessionUser.of(user) if user is not None and user.active else None
+    # a disabled account loses its open sessions on the next request, a logged-out one all of them
+    if user is None or not user.active or not security.session_is_current(user):
+        return None
+    return SessionUser.of(user)
 
 
 @login_manager.request_loader
@@ -121,17 +123,37 @@ def _safe_next(target: str | None) -> str | None:
 def login():
     form = LoginForm()
     if form.validate_on_submit():
-        user = accounts.authenticate(database(), form.username.data, form.password.data)
+        db, username, address = database(), form.username.data, security.client_address()
+        wait = security.login_wait(db, username, address)
+        if wait:
+            return _too_many_tries(form, wait)
+        user = accounts.authenticate(db, username, form.password.data)
         if user is None:
+            security.record_failure(db, username, address)
             flash("Wrong username or password, or the account is disabled.", "error")
         else:
+            security.clear_failures(db, username)
             login_user(SessionUser.of(user))
+            security.start_session(user)
             return redirect(_safe_next(request.args.get("next")) or url_for(HOME[user.role]))
     return render_template("auth/login.html", form=form)
 
 
+def _too_many_tries(form: LoginForm, wait: int) -> Response | tuple[Any, int, dict[str, str]]:
+    from app.errors import wants_json
+
+    message = f"Too many wrong passwords for this account or from this address; try again in {wait} s."
+    headers = {"Retry-After": str(wait)}
+    if wants_json():
+        return jsonify(error=message), 429, headers
+    flash(message, "error")
+    return render_template("auth/login.html", form=form), 429, headers
+
+
 @bp.route("/logout", methods=["POST"])
 def logout():
+    if current_user.is_authenticated:
+        security.end_sessions(database(), current_user.id)
     logout_user()
     return redirect(url_for("auth.login"))
 

@@ -4,14 +4,17 @@ as their sha256, so a leaked database does not leak working credentials."""
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import hashlib
 import re
 import secrets
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
+from werkzeug.security import check_password_hash, generate_password_hash
 
 from store import audit
+from store.config import load_settings
 from store.db import Database
 from store.enums import Role
 from store.errors import Conflict, InvalidInput, NotFound
@@ -65,9 +68,18 @@ def authenticate(db: Database, username: str, password: str) -> User | None:
     wrong name and a wrong password look the same)."""
     with db.session() as session:
         user = session.scalar(select(User).where(User.username == username))
-    if user is None or not user.active or not user.check_password(password):
+    if user is None:
+        # the same hash work as for a real user, so the response time tells no user names
+        check_password_hash(_unknown_user_hash(load_settings().password_hash_method), password)
+        return None
+    if not user.check_password(password) or not user.active:
         return None
     return user
+
+
+@functools.cache
+def _unknown_user_hash(method: str) -> str:
+    return generate_password_hash(secrets.token_urlsafe(16), method=method)
 
 
 def set_password(db: Database, username: str, password: str, *, actor: str = "cli") -> None:

@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     secret_key: str | None = None
     # werkzeug's method string; the default is deliberately slow, tests choose a fast one
     password_hash_method: str = "scrypt"
+    # behind a TLS proxy: mark cookies Secure, and trust this many proxies' X-Forwarded-* headers
+    # (werkzeug's ProxyFix; 0 = none, the default, as for a direct local install)
+    secure_cookies: bool = False
+    proxy_hops: int = Field(default=0, ge=0, le=5)
 
     def resolved_database_url(self) -> str:
         """The database URL with a relative SQLite path made absolute against the working dir."""

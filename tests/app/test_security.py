@@ -17,7 +17,7 @@ from app import create_app
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus, RoundStatus
-from store.models import CollectionRound, Lease, User
+from store.models import CollectionRound, Lease, LoginFailure, User
 
 INT32_MAX = 2**31 - 1
 
@@ -214,3 +214,124 @@ def test_lease_for_an_unknown_view_is_refused_before_leasing(app, db, accounts, 
                                       headers={"Authorization": f"Bearer {token}"})
     assert response.status_code == 404
     assert _live_leases(db) == 0
+
+
+# --- (4) sessions and accounts --------------------------------------------------------------
+
+
+def test_a_session_cookie_copied_before_logout_is_dead_after_it(app, accounts):
+    client = app.test_client()
+    client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    stolen = client.get_cookie("session").value
+    assert client.get("/api/whoami").status_code == 200
+    client.post("/auth/logout")
+    thief = app.test_client()
+    thief.set_cookie("session", stolen)
+    assert thief.get("/api/whoami").status_code == 401
+
+
+def _failures(db: Database) -> int:
+    with db.session() as session:
+        return session.scalar(select(func.count(LoginFailure.id)))
+
+
+def test_wrong_passwords_are_limited_per_account_across_processes(app, db, accounts, tmp_path):
+    """Before: 40 wrong passwords in a row, then the right one logged in. The count lives in
+    the database, so a second web process (a second app on the same database) sees it."""
+    from app.security import ACCOUNT_FAILURES
+
+    client = app.test_client()
+    for attempt in range(ACCOUNT_FAILURES):
+        address = {"REMOTE_ADDR": f"10.0.0.{attempt}"}  # a new address each time: only the account limit applies
+        assert client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"},
+                           environ_base=address).status_code == 200
+    other_process = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path / "blobs"),
+                                "SECRET_KEY": "test-secret", "WTF_CSRF_ENABLED": False})
+    response = other_process.test_client().post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    assert response.status_code == 429
+    assert int(response.headers["Retry-After"]) > 0
+    assert _failures(db) == ACCOUNT_FAILURES  # a refused try is not checked, so it is not counted either
+
+
+def test_wrong_passwords_are_limited_per_address(app, db, accounts):
+    from app.security import ADDRESS_FAILURES
+
+    client = app.test_client()
+    for attempt in range(ADDRESS_FAILURES):
+        client.post("/auth/login", data={"username": f"guess{attempt}", "password": "wrong-password"})
+    response = client.post("/auth/login", data={"username": "annotator1", "password": PASSWORD},
+                           headers={"Accept": "application/json"})
+    assert response.status_code == 429
+    assert "error" in response.get_json()
+    # another address is not held back
+    other = client.post("/auth/login", data={"username": "annotator1", "password": PASSWORD},
+                        environ_base={"REMOTE_ADDR": "10.9.9.9"})
+    assert other.status_code == 302
+
+
+def test_a_right_password_clears_the_account_count(app, db, accounts):
+    client = app.test_client()
+    for _ in range(3):
+        client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"})
+    assert client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD}).status_code == 302
+    with db.session() as session:
+        assert session.scalar(select(func.count(LoginFailure.id)).where(LoginFailure.username == "annotator0")) == 0
+
+
+def test_unknown_and_real_users_cost_the_same_work(app, db, monkeypatch):
+    """Before: 100+ ms for a real user (the password hash was checked), under 10 ms for an
+    unknown one. With a hash that costs ~50 ms, both now take it."""
+    from store.accounts import create_user
+    from store.enums import Role
+
+    monkeypatch.setenv("FOLDLOOP_PASSWORD_HASH_METHOD", "pbkdf2:sha256:150000")
+    create_user(db, "slowhash", PASSWORD, Role.annotator)
+    client = app.test_client()
+
+    def seconds(username: str) -> float:
+        start = time.perf_counter()
+        client.post("/auth/login", data={"username": username, "password": "wrong-password"},
+                    environ_base={"REMOTE_ADDR": f"10.1.{len(username)}.1"})
+        return time.perf_counter() - start
+
+    known = min(seconds("slowhash") for _ in range(2))
+    unknown = min(seconds("nosuchuser") for _ in range(2))
+    assert known > 0.02
+    assert unknown > 0.5 * known, (known, unknown)
+
+
+def test_pages_carry_security_headers(app):
+    response = app.test_client().get("/auth/login")
+    assert response.headers["X-Frame-Options"] == "DENY"
+    assert response.headers["X-Content-Type-Options"] == "nosniff"
+    policy = response.headers["Content-Security-Policy"]
+    assert "frame-ancestors 'none'" in policy and "default-src 'self'" in policy and "script-src 'self'" in policy
+
+
+def test_the_policy_lets_the_annotation_page_frame_its_3d_view(app):
+    from app.security import content_security_policy
+
+    assert "frame-src http://127.0.0.1:8080 https://127.0.0.1:8080" in content_security_policy("127.0.0.1", 8080)
+    assert "frame-src 'none'" in content_security_policy("127.0.0.1", None)
+
+
+def test_secure_cookies_setting_and_proxy_fix(db, tmp_path, accounts, monkeypatch):
+    monkeypatch.setenv("FOLDLOOP_SECURE_COOKIES", "1")
+    monkeypatch.setenv("FOLDLOOP_PROXY_HOPS", "1")
+    served = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path / "blobs"),
+                         "SECRET_KEY": "test-secret", "WTF_CSRF_ENABLED": False})
+    client = served.test_client()
+    response = client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD},
+                           headers={"X-Forwarded-Proto": "https", "X-Forwarded-For": "203.0.113.7"})
+    assert response.status_code == 302
+    assert "Secure" in response.headers["Set-Cookie"] and "HttpOnly" in response.headers["Set-Cookie"]
+    client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"},
+                headers={"X-Forwarded-For": "203.0.113.7"})
+    with db.session() as session:
+        assert session.scalar(select(LoginFailure.address)) == "203.0.113.7"  # the client's, not the proxy's
+    assert "Strict-Transport-Security" in response.headers
+
+
+def test_cookies_are_not_secure_by_default(app, accounts):
+    response = app.test_client().post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    assert "Secure" not in response.headers["Set-Cookie"]

@@ -1,0 +1,143 @@
+"""What the web app does for its users' safety beyond checking who they are (``app.auth``):
+
+- **Headers** on every response: a Content-Security-Policy that allows only this site's own
+  scripts, styles (inline ones too: the templates use them), images and fetch calls, and as
+  the only frame the 3D view, which viser serves on another port of the same host; no site
+  may frame ours (``frame-ancestors 'none'``, and ``X-Frame-Options`` for older browsers).
+  Four headers do not need flask-talisman, and talisman's fixed policy could not name the
+  viser port of the host the browser used.
+- **Sessions end at logout everywhere**: a session cookie carries the user's
+  ``session_version`` from the moment it was issued; logout raises the version on the user row,
+  so every copy of the cookie (another tab, a stolen one) stops working.
+- **Login rate limit** per account and per address, counted in the database
+  (``LoginFailure``), so several web processes share one count: ``ACCOUNT_FAILURES`` wrong
+  passwords for one account, or ``ADDRESS_FAILURES`` from one address, within
+  ``FAILURE_WINDOW`` refuse further tries (429 with Retry-After) without checking the password.
+- **Behind a TLS proxy**: ``FOLDLOOP_PROXY_HOPS`` trusted proxies (werkzeug's ProxyFix; 0, off,
+  by default) give the client's address and scheme; ``FOLDLOOP_SECURE_COOKIES`` marks the
+  cookies Secure, and HTTPS responses say Strict-Transport-Security.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+
+from flask import Flask, Response, current_app, request, session
+from sqlalchemy import delete, func, select, update
+from werkzeug.middleware.proxy_fix import ProxyFix
+
+from store.db import Database
+from store.models import LoginFailure, User, utcnow
+
+ACCOUNT_FAILURES = 10
+ADDRESS_FAILURES = 30
+FAILURE_WINDOW = dt.timedelta(minutes=15)
+SESSION_VERSION_KEY = "sv"
+HSTS_SECONDS = 180 * 24 * 3600
+
+
+# --- headers ----------------------------------------------------------------------------------
+
+
+def content_security_policy(host: str, viser_port: int | None) -> str:
+    """The policy for a page served to ``host``: the 3D view's iframe may come from viser on
+    that host (either scheme, as the page itself), nothing else may be framed."""
+    frames = f"http://{host}:{viser_port} https://{host}:{viser_port}" if viser_port else "'none'"
+    return "; ".join([
+        "default-src 'self'",
+        "script-src 'self'",
+        "style-src 'self' 'unsafe-inline'",
+        "img-src 'self' data:",
+        "connect-src 'self'",
+        f"frame-src {frames}",
+        "frame-ancestors 'none'",
+        "object-src 'none'",
+        "base-uri 'self'",
+        "form-action 'self'",
+    ])
+
+
+def _page_host() -> str:
+    """The host name the browser used, as the annotation page builds the iframe URL from it."""
+    from app.annotate import _page_host as page_host
+
+    return page_host()
+
+
+def _security_headers(response: Response) -> Response:
+    viewer = current_app.extensions.get("foldloop.viewer")
+    response.headers.setdefault(
+        "Content-Security-Policy", content_security_policy(_page_host(), viewer.port if viewer else None)
+    )
+    response.headers.setdefault("X-Frame-Options", "DENY")
+    response.headers.setdefault("X-Content-Type-Options", "nosniff")
+    response.headers.setdefault("Referrer-Policy", "same-origin")
+    if request.is_secure:
+        response.headers.setdefault("Strict-Transport-Security", f"max-age={HSTS_SECONDS}")
+    return response
+
+
+# --- sessions -----------------------------------------------------------------------------------
+
+
+def start_session(user: User) -> None:
+    """Mark the new login's session with the user's current session version."""
+    session[SESSION_VERSION_KEY] = user.session_version
+
+
+def session_is_current(user: User) -> bool:
+    """Whether this request's session cookie was issued since the user's last logout."""
+    return session.get(SESSION_VERSION_KEY) == user.session_version
+
+
+def end_sessions(db: Database, user_id: int) -> None:
+    """Logout: every session cookie this user holds, anywhere, stops working."""
+    with db.transaction() as transaction:
+        transaction.execute(update(User).where(User.id == user_id).values(session_version=User.session_version + 1))
+
+
+# --- login rate limit ---------------------------------------------------------------------------
+
+
+def client_address() -> str:
+    """The client's address (the proxy's client with ProxyFix), as the failures store it."""
+    return (request.remote_addr or "unknown")[:64]
+
+
+def login_wait(db: Database, username: str, address: str, *, now: dt.datetime | None = None) -> int:
+    """Seconds until this account and address may try a password again; 0 when they may now."""
+    now = now or utcnow()
+    since = now - FAILURE_WINDOW
+    wait = 0.0
+    with db.session() as reader:
+        for column, value, limit in ((LoginFailure.username, username, ACCOUNT_FAILURES),
+                                     (LoginFailure.address, address, ADDRESS_FAILURES)):
+            count, oldest = reader.execute(
+                select(func.count(LoginFailure.id), func.min(LoginFailure.at))
+                .where(column == value, LoginFailure.at > since)
+            ).one()
+            if count >= limit:
+                wait = max(wait, (oldest + FAILURE_WINDOW - now).total_seconds())
+    return math.ceil(wait) if wait > 0 else 0
+
+
+def record_failure(db: Database, username: str, address: str, *, now: dt.datetime | None = None) -> None:
+    """Count a wrong password, and forget failures older than the window."""
+    now = now or utcnow()
+    with db.transaction() as transaction:
+        transaction.execute(delete(LoginFailure).where(LoginFailure.at <= now - FAILURE_WINDOW))
+        transaction.add(LoginFailure(at=now, username=username[:64], address=address))
+
+
+def clear_failures(db: Database, username: str) -> None:
+    """A right password: the account's count starts again (the address's does not)."""
+    with db.transaction() as transaction:
+        transaction.execute(delete(LoginFailure).where(LoginFailure.username == username))
+
+
+def init_app(app: Flask) -> None:
+    app.after_request(_security_headers)
+    hops = int(app.config.get("PROXY_HOPS", 0))
+    if hops:
+        app.wsgi_app = ProxyFix(app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops)  # type: ignore[method-assign]
