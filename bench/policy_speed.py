@@ -1,11 +1,13 @@
-"""Time UFONet on this CPU: parameters, predict latency (1 and 2 threads), peak memory, training speed.
+"""Time UFONet on this CPU: parameters, predict latency (1 and 2 threads), the pick/place points
+head's share of it, peak memory, training speed.
 
     .venv/bin/python -m bench.policy_speed            # tiny and paper, 50 predict runs each
     .venv/bin/python -m bench.policy_speed --runs 5 --presets tiny
 
-Baseline in the same process: each preset is timed with both convolution backends (``backend``
-column), interleaved run by run, so their ratio holds even when other processes share the CPU.
-The load average is printed with the table: absolute figures on a loaded machine are pessimistic.
+``points ms`` times the attention + offset head of every point action (``UFONet._action_points``
+on the model's own dense features) interleaved with the predict calls, so its share of predict
+holds even when other processes share the CPU. The load average is printed with the table:
+absolute figures on a loaded machine are pessimistic.
 
 OpenMP's threads spin while they wait for work; when other processes hold a core, the spinning thread
 starves the working one (measured here: tiny training at 2 threads 0.7 samples/s spinning, 9 passive).
@@ -20,14 +22,13 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # must precede the torch import below
 
 import argparse
-import dataclasses
 import resource
 import time
 
 import numpy as np
 import torch
 
-from policy import PRESETS, Observation, Policy, UFONet, sample_points
+from policy import PRESETS, Observation, Policy, UFONet, keys, sample_points
 
 
 def garment(seed: int, points: int = 30000) -> np.ndarray:
@@ -38,19 +39,24 @@ def garment(seed: int, points: int = 30000) -> np.ndarray:
     return np.stack([(u - 0.5) * 0.5, (v - 0.5) * 0.6, z], axis=1).astype(np.float32)
 
 
-def predict_latencies(policies: dict[str, Policy], runs: int) -> dict[str, tuple[float, float]]:
-    """p50 and p95 ms of ``predict`` (preprocessing to numpy) per policy, calls interleaved."""
+def predict_latencies(policy: Policy, runs: int) -> tuple[float, float, float]:
+    """p50 and p95 ms of ``predict`` (preprocessing to numpy) and p50 ms of the points head alone."""
     obs = Observation(garment(0))
-    for policy in policies.values():
-        policy.predict(obs, seed=0)  # warm-up: numba and allocator
-    times: dict[str, list[float]] = {name: [] for name in policies}
+    policy.predict(obs, seed=0)  # warm-up: allocator
+    xyz = torch.from_numpy(obs.xyz[sample_points(obs.xyz, policy.config, rng=0)])[None]
+    with torch.inference_mode():
+        dense = policy.model({keys.XYZ: xyz})[keys.DENSE]
+    predict, head = [], []
     for i in range(runs):
-        for name, policy in policies.items():
-            t0 = time.perf_counter()
-            policy.predict(obs, seed=i)
-            times[name].append(time.perf_counter() - t0)
-    return {name: (float(np.percentile(t, 50) * 1e3), float(np.percentile(t, 95) * 1e3))
-            for name, t in times.items()}
+        t0 = time.perf_counter()
+        policy.predict(obs, seed=i)
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            policy.model._action_points(dense, xyz)
+        predict.append(t1 - t0)
+        head.append(time.perf_counter() - t1)
+    return (float(np.percentile(predict, 50) * 1e3), float(np.percentile(predict, 95) * 1e3),
+            float(np.percentile(head, 50) * 1e3))
 
 
 def train_rate(model: UFONet, steps: int, batch: int = 8) -> float:
@@ -60,14 +66,14 @@ def train_rate(model: UFONet, steps: int, batch: int = 8) -> float:
     cfg = model.config
     xyz = torch.from_numpy(np.stack([c[sample_points(c, cfg, rng=i)] for i, c in
                                      enumerate(garment(i) for i in range(batch))]))
-    targets = {"nocs": torch.rand(batch, cfg.num_points, 3), "action": torch.zeros(batch, dtype=torch.long),
-               "smoothed": torch.zeros(batch)}
+    targets = {keys.NOCS_TARGET: torch.rand(batch, cfg.num_points, 3),
+               keys.ACTION: torch.zeros(batch, dtype=torch.long), keys.SMOOTHED: torch.zeros(batch)}
     model.train()
-    ufonet_losses(model({"xyz": xyz}), targets)["total"].backward()
+    ufonet_losses(model({keys.XYZ: xyz}), targets)["total"].backward()
     t0 = time.perf_counter()
     for _ in range(steps):
         model.zero_grad()
-        ufonet_losses(model({"xyz": xyz}), targets)["total"].backward()
+        ufonet_losses(model({keys.XYZ: xyz}), targets)["total"].backward()
     model.eval()
     return batch * steps / (time.perf_counter() - t0)
 
@@ -82,33 +88,25 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=3)
     parser.add_argument("--train-threads", type=int, default=2)
     parser.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
-    parser.add_argument("--backends", nargs="+", default=["spconv", "torch"], choices=["spconv", "torch"])
     args = parser.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; "
           f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}")
-    print(f"{'preset':6} {'backend':7} {'params':>9} {'thr':>3} {'p50 ms':>8} {'p95 ms':>8} "
-          f"{'ratio':>5} {'train/s':>8} {'peak RSS MB':>11}")
+    print(f"{'preset':6} {'params':>9} {'thr':>3} {'p50 ms':>8} {'p95 ms':>8} {'points ms':>9} "
+          f"{'train/s':>8} {'peak RSS MB':>11}")
     for name in args.presets:
-        models = {}
-        for backend in args.backends:
-            torch.manual_seed(0)
-            models[backend] = UFONet(dataclasses.replace(PRESETS[name], backbone=backend))
-        policies = {backend: Policy(model) for backend, model in models.items()}
-        base = args.backends[0]
+        torch.manual_seed(0)
+        model = UFONet(PRESETS[name])
+        params = sum(p.numel() for p in model.parameters())
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            latency = predict_latencies(policies, args.runs)
-            for backend, model in models.items():
-                p50, p95 = latency[backend]
-                params = sum(p.numel() for p in model.parameters())
-                print(f"{name:6} {backend:7} {params:9,d} {threads:3d} {p50:8.1f} {p95:8.1f} "
-                      f"{p50 / latency[base][0]:5.2f} {'':>8} {peak_rss_mb():11.0f}", flush=True)
+            p50, p95, head = predict_latencies(Policy(model), args.runs)
+            print(f"{name:6} {params:9,d} {threads:3d} {p50:8.1f} {p95:8.1f} {head:9.2f} {'':>8} "
+                  f"{peak_rss_mb():11.0f}", flush=True)
         torch.set_num_threads(args.train_threads)
-        for backend, model in models.items():
-            rate = train_rate(model, args.train_steps)
-            print(f"{name:6} {backend:7} {'':>9} {args.train_threads:3d} {'':>8} {'':>8} {'':>5} "
-                  f"{rate:8.2f} {peak_rss_mb():11.0f}", flush=True)
-    print(f"ratio: predict p50 / the {args.backends[0]} backend's, same preset and threads, same process; "
+        rate = train_rate(model, args.train_steps)
+        print(f"{name:6} {'':>9} {args.train_threads:3d} {'':>8} {'':>8} {'':>9} {rate:8.2f} "
+              f"{peak_rss_mb():11.0f}", flush=True)
+    print(f"points ms: p50 of the pick/place points head alone, timed between the predict calls; "
           f"train/s: batch 8 forward + backward; load average now {os.getloadavg()[0]:.1f}")
 
 

@@ -1,26 +1,14 @@
-import dataclasses
 import subprocess
 import sys
 import textwrap
 
-import numpy as np
 import pytest
 import torch
 
-from policy.backbone import SparseResUNet, kernel_map, voxelise
+from policy.backbone import SparseResUNet, voxelise
 from policy.config import TINY
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
-
-
-def test_kernel_map_matches_brute_force():
-    rng = np.random.default_rng(0)
-    coords = np.unique(np.concatenate([rng.integers(0, 2, (60, 1)), rng.integers(0, 6, (60, 3))], 1), axis=0)
-    km = kernel_map(coords, 3)
-    got = {(int(i), int(o)) for i, o in zip(km.inputs.flatten(), km.outputs.flatten()) if o < len(coords)}
-    want = {(i, o) for o in range(len(coords)) for i in range(len(coords)) if i != o
-            and coords[i, 0] == coords[o, 0] and np.abs(coords[i, 1:] - coords[o, 1:]).max() <= 1}
-    assert got == want
 
 
 def test_voxelise_maps_every_point_to_its_voxel():
@@ -29,10 +17,9 @@ def test_voxelise_maps_every_point_to_its_voxel():
     assert len(coords) == 2 and point_voxel[0] == point_voxel[1] != point_voxel[2]
 
 
-@pytest.mark.parametrize("backend", ["torch", "spconv"])
-def test_both_backends_give_unit_features_per_point_and_train(backend):
+def test_backbone_gives_unit_features_per_point_and_trains():
     torch.manual_seed(0)
-    net = SparseResUNet(dataclasses.replace(TINY, backbone=backend))
+    net = SparseResUNet(TINY)
     xyz = torch.rand(2, 800, 3) * torch.tensor([0.3, 0.3, 0.02])
     out = net(xyz)  # train mode: includes the inverse convolutions' backward below
     assert out.shape == (2, 800, TINY.feature_dim)

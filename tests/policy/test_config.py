@@ -32,7 +32,6 @@ def test_paper_preset_carries_the_released_numbers():
     ({"alignment_weight": 1.5}, "alignment_weight=1.5"),
     ({"backbone_voxel_size": 0.0}, "backbone_voxel_size=0.0"),
     ({"first_kernel": 4}, "first_kernel=4"),
-    ({"backbone": "minkowski"}, "backbone='minkowski'"),
     ({"attention_heads": 3}, "attention_heads=3"),
     ({"num_candidates": 1}, "num_candidates=1"),
     ({"encoder_channels": (1, 2)}, "encoder_channels=\\(1, 2\\)"),
