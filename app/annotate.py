@@ -15,7 +15,7 @@ from flask import Blueprint, current_app, render_template, request, url_for
 from flask_login import current_user
 
 from app.auth import role_required
-from app.pairs import COMPARISONS
+from store.questions import COMPARISONS
 
 bp = Blueprint("annotate", __name__, url_prefix="/annotate")
 

@@ -28,24 +28,21 @@ from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
 from sqlalchemy import exists, func, select
 
-from app import database, pairs, store_of
+from app import database, store_of
 from app.auth import role_required
 from store import leasing
 from store.enums import AnnotationAction
 from store.errors import InvalidInput, NotFound
-from store.leasing import lease_next_sample, release_lease, renew_lease, submit_annotation
+from store.leasing import annotation_by_key, lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
-from store.payloads import POINT_COUNTS, AnnotationPayload, parse_annotation
+from store.payloads import POINT_COUNTS
+from store.questions import questions_for
 from store.samples import load_arrays
 
 bp = Blueprint("api", __name__, url_prefix="/api")
 
 ANNOTATORS = ("annotator", "admin")
 WIRE_ARRAYS = {"xyz": np.dtype("<f2"), "rgb": np.dtype("u1")}
-# an action point farther than this from every cloud point is not on the garment
-MAX_POINT_OFF_CLOUD_M = 0.05
-# a comparison's xyz must be its candidates' xyz up to float rounding
-CANDIDATE_TOLERANCE_M = 1e-4
 
 
 def _body() -> dict[str, Any]:
@@ -60,8 +57,6 @@ def _text(body: dict[str, Any], key: str) -> str:
     if not isinstance(value, str) or not value:
         raise InvalidInput(f"{key!r} (a non-empty string) is required")
     return value
-
-
 
 
 def live_lease(token: str, user_id: int) -> Lease:
@@ -176,14 +171,6 @@ def suggested_points(sample: Sample) -> dict[str, list[list[float]]]:
     return suggestions
 
 
-def _questions(sample: Sample, lease_id: int) -> list[dict[str, Any]]:
-    prediction = sample.prediction or {}
-    if not prediction.get("candidates_xyz"):
-        return []
-    candidates = pairs.candidates_of(prediction)
-    return [question.to_dict(candidates) for question in pairs.choose_comparisons(prediction, lease_id)]
-
-
 def _wanted_arrays() -> list[str]:
     wanted = [name for name in request.args.get("arrays", "xyz,rgb").split(",") if name]
     unknown = sorted(set(wanted) - set(WIRE_ARRAYS))
@@ -219,54 +206,11 @@ def sample():
             "fallback": row.fallback,
         },
         prediction=row.prediction,
-        comparisons=_questions(row, lease.id),
+        comparisons=questions_for(row.prediction, lease.id),
         suggested_points=suggested_points(row),
         point_counts={action.value: count for action, count in POINT_COUNTS.items()},
         lease_expires_at=lease.expires_at.isoformat(),
     )
-
-
-def _check_points_on_cloud(answer: AnnotationPayload, row: Sample) -> None:
-    if not answer.action_points:
-        return
-    xyz = load_arrays(store_of(current_app)[1], row, ["xyz"])["xyz"]  # (N, 3) world frame
-    for point in answer.action_points:
-        distance = float(np.min(np.linalg.norm(xyz - np.asarray(point, dtype=np.float32), axis=1)))
-        if distance > MAX_POINT_OFF_CLOUD_M:
-            raise InvalidInput(f"action point {list(point)} is {distance:.2f} m from the garment's cloud")
-
-
-def _check_ranking(answer: AnnotationPayload, row: Sample) -> None:
-    """Ranking comparisons name the model's candidates, with those candidates' coordinates."""
-    ranking = [comparison for comparison in answer.comparisons if comparison.source == "ranking"]
-    if not ranking:
-        return
-    if answer.action is not AnnotationAction.fling:
-        raise InvalidInput("pair comparisons belong to fling answers only")
-    candidates = pairs.candidates_of(row.prediction or {})
-    for comparison in ranking:
-        for pair in (comparison.first, comparison.second):
-            if pair.candidates is None:
-                raise InvalidInput("a ranking comparison names its pairs' candidate indices")
-            if max(pair.candidates) >= len(candidates):
-                raise InvalidInput(f"candidate {max(pair.candidates)} is unknown; this sample has {len(candidates)}")
-            if not np.allclose(pair.xyz, candidates[list(pair.candidates)], atol=CANDIDATE_TOLERANCE_M):
-                raise InvalidInput(f"the coordinates of pair {list(pair.candidates)} are not those candidates'")
-
-
-def with_best_vs_all(answer: AnnotationPayload, row: Sample) -> AnnotationPayload:
-    """The answer with its best-vs-all reply expanded into comparisons (``app.pairs``)."""
-    if any(comparison.source == "best_vs_all" for comparison in answer.comparisons):
-        raise InvalidInput("send best_vs_all as true/false; the server derives its comparisons")
-    if not answer.best_vs_all:
-        return answer
-    extra = pairs.best_vs_all(row.prediction or {}, answer.action_points, True)
-    return answer.model_copy(update={"comparisons": [*answer.comparisons, *extra]})
-
-
-def _earlier(user_id: int, key: str) -> Annotation | None:
-    with database().session() as session:
-        return session.scalar(select(Annotation).where(Annotation.user_id == user_id, Annotation.idempotency_key == key))
 
 
 @bp.post("/submit")
@@ -276,17 +220,9 @@ def submit():
     the first answer and writes nothing."""
     body = _body()
     token, key = _text(body, "token"), _text(body, "idempotency_key")
-    answer = parse_annotation(body.get("annotation"))
-    earlier = _earlier(current_user.id, key)
-    if earlier is None:
-        lease = live_lease(token, current_user.id)
-        with database().session() as session:
-            row = session.get(Sample, lease.sample_id)
-        assert row is not None
-        _check_points_on_cloud(answer, row)
-        _check_ranking(answer, row)
-        answer = with_best_vs_all(answer, row)
-    annotation = earlier or submit_annotation(database(), token, current_user.id, answer, key)
+    db, blobs = store_of(current_app)
+    earlier = annotation_by_key(db, current_user.id, key)
+    annotation = submit_annotation(db, blobs, token, current_user.id, body.get("annotation"), key)
     return jsonify(
         annotation_id=annotation.id,
         sample_id=annotation.sample_id,

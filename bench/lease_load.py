@@ -7,10 +7,13 @@ from __future__ import annotations
 import random
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import numpy as np
 from sqlalchemy import insert
 
 from store.accounts import create_user
+from store.blobs import LocalBlobStore
 from store.db import Database
 from store.enums import Backend, GarmentCategory, Role, Split
 from store.leasing import lease_next_sample, release_lease, submit_annotation
@@ -18,6 +21,9 @@ from store.models import Garment, Sample
 from store.rounds import RoundSpec, claim_next_episode, start_round
 
 ANSWER = {"action": "fling", "action_points": [[0.1, 0.2, 0.0], [0.4, 0.2, 0.0]], "best_vs_all": False}
+# every sample's cloud: a flat 0.5 x 0.4 m sheet at 1 cm spacing that ANSWER's points lie on, so
+# each submit reads and checks a cloud as a real one does
+CLOUD = np.stack(np.meshgrid(np.arange(0, 0.5, 0.01), np.arange(0, 0.4, 0.01), [0.0]), -1).reshape(-1, 3).astype(np.float32)
 
 
 @dataclass
@@ -30,9 +36,10 @@ class ClientResult:
     ran_dry: bool = False
 
 
-def seed_pool(db: Database, samples: int, annotators: int, *, needed: int = 1) -> list[int]:
-    """A round with one episode of ``samples`` bare samples (no arrays: this is about
-    leasing) and ``annotators`` accounts; their user ids."""
+def seed_pool(db: Database, blobs: LocalBlobStore, samples: int, annotators: int, *, needed: int = 1) -> list[int]:
+    """A round with one episode of ``samples`` samples that share one small cloud (this is
+    about leasing) and ``annotators`` accounts; their user ids."""
+    cloud = blobs.put_array(CLOUD)
     with db.transaction() as session:
         garment = Garment(name="load", category=GarmentCategory.long_sleeve, split=Split.train, width_m=0.7, length_m=0.8)
         session.add(garment)
@@ -42,18 +49,18 @@ def seed_pool(db: Database, samples: int, annotators: int, *, needed: int = 1) -
     with db.transaction() as session:
         session.execute(
             insert(Sample),
-            [{"episode_id": episode.id, "step": step, "blobs": {}, "annotations_needed": needed,
+            [{"episode_id": episode.id, "step": step, "blobs": {"xyz": cloud}, "annotations_needed": needed,
               "uncertainty": random.random()} for step in range(samples)],
         )
     users = [create_user(db, f"load{i}", f"password-{i}", Role.annotator) for i in range(annotators)]
     return [user.id for user in users]
 
 
-def run_client(url: str, user_id: int, cycles: int, seed: int, skip_rate: float = 0.05,
+def run_client(url: str, blob_root: str, user_id: int, cycles: int, seed: int, skip_rate: float = 0.05,
                retry_rate: float = 0.1) -> ClientResult:
     """One annotator: ``cycles`` times lease, sometimes skip first, submit, sometimes submit
     again with the same idempotency key (a double click)."""
-    db = Database(url)
+    db, blobs = Database(url), LocalBlobStore(Path(blob_root))
     rng = random.Random(seed)
     result = ClientResult(user_id)
     try:
@@ -68,22 +75,22 @@ def run_client(url: str, user_id: int, cycles: int, seed: int, skip_rate: float 
                 result.ran_dry = True
                 break
             key = f"u{user_id}-c{cycle}"
-            annotation = submit_annotation(db, grant.token, user_id, ANSWER, key)
+            annotation = submit_annotation(db, blobs, grant.token, user_id, ANSWER, key)
             result.latencies.append(time.perf_counter() - started)
             result.annotations.append((grant.sample_id, annotation.id))
             if rng.random() < retry_rate:
-                again = submit_annotation(db, grant.token, user_id, ANSWER, key)
+                again = submit_annotation(db, blobs, grant.token, user_id, ANSWER, key)
                 result.retried_same += again.id == annotation.id
     finally:
         db.dispose()
     return result
 
 
-def run_clients(url: str, user_ids: list[int], cycles: int) -> list[ClientResult]:
+def run_clients(url: str, blob_root: Path, user_ids: list[int], cycles: int) -> list[ClientResult]:
     """One process per client (not threads: separate connections, pools and GILs, as in
     production), started together."""
     import multiprocessing
 
     context = multiprocessing.get_context("spawn")
     with context.Pool(len(user_ids)) as pool:
-        return pool.starmap(run_client, [(url, user_id, cycles, index) for index, user_id in enumerate(user_ids)])
+        return pool.starmap(run_client, [(url, str(blob_root), user_id, cycles, index) for index, user_id in enumerate(user_ids)])

@@ -20,6 +20,7 @@ from pathlib import Path
 from sqlalchemy import create_engine, text
 
 from bench.lease_load import run_clients, seed_pool
+from store.blobs import LocalBlobStore
 from store.db import Database
 from store.migrate import upgrade
 from store.models import AuditEvent
@@ -73,11 +74,11 @@ def _run_baseline(url: str, clients: int, cycles: int) -> float:
 def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, float]:
     url, drop = _fresh(backend, folder)
     try:
-        db = Database(url)
-        users = seed_pool(db, samples=clients * cycles + 100, annotators=clients)
+        db, blobs = Database(url), LocalBlobStore(folder / f"blobs-{uuid.uuid4().hex}")
+        users = seed_pool(db, blobs, samples=clients * cycles + 100, annotators=clients)
         db.dispose()
         started = time.perf_counter()
-        results = run_clients(url, users, cycles)
+        results = run_clients(url, blobs.root, users, cycles)
         elapsed = time.perf_counter() - started
         latencies = sorted(latency for result in results for latency in result.latencies)
         baseline = _run_baseline(url, clients, cycles)

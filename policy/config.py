@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from store.questions import UNSAFE_PAIR_DISTANCE_M
+
 BackboneKind = Literal["torch", "spconv"]
 
 
@@ -77,7 +79,7 @@ class UFONetConfig:
     learn_alignment_weight: bool = False
     # decisions
     smoothed_threshold: float = 0.1
-    min_pair_distance: float = 0.15
+    min_pair_distance: float = UNSAFE_PAIR_DISTANCE_M  # the store's, so the questions agree
     # training
     preference_reaches_backbone: bool = False
 

@@ -26,11 +26,14 @@ from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from store import questions
+from store.blobs import BlobStore
 from store.db import Database
 from store.enums import LeaseStatus
 from store.errors import InvalidInput, LeaseError, NotFound
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import AnnotationPayload, parse_annotation
+from store.samples import load_arrays
 
 log = logging.getLogger(__name__)
 
@@ -268,6 +271,7 @@ def release_lease(db: Database, token: str, user_id: int, *, now: dt.datetime | 
 
 def submit_annotation(
     db: Database,
+    blobs: BlobStore,
     token: str,
     user_id: int,
     payload: AnnotationPayload | dict,
@@ -279,12 +283,24 @@ def submit_annotation(
 
     The same idempotency key again returns the first annotation and writes nothing, so a
     double click or a retried request is harmless. A stale, closed or foreign token is
-    refused with ``LeaseError``; an answer that names candidates the sample does not have is
-    refused with ``InvalidInput``; in both cases nothing is written."""
+    refused with ``LeaseError``; an answer that breaks a rule of ``store.questions`` for this
+    sample (a point off the cloud, a candidate it does not have, a comparison that is not its
+    candidates') with ``InvalidInput``; in both cases nothing is written. A best-vs-all "yes"
+    is stored with the comparisons it stands for."""
     answer = parse_annotation(payload)
-    if not 0 < len(idempotency_key) <= 128:
-        raise ValueError("an idempotency key of 1 to 128 characters is required")
+    _check_key(idempotency_key)
     now = now or utcnow()
+    with db.session() as session:  # read and check outside the write transaction: blobs are slow
+        earlier = _by_key(session, user_id, idempotency_key)
+        if earlier is not None:
+            return earlier
+        lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+        problem = _problem_with(lease, user_id, now)
+        if problem is not None:
+            raise problem
+        sample = session.get(Sample, lease.sample_id)
+        assert sample is not None  # the lease's foreign key guarantees it
+    answer = _checked(blobs, answer, sample)
     with db.transaction() as session:
         earlier = _by_key(session, user_id, idempotency_key)
         if earlier is not None:
@@ -296,9 +312,6 @@ def submit_annotation(
                 return earlier
             raise _lease_problem(session, token, user_id, now)
         lease_id, sample_id = closed
-        sample = session.get(Sample, sample_id)
-        assert sample is not None  # the lease's foreign key guarantees it
-        check_against_sample(answer, sample)
         annotation = _new_annotation(answer, sample_id, user_id, idempotency_key, now, lease_id=lease_id)
         session.add(annotation)
         session.execute(
@@ -316,6 +329,7 @@ def submit_annotation(
 
 def amend_annotation(
     db: Database,
+    blobs: BlobStore,
     annotation_id: int,
     user_id: int,
     payload: AnnotationPayload | dict,
@@ -324,10 +338,12 @@ def amend_annotation(
     now: dt.datetime | None = None,
 ) -> Annotation:
     """Correct one's own earlier answer: a new row that supersedes it (annotations are
-    append-only), without a lease and without taking more room on the sample."""
+    append-only), without a lease and without taking more room on the sample. The answer is
+    held to the same rules as ``submit_annotation``'s."""
     answer = parse_annotation(payload)
+    _check_key(idempotency_key)
     now = now or utcnow()
-    with db.transaction() as session:
+    with db.session() as session:
         earlier = _by_key(session, user_id, idempotency_key)
         if earlier is not None:
             return earlier
@@ -336,24 +352,36 @@ def amend_annotation(
             raise NotFound(f"you have no annotation {annotation_id}")
         sample = session.get(Sample, original.sample_id)
         assert sample is not None
-        check_against_sample(answer, sample)
+    answer = _checked(blobs, answer, sample)
+    with db.transaction() as session:
+        earlier = _by_key(session, user_id, idempotency_key)
+        if earlier is not None:
+            return earlier
         annotation = _new_annotation(answer, sample.id, user_id, idempotency_key, now)
-        annotation.supersedes_id = original.id
+        annotation.supersedes_id = annotation_id
         session.add(annotation)
         session.flush()
         return annotation
 
 
-def check_against_sample(answer: AnnotationPayload, sample: Sample) -> None:
-    """Refuse comparisons that name fling candidates the sample's prediction does not have."""
-    highest = answer.max_candidate_index()
-    if highest < 0:
-        return
-    candidates = (sample.prediction or {}).get("candidates_xyz") or []
-    if highest >= len(candidates):
-        raise InvalidInput(
-            f"comparison names candidate {highest} but sample {sample.id} has {len(candidates)}"
-        )
+def annotation_by_key(db: Database, user_id: int, idempotency_key: str) -> Annotation | None:
+    """The annotation this annotator already sent with this idempotency key, if any."""
+    with db.session() as session:
+        return _by_key(session, user_id, idempotency_key)
+
+
+def _check_key(idempotency_key: str) -> None:
+    if not 0 < len(idempotency_key) <= 128:
+        raise InvalidInput("an idempotency key of 1 to 128 characters is required")
+
+
+def _checked(blobs: BlobStore, answer: AnnotationPayload, sample: Sample) -> AnnotationPayload:
+    """The answer once ``store.questions`` accepts it for the sample; the cloud is read only
+    when the answer has points to check against it."""
+    cloud = None
+    if answer.action_points and "xyz" in sample.blobs:
+        cloud = load_arrays(blobs, sample, ["xyz"])["xyz"]
+    return questions.checked_answer(answer, sample.prediction, cloud)
 
 
 def _by_key(session: Session, user_id: int, key: str) -> Annotation | None:

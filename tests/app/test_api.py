@@ -11,7 +11,8 @@ import pytest
 from factories import make_accounts, make_samples
 from sqlalchemy import func, select, update
 
-from app import create_app, pairs
+from app import create_app
+from store import questions
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus
@@ -128,7 +129,7 @@ def test_fling_submission_expands_best_vs_all_and_is_idempotent(world):
     wins = [c for c in stored[0].comparisons if c["source"] == "best_vs_all"]
     assert [c["label"] for c in ranking] == labels
     assert [c["shown_first"] for c in ranking] == [q["shown_first"] for q in sample["comparisons"]]
-    assert len(wins) == len(pairs.ranked_pairs(row.prediction))
+    assert len(wins) == len(questions.ranked_pairs(row.prediction))
     assert all(c["label"] == "first_better" and c["first"]["xyz"] == sample["suggested_points"]["fling"] for c in wins)
     assert stored[0].best_vs_all is True and stored[0].seconds_spent == 12.5
 

@@ -16,8 +16,9 @@ from PIL import Image
 from sqlalchemy import select
 from werkzeug.serving import make_server
 
-from app import create_app, pairs
+from app import create_app
 from app.viewer import start_viewer
+from store import questions
 from store.db import Database
 from store.migrate import upgrade
 from store.models import Annotation, Sample
@@ -140,7 +141,7 @@ def test_fling_sample_with_the_keyboard(browser, site):
         assert comparison["label"] == expected
     assert {c["shown_first"] for c in ranking} == {"first", "second"}
     wins = [c for c in annotation.comparisons if c["source"] == "best_vs_all"]
-    assert annotation.best_vs_all is True and len(wins) == len(pairs.ranked_pairs(row.prediction))
+    assert annotation.best_vs_all is True and len(wins) == len(questions.ranked_pairs(row.prediction))
     page.context.close()
 
 

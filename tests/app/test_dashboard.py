@@ -25,7 +25,7 @@ def test_plots_and_json_show_what_the_database_holds(client, auth, accounts, db,
                    final_coverage=0.8, final_iou=0.7, steps=2, checkpoint_version=None)
     for key, annotator in enumerate(accounts.annotators):
         grant = lease_next_sample(db, annotator.id)
-        submit_annotation(db, grant.token, annotator.id, {"action": "done", "seconds_spent": 12.0 + key}, f"k{key}")
+        submit_annotation(db, app_blobs, grant.token, annotator.id, {"action": "done", "seconds_spent": 12.0 + key}, f"k{key}")
     _, token = create_token(db, "admin", "script")
     data = client.get("/dashboard/", headers={"Accept": "application/json", "Authorization": f"Bearer {token}"}).get_json()
     assert data["rounds"] == [{"label": "round 1", "episodes": 1, "coverage": 0.8, "success_rate": 1.0}]

@@ -6,12 +6,12 @@ from store.leasing import lease_next_sample, submit_annotation
 from store.models import Sample
 
 JSON = {"Accept": "application/json"}
-FLING = {"action": "fling", "action_points": [[0.0, 0.0, 0.0], [0.4, 0.0, 0.0]], "seconds_spent": 30.0}
+FLING = {"action": "fling", "action_points": [[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]], "seconds_spent": 30.0}
 
 
-def _answer(db, user, payload, key, gold_rate=0.0):
+def _answer(db, blobs, user, payload, key, gold_rate=0.0):
     grant = lease_next_sample(db, user.id, gold_rate=gold_rate)
-    return submit_annotation(db, grant.token, user.id, payload, key)
+    return submit_annotation(db, blobs, grant.token, user.id, payload, key)
 
 
 def _sample(db, sample_id):
@@ -21,7 +21,7 @@ def _sample(db, sample_id):
 
 def test_admin_marks_gold_from_the_page_and_sees_flagged_annotators(client, auth, accounts, db, app_blobs):
     make_samples(db, app_blobs, 2, points=200)
-    reference = _answer(db, accounts.admin, FLING, "ref")
+    reference = _answer(db, app_blobs, accounts.admin, FLING, "ref")
     auth.login("admin")
     page = client.get("/exam/").data
     assert f'name="annotation_id" value="{reference.id}"'.encode() in page  # offered as a reference
@@ -30,8 +30,8 @@ def test_admin_marks_gold_from_the_page_and_sees_flagged_annotators(client, auth
     assert f"Sample {reference.sample_id} is gold".encode() in response.data
     assert _sample(db, reference.sample_id).gold_annotation_id == reference.id
     good, bad = accounts.annotators
-    _answer(db, good, {**FLING, "action_points": [[0.0, 0.01, 0.0], [0.4, 0.0, 0.0]]}, "g", gold_rate=1.0)
-    _answer(db, bad, {"action": "done", "seconds_spent": 4.0}, "b", gold_rate=1.0)
+    _answer(db, app_blobs, good, {**FLING, "action_points": [[0.0, 0.01, 0.0], [0.2, 0.0, 0.0]]}, "g", gold_rate=1.0)
+    _answer(db, app_blobs, bad, {"action": "done", "seconds_spent": 4.0}, "b", gold_rate=1.0)
     page = client.get("/exam/").data.decode()
     assert "annotation %d by admin (fling)" % reference.id in page
     assert "gold action accuracy 0% &lt; 80%" in page  # annotator1 answered "done" to a fling

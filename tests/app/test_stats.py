@@ -90,15 +90,15 @@ def test_thresholds_refuse_unknown_names_and_non_numbers():
         Thresholds.from_mapping({"min_kappa": "high"})
 
 
-def _answer(db, user, payload, key):
+def _answer(db, blobs, user, payload, key):
     grant = lease_next_sample(db, user.id, gold_rate=1.0)
     assert grant is not None
-    return grant, submit_annotation(db, grant.token, user.id, payload, key)
+    return grant, submit_annotation(db, blobs, grant.token, user.id, payload, key)
 
 
 def test_report_scores_gold_answers_and_agreement_from_the_database(db, blobs, accounts):
     samples = make_samples(db, blobs, 2, points=300)
-    candidates = samples[0].prediction["candidates_xyz"]
+    candidates = samples[-1].prediction["candidates_xyz"]  # the newest, leased first, becomes gold
     admin, good, bad = accounts.admin, *accounts.annotators
     items = [((0, 1), (2, 3)), ((0, 2), (1, 3)), ((0, 3), (1, 2)), ((1, 4), (2, 5)), ((3, 4), (5, 6))]
 
@@ -108,14 +108,14 @@ def test_report_scores_gold_answers_and_agreement_from_the_database(db, blobs, a
             comparisons[1] = comparison(items[1][1], items[1][0], {F: S, S: F}.get(labels[1], labels[1]), candidates)
         return {"action": "fling", "action_points": points, "comparisons": comparisons, "seconds_spent": seconds}
 
-    reference_points = [[0.0, 0.0, 0.0], [0.4, 0.0, 0.0]]
-    grant, reference = _answer(db, admin, fling(reference_points, [F, S, E, F, F], 30.0), "ref")
+    reference_points = [[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]
+    grant, reference = _answer(db, blobs, admin, fling(reference_points, [F, S, E, F, F], 30.0), "ref")
     mark_gold(db, grant.sample_id, reference.id, actor="admin")
 
     # 2 cm off on both points; labels F S E S cant_tell against the reference's F S E F F
-    _answer(db, good, fling([[0.0, 0.02, 0.0], [0.4, 0.0, 0.02]], [F, S, E, S, C], 20.0, flip_second=True), "g")
-    fold = {"action": "fold1", "action_points": [[0, 0, 0]] * 4, "seconds_spent": 50.0}
-    _answer(db, bad, fold, "b")
+    _answer(db, blobs, good, fling([[0.0, 0.02, 0.0], [0.2, 0.0, 0.02]], [F, S, E, S, C], 20.0, flip_second=True), "g")
+    fold = {"action": "fold1", "action_points": [[0.0, 0.0, 0.0]] * 4, "seconds_spent": 50.0}
+    _answer(db, blobs, bad, fold, "b")
 
     report = {stats.username: stats for stats in annotator_report(db)}
     assert report["annotator0"].action_accuracy == 1.0

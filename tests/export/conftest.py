@@ -47,21 +47,18 @@ def fling_answer(prediction: dict, label: str = "first_better") -> dict:
             {"first": {"xyz": [xyz[0], xyz[1]], "candidates": [0, 1]},
              "second": {"xyz": [xyz[2], xyz[3]], "candidates": [2, 3]},
              "label": label, "shown_first": "second"},
-            {"first": {"xyz": [xyz[0], xyz[1]], "candidates": [0, 1]},
-             "second": {"xyz": [xyz[4], xyz[5]]},
-             "label": "cant_tell", "source": "best_vs_all"},
         ],
-        "best_vs_all": True,
+        "best_vs_all": True,  # the store adds the comparisons it stands for
         "seconds_spent": 12.5,
     }
 
 
-def _annotate(db: Database, user_id: int, key: str) -> tuple[int, int]:
+def _annotate(db: Database, blobs: LocalBlobStore, user_id: int, key: str) -> tuple[int, int]:
     grant = lease_next_sample(db, user_id)
     assert grant is not None
     with db.session() as session:
         prediction = session.get(Sample, grant.sample_id).prediction
-    annotation = submit_annotation(db, grant.token, user_id, fling_answer(prediction), key)
+    annotation = submit_annotation(db, blobs, grant.token, user_id, fling_answer(prediction), key)
     return grant.sample_id, annotation.id
 
 
@@ -93,11 +90,11 @@ def exportable(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Exportable]
                                 garment=make_garment(db, "ss-train-000", GarmentCategory.short_sleeve), worker="sim-1")
     odd_id = _odd_sample(db, blobs, short_sleeve[0].episode_id, step=2)
     first, second = accounts.annotators
-    sample_a, annotation_a = _annotate(db, first.id, "a-1")
-    sample_b, _ = _annotate(db, second.id, "b-1")
+    sample_a, annotation_a = _annotate(db, blobs, first.id, "a-1")
+    sample_b, _ = _annotate(db, blobs, second.id, "b-1")
     with db.session() as session:
         prediction = session.get(Sample, sample_a).prediction
-    amend_annotation(db, annotation_a, first.id, fling_answer(prediction, "equal"), "a-2")
+    amend_annotation(db, blobs, annotation_a, first.id, fling_answer(prediction, "equal"), "a-2")
     with db.transaction() as session:  # sample b becomes a gold sample whose answer is b's annotation
         gold_answer = session.scalar(select(Annotation.id).where(Annotation.sample_id == sample_b))
         session.execute(update(Sample).where(Sample.id == sample_b).values(is_gold=True, gold_annotation_id=gold_answer))

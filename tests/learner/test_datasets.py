@@ -101,7 +101,7 @@ def test_feedback_drops_cant_tell_superseded_and_invalid_and_keeps_every_annotat
     first = annotate(db, feedback[0], a, ["first_better", "cant_tell", "equal"])
     annotate(db, feedback[0], b, ["second_better"])  # a second annotator on the same sample
     old = annotate(db, feedback[1], a, ["first_better"])
-    amended = amend_annotation(db, old.id, a, {
+    amended = amend_annotation(db, blobs, old.id, a, {
         "action": "fling", "action_points": old.action_points,
         "comparisons": [{"first": old.comparisons[0]["first"], "second": old.comparisons[0]["second"],
                          "label": "second_better"}]}, "amend-1")

@@ -54,15 +54,15 @@ def _check(db, results, cycles, clients):
 @pytest.mark.slow
 @pytest.mark.postgres
 @pytest.mark.parametrize("any_db", ["postgresql"], indirect=True)
-def test_sixteen_processes_on_postgresql(any_db):
+def test_sixteen_processes_on_postgresql(any_db, blobs):
     clients, cycles = 16, 500
-    users = seed_pool(any_db, samples=clients * cycles + 500, annotators=clients)
-    _check(any_db, run_clients(any_db.url, users, cycles), cycles, clients)
+    users = seed_pool(any_db, blobs, samples=clients * cycles + 500, annotators=clients)
+    _check(any_db, run_clients(any_db.url, blobs.root, users, cycles), cycles, clients)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("any_db", ["sqlite"], indirect=True)
-def test_four_processes_on_sqlite(any_db):
+def test_four_processes_on_sqlite(any_db, blobs):
     clients, cycles = 4, 500
-    users = seed_pool(any_db, samples=clients * cycles + 200, annotators=clients)
-    _check(any_db, run_clients(any_db.url, users, cycles), cycles, clients)
+    users = seed_pool(any_db, blobs, samples=clients * cycles + 200, annotators=clients)
+    _check(any_db, run_clients(any_db.url, blobs.root, users, cycles), cycles, clients)

@@ -10,9 +10,9 @@ from store.models import AuditEvent, Sample
 DONE = {"action": "done"}
 
 
-def _annotate(db, user, key="k"):
+def _annotate(db, blobs, user, key="k"):
     grant = lease_next_sample(db, user.id)
-    return submit_annotation(db, grant.token, user.id, DONE, key)
+    return submit_annotation(db, blobs, grant.token, user.id, DONE, key)
 
 
 def _lease_all(db, user_id):
@@ -30,7 +30,7 @@ def _events(db, action):
 def test_mark_and_unmark_gold(any_db, blobs):
     accounts = make_accounts(any_db, annotators=2)
     make_samples(any_db, blobs, 2, points=200)
-    reference = _annotate(any_db, accounts.admin)
+    reference = _annotate(any_db, blobs, accounts.admin)
     mark_gold(any_db, reference.sample_id, reference.id, actor="admin", user_id=accounts.admin.id)
     with any_db.session() as session:
         sample = session.get(Sample, reference.sample_id)
@@ -52,7 +52,7 @@ def test_mark_and_unmark_gold(any_db, blobs):
 def test_mark_gold_refuses_a_reference_of_another_sample_or_a_superseded_one(any_db, blobs):
     accounts = make_accounts(any_db, annotators=0)
     samples = make_samples(any_db, blobs, 2, points=200)
-    reference = _annotate(any_db, accounts.admin)
+    reference = _annotate(any_db, blobs, accounts.admin)
     other = next(s.id for s in samples if s.id != reference.sample_id)
     with pytest.raises(InvalidInput, match=f"belongs to sample {reference.sample_id}"):
         mark_gold(any_db, other, reference.id, actor="admin")
@@ -60,7 +60,7 @@ def test_mark_gold_refuses_a_reference_of_another_sample_or_a_superseded_one(any
         mark_gold(any_db, other, 999, actor="admin")
     with pytest.raises(NotFound, match="no sample 999"):
         mark_gold(any_db, 999, reference.id, actor="admin")
-    newer = amend_annotation(any_db, reference.id, accounts.admin.id, DONE, "k2")
+    newer = amend_annotation(any_db, blobs, reference.id, accounts.admin.id, DONE, "k2")
     with pytest.raises(Conflict, match=f"superseded by annotation {newer.id}"):
         mark_gold(any_db, reference.sample_id, reference.id, actor="admin")
     assert _events(any_db, "sample.gold.mark") == []
@@ -69,7 +69,7 @@ def test_mark_gold_refuses_a_reference_of_another_sample_or_a_superseded_one(any
 def test_require_overlap_raises_room_on_a_repeatable_share_of_waiting_samples(any_db, blobs):
     accounts = make_accounts(any_db, annotators=2)
     samples = make_samples(any_db, blobs, 5, points=200)
-    answered = _annotate(any_db, accounts.admin)  # one sample is done: not waiting any more
+    answered = _annotate(any_db, blobs, accounts.admin)  # one sample is done: not waiting any more
     chosen = require_overlap(any_db, 0.5, annotators=2, seed=7, actor="admin")
     assert len(chosen) == 2 and answered.sample_id not in chosen
     with any_db.session() as session:

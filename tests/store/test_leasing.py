@@ -41,17 +41,17 @@ def test_two_annotators_never_get_the_same_sample(pool):
     assert first.expires_at > utcnow()
 
 
-def test_queue_empties_and_never_returns_an_answered_sample(pool):
+def test_queue_empties_and_never_returns_an_answered_sample(pool, blobs):
     db, (alice, _, _), samples = pool
     seen = []
     while (grant := lease_next_sample(db, alice)) is not None:
         seen.append(grant.sample_id)
-        submit_annotation(db, grant.token, alice, FLING, f"k{grant.sample_id}")
+        submit_annotation(db, blobs, grant.token, alice, FLING, f"k{grant.sample_id}")
     assert sorted(seen) == sorted(sample.id for sample in samples)
     assert lease_next_sample(db, alice) is None
 
 
-def test_a_sample_needing_two_answers_goes_to_two_different_people(pool):
+def test_a_sample_needing_two_answers_goes_to_two_different_people(pool, blobs):
     db, (alice, bob, carol), samples = pool
     with db.transaction() as session:
         session.execute(update(Sample).values(annotations_needed=0))
@@ -61,12 +61,12 @@ def test_a_sample_needing_two_answers_goes_to_two_different_people(pool):
     b = lease_next_sample(db, bob)
     assert a.sample_id == b.sample_id == samples[0].id
     assert lease_next_sample(db, carol) is None  # two slots, both taken
-    submit_annotation(db, a.token, alice, FLING, "a")
-    submit_annotation(db, b.token, bob, FLING, "b")
+    submit_annotation(db, blobs, a.token, alice, FLING, "a")
+    submit_annotation(db, blobs, b.token, bob, FLING, "b")
     assert lease_next_sample(db, carol) is None
 
 
-def test_expired_lease_goes_back_to_the_pool(pool):
+def test_expired_lease_goes_back_to_the_pool(pool, blobs):
     db, (alice, bob, _), samples = pool
     with db.transaction() as session:
         session.execute(update(Sample).where(Sample.id != samples[0].id).values(annotations_needed=0))
@@ -76,8 +76,8 @@ def test_expired_lease_goes_back_to_the_pool(pool):
     fresh = lease_next_sample(db, bob)
     assert fresh.sample_id == stale.sample_id
     with pytest.raises(LeaseError, match="already released"):
-        submit_annotation(db, stale.token, alice, FLING, "late")
-    submit_annotation(db, fresh.token, bob, FLING, "ok")
+        submit_annotation(db, blobs, stale.token, alice, FLING, "late")
+    submit_annotation(db, blobs, fresh.token, bob, FLING, "ok")
 
 
 def test_renew_extends_and_refuses_dead_leases(pool):
@@ -91,30 +91,30 @@ def test_renew_extends_and_refuses_dead_leases(pool):
         renew_lease(db, grant.token, alice, now=new_expiry + dt.timedelta(seconds=1))
 
 
-def test_submit_is_idempotent_per_key(pool):
+def test_submit_is_idempotent_per_key(pool, blobs):
     db, (alice, _, _), _ = pool
     grant = lease_next_sample(db, alice)
-    first = submit_annotation(db, grant.token, alice, FLING, "click-1")
-    again = submit_annotation(db, grant.token, alice, FLING, "click-1")
+    first = submit_annotation(db, blobs, grant.token, alice, FLING, "click-1")
+    again = submit_annotation(db, blobs, grant.token, alice, FLING, "click-1")
     assert again.id == first.id and _annotation_count(db) == 1
     with db.session() as session:
         sample = session.get(Sample, grant.sample_id)
         assert (sample.annotations_done, sample.leases_live) == (1, 0)
     with pytest.raises(LeaseError, match="already submitted"):
-        submit_annotation(db, grant.token, alice, FLING, "click-2")
+        submit_annotation(db, blobs, grant.token, alice, FLING, "click-2")
 
 
 @pytest.mark.parametrize(
     ("token", "who", "message"),
     [("not-a-token", 0, "unknown lease token"), (None, 1, "another annotator")],
 )
-def test_foreign_or_unknown_tokens_are_refused_and_write_nothing(pool, token, who, message):
+def test_foreign_or_unknown_tokens_are_refused_and_write_nothing(pool, token, who, message, blobs):
     db, users, _ = pool
     grant = lease_next_sample(db, users[0])
     with pytest.raises(LeaseError, match=message):
-        submit_annotation(db, token or grant.token, users[who], FLING, "x")
+        submit_annotation(db, blobs, token or grant.token, users[who], FLING, "x")
     assert _annotation_count(db) == 0
-    submit_annotation(db, grant.token, users[0], FLING, "x")  # the owner's lease is untouched
+    submit_annotation(db, blobs, grant.token, users[0], FLING, "x")  # the owner's lease is untouched
 
 
 @pytest.mark.parametrize(
@@ -130,18 +130,18 @@ def test_foreign_or_unknown_tokens_are_refused_and_write_nothing(pool, token, wh
                                               "label": "better"}]}, "label"),
         ({"action": "done", "comparisons": [{"first": {"xyz": [[0, 0, 0], [1, 0, 0]], "candidates": [0, 9]},
                                               "second": {"xyz": [[0, 0, 0], [1, 0, 0]], "candidates": [2, 3]},
-                                              "label": "equal"}]}, "names candidate 9"),
+                                              "label": "equal"}]}, "belong to fling answers only"),
     ],
 )
-def test_bad_answers_are_refused_and_the_lease_stays_live(pool, payload, message):
+def test_bad_answers_are_refused_and_the_lease_stays_live(pool, payload, message, blobs):
     db, (alice, _, _), _ = pool
     grant = lease_next_sample(db, alice)
     with pytest.raises(InvalidInput, match=message):
-        submit_annotation(db, grant.token, alice, payload, "bad")
+        submit_annotation(db, blobs, grant.token, alice, payload, "bad")
     assert _annotation_count(db) == 0
     with db.session() as session:
         assert session.scalar(select(Lease.status).where(Lease.id == grant.lease_id)).value == "live"
-    submit_annotation(db, grant.token, alice, FLING, "good")
+    submit_annotation(db, blobs, grant.token, alice, FLING, "good")
 
 
 def test_skip_returns_the_sample_to_others(pool):
@@ -163,7 +163,7 @@ def test_queue_orders(pool):
         lease_next_sample(db, carol, order="oldest")  # type: ignore[arg-type]
 
 
-def test_gold_samples_are_mixed_in_for_everyone(pool):
+def test_gold_samples_are_mixed_in_for_everyone(pool, blobs):
     db, (alice, bob, _), samples = pool
     gold = samples[0].id
     with db.transaction() as session:
@@ -172,6 +172,6 @@ def test_gold_samples_are_mixed_in_for_everyone(pool):
     a = lease_next_sample(db, alice, gold_rate=1.0, rng=always)
     b = lease_next_sample(db, bob, gold_rate=1.0, rng=always)
     assert a.sample_id == b.sample_id == gold  # an exam: everyone answers it
-    submit_annotation(db, a.token, alice, FLING, "g")
+    submit_annotation(db, blobs, a.token, alice, FLING, "g")
     assert lease_next_sample(db, alice, gold_rate=1.0, rng=always).sample_id != gold
     assert lease_next_sample(db, bob, gold_rate=0.0).sample_id != gold  # no gold at rate 0

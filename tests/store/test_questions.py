@@ -1,0 +1,199 @@
+"""The rules of an annotation (store.questions): which pairs are asked, what best-vs-all means."""
+
+import copy
+import itertools
+
+import numpy as np
+import pytest
+from factories import make_accounts, make_samples, prediction, tshirt_cloud
+from sqlalchemy import func, select, update
+
+from store import questions
+from store.enums import ActionType, ComparisonLabel
+from store.errors import InvalidInput
+from store.leasing import amend_annotation, annotation_by_key, lease_next_sample, submit_annotation
+from store.models import Annotation, Sample
+from store.payloads import parse_annotation
+from store.samples import SampleFields, log_sample
+
+
+@pytest.fixture
+def predicted():
+    rng = np.random.default_rng(3)
+    xyz, _ = tshirt_cloud(rng, 5000)
+    return prediction(xyz, rng)
+
+
+def _distance(predicted, pair):
+    candidates = np.asarray(predicted["candidates_xyz"])
+    return np.linalg.norm(candidates[pair[0]] - candidates[pair[1]])
+
+
+def test_sixteen_distinct_comparisons_of_safe_top_ranked_pairs(predicted):
+    offered = questions.choose_comparisons(predicted, seed=7)
+    ranked = questions.ranked_pairs(predicted)
+    assert len(offered) == 16
+    asked = {frozenset((q.first, q.second)) for q in offered}
+    assert len(asked) == 16
+    used = {pair for q in offered for pair in (q.first, q.second)}
+    # drawn from the smallest top slice that makes 16 distinct comparisons (7 pairs)
+    assert used <= set(ranked[:7])
+    assert all(_distance(predicted, pair) >= questions.UNSAFE_PAIR_DISTANCE_M for pair in used)
+
+
+def test_ranked_pairs_are_sorted_by_r_ca_in_their_better_orientation(predicted):
+    r_ca = predicted["r_ca"]
+    ranked = questions.ranked_pairs(predicted)
+    scores = [r_ca[j][k] for j, k in ranked]
+    assert scores == sorted(scores, reverse=True)
+    assert all(r_ca[j][k] >= r_ca[k][j] for j, k in ranked)
+    assert len({frozenset(pair) for pair in ranked}) == len(ranked)
+
+
+def test_choice_is_seeded_and_display_order_is_randomised(predicted):
+    assert questions.choose_comparisons(predicted, 11) == questions.choose_comparisons(predicted, 11)
+    assert questions.choose_comparisons(predicted, 11) != questions.choose_comparisons(predicted, 12)
+    shown = [q.shown_first for seed in range(10) for q in questions.choose_comparisons(predicted, seed)]
+    assert 0.3 < shown.count("first") / len(shown) < 0.7
+
+
+def test_near_duplicate_and_close_candidates_are_skipped(predicted):
+    candidates = np.asarray(predicted["candidates_xyz"])
+    candidates[5] = candidates[2] + [0.005, 0.0, 0.0]  # a near-duplicate of candidate 2
+    predicted = {**predicted, "candidates_xyz": candidates.tolist(), "unsafe": None}
+    ranked = questions.ranked_pairs(predicted)
+    assert all(5 not in pair for pair in ranked)
+    assert any(2 in pair for pair in ranked)
+    assert all(_distance(predicted, pair) >= questions.UNSAFE_PAIR_DISTANCE_M for pair in ranked)
+
+
+def test_too_few_safe_pairs_offers_every_distinct_comparison(predicted):
+    k = len(predicted["candidates_xyz"])
+    unsafe = np.ones((k, k), bool)
+    for j, m in [(0, 1), (0, 2), (1, 2)]:
+        unsafe[j, m] = unsafe[m, j] = False
+    predicted = {**predicted, "unsafe": unsafe.tolist()}
+    safe = [pair for pair in questions.ranked_pairs(predicted)]
+    offered = questions.choose_comparisons(predicted, 1)
+    assert len(offered) == len(list(itertools.combinations(safe, 2))) <= 3
+
+
+def test_best_vs_all_yes_is_one_win_per_predicted_pair_and_no_is_nothing(predicted):
+    own = [[0.1, 0.2, 0.0], [-0.2, 0.1, 0.0]]
+    wins = questions.best_vs_all(predicted, own, True)
+    assert len(wins) == len(questions.ranked_pairs(predicted))
+    assert all(c.label is ComparisonLabel.first_better and c.source == "best_vs_all" for c in wins)
+    assert all(c.first.candidates is None and [list(p) for p in c.first.xyz] == own for c in wins)
+    assert {c.second.candidates for c in wins} == set(questions.ranked_pairs(predicted))
+    assert questions.best_vs_all(predicted, own, False) == []
+
+
+def test_prediction_without_scores_is_refused(predicted):
+    with pytest.raises(InvalidInput, match="R_CA"):
+        questions.ranked_pairs({**predicted, "r_ca": None})
+
+
+# --- every rule is the store's: submit_annotation refuses what the web view used to -----------
+
+
+@pytest.fixture
+def leased(db, blobs):
+    """A fling sample leased to an annotator: (db, blobs, user id, lease token, prediction)."""
+    user = make_accounts(db, annotators=1).annotators[0]
+    make_samples(db, blobs, 1, points=2000)
+    grant = lease_next_sample(db, user.id)
+    with db.session() as session:
+        predicted = session.get(Sample, grant.sample_id).prediction
+    return db, blobs, user.id, grant.token, predicted
+
+
+def _pair(predicted, i, j):
+    return {"xyz": [predicted["candidates_xyz"][i], predicted["candidates_xyz"][j]], "candidates": [i, j]}
+
+
+def _fling(predicted, **changes):
+    """A valid fling answer: the model's best pair and one ranking comparison of two pairs."""
+    i, j = predicted["best_pair"]
+    answer = {"action": "fling", "action_points": [predicted["candidates_xyz"][i], predicted["candidates_xyz"][j]],
+              "comparisons": [{"first": _pair(predicted, 0, 1), "second": _pair(predicted, 2, 3), "label": "equal"}],
+              "best_vs_all": False}
+    return answer | changes
+
+
+def _bad(predicted, kind):
+    answer = copy.deepcopy(_fling(predicted))
+    comparison = answer["comparisons"][0]
+    if kind == "point off the cloud":
+        answer["action_points"][0] = [3.0, 3.0, 0.0]
+    elif kind == "unknown candidate":
+        comparison["second"]["candidates"] = [2, 99]
+    elif kind == "moved candidate":
+        comparison["first"]["xyz"][0] = [0.9, 0.9, 0.0]
+    elif kind == "pair without candidate indices":
+        comparison["first"]["candidates"] = None
+    elif kind == "client-made best_vs_all":
+        comparison["source"] = "best_vs_all"
+    elif kind == "comparisons on a fold":
+        answer |= {"action": "fold1", "best_vs_all": None, "action_points": predicted["fold1_pick"] + predicted["fold1_place"]}
+    return answer
+
+
+@pytest.mark.parametrize(("kind", "message"), [
+    ("point off the cloud", "m from the garment's cloud"),
+    ("unknown candidate", "names candidate 99 but this sample has 8"),
+    ("moved candidate", "are not those candidates'"),
+    ("pair without candidate indices", "names its pairs' candidate indices"),
+    ("client-made best_vs_all", "send best_vs_all as true/false"),
+    ("comparisons on a fold", "belong to fling answers only"),
+])
+def test_submit_annotation_itself_refuses_each_bad_answer(leased, kind, message):
+    """A caller that bypasses the web app (a script, the simulated annotator) meets every rule."""
+    db, blobs, user_id, token, predicted = leased
+    with pytest.raises(InvalidInput, match=message):
+        submit_annotation(db, blobs, token, user_id, _bad(predicted, kind), f"bad-{kind}")
+    with db.session() as session:
+        assert session.scalar(select(func.count(Annotation.id))) == 0
+    submit_annotation(db, blobs, token, user_id, _fling(predicted), "good")  # the lease survived
+
+
+def test_submit_annotation_refuses_a_key_it_cannot_store(leased):
+    db, blobs, user_id, token, predicted = leased
+    with pytest.raises(InvalidInput, match="idempotency key of 1 to 128 characters"):
+        submit_annotation(db, blobs, token, user_id, _fling(predicted), "k" * 129)
+
+
+def test_submit_annotation_stores_best_vs_all_as_the_comparisons_it_stands_for(leased):
+    db, blobs, user_id, token, predicted = leased
+    stored = submit_annotation(db, blobs, token, user_id, _fling(predicted, best_vs_all=True), "yes")
+    wins = [c for c in stored.comparisons if c["source"] == "best_vs_all"]
+    assert len(wins) == len(questions.ranked_pairs(predicted)) and len(stored.comparisons) == len(wins) + 1
+    assert submit_annotation(db, blobs, token, user_id, _fling(predicted, best_vs_all=True), "yes").id == stored.id
+    assert annotation_by_key(db, user_id, "yes").id == stored.id and annotation_by_key(db, user_id, "no") is None
+
+
+def test_an_amendment_is_held_to_the_same_rules(leased):
+    db, blobs, user_id, token, predicted = leased
+    first = submit_annotation(db, blobs, token, user_id, _fling(predicted), "first")
+    with pytest.raises(InvalidInput, match="m from the garment's cloud"):
+        amend_annotation(db, blobs, first.id, user_id, _bad(predicted, "point off the cloud"), "amend")
+    assert amend_annotation(db, blobs, first.id, user_id, _fling(predicted, best_vs_all=True), "amend").supersedes_id == first.id
+
+
+def test_a_sample_without_a_cloud_or_candidates_takes_no_points_or_best_vs_all(db, blobs):
+    """A demonstration step logged without a model's prediction and without a cloud."""
+    user = make_accounts(db, annotators=1).annotators[0]
+    episode = make_samples(db, blobs, 1, points=200)[0].episode_id
+    log_sample(db, blobs, episode, 1, {}, SampleFields(action_type=ActionType.fling))
+    with db.transaction() as session:  # the one with the prediction is answered already
+        session.execute(update(Sample).where(Sample.step == 0).values(annotations_done=1))
+    grant = lease_next_sample(db, user.id)
+    answer = {"action": "fling", "action_points": [[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]]}
+    with pytest.raises(InvalidInput, match="no point cloud"):
+        submit_annotation(db, blobs, grant.token, user.id, answer, "points")
+    with pytest.raises(InvalidInput, match="no point cloud"):
+        submit_annotation(db, blobs, grant.token, user.id, answer | {"best_vs_all": True}, "best")
+    assert questions.questions_for(None, 1) == []
+    with pytest.raises(InvalidInput, match="no fling candidates"):
+        questions.checked_answer(parse_annotation(answer | {"best_vs_all": True}), None,
+                                 np.asarray(answer["action_points"], np.float32))
+    assert submit_annotation(db, blobs, grant.token, user.id, {"action": "done"}, "done").action.value == "done"
