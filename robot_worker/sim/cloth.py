@@ -33,6 +33,7 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import LAYER_GAP, GarmentMesh
+from robot_worker.sim.geometry import adjacency, cross, dot, mesh_edges, sub
 
 # the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
 # wheels (an older TBB that another package brings would only be refused with a warning)
@@ -98,12 +99,12 @@ class Cloth:
         self.faces = mesh.faces.astype(np.int64)
         self.x = mesh.canonical.astype(np.float64).copy()
         self.v = np.zeros_like(self.x)
-        self.edges, self.bends = _constraint_pairs(self.faces)
+        self.edges, self.bends = mesh_edges(self.faces)
         rest_3d = mesh.rest.astype(np.float64)
         # rest lengths from the flat template: the garment's bending rest state is flat
         self.edge_rest = np.linalg.norm(rest_3d[self.edges[:, 0]] - rest_3d[self.edges[:, 1]], axis=1)
         self.bend_rest = np.linalg.norm(rest_3d[self.bends[:, 0]] - rest_3d[self.bends[:, 1]], axis=1)
-        self.adj_ptr, self.adj = _adjacency(len(self.x), self.edges)
+        self.adj_ptr, self.adj = adjacency(len(self.x), self.edges)
         vertex_mass = self.config.density * 2 * mesh.area / len(self.x)
         self.base_inv_mass = np.full(len(self.x), 1.0 / vertex_mass)
         self.pin_vertex = np.zeros(0, dtype=np.int64)
@@ -212,29 +213,6 @@ class Cloth:
         return lengths / self.edge_rest - 1.0
 
 
-def _constraint_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique mesh edges (E, 2) and bending pairs (B, 2): the two vertices opposite each interior
-    edge (a distance constraint across the hinge resists folding)."""
-    half = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
-    key = np.sort(half, axis=1)
-    order = np.lexsort((key[:, 1], key[:, 0]))
-    key, opposite = key[order], opposite[order]
-    edges, first = np.unique(key, axis=0, return_index=True)
-    same = np.all(key[1:] == key[:-1], axis=1)
-    bends = np.column_stack([opposite[:-1][same], opposite[1:][same]])
-    return edges.astype(np.int64), bends.astype(np.int64)
-
-
-def _adjacency(n: int, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CSR vertex neighbours: ``adj[ptr[i]:ptr[i+1]]`` are the neighbours of vertex i."""
-    both = np.vstack([edges, edges[:, ::-1]])
-    both = both[np.lexsort((both[:, 1], both[:, 0]))]
-    ptr = np.zeros(n + 1, dtype=np.int64)
-    np.add.at(ptr, both[:, 0] + 1, 1)
-    return np.cumsum(ptr), both[:, 1].copy()
-
-
 @numba.njit(cache=True)
 def _geodesic(adj_ptr, adj, rest, source):
     """(V,) shortest path lengths over mesh edges from ``source`` in the flat rest mesh
@@ -249,7 +227,7 @@ def _geodesic(adj_ptr, adj, rest, source):
             continue
         for k in range(adj_ptr[i], adj_ptr[i + 1]):
             j = adj[k]
-            nd = d + np.sqrt(_dot(_sub(rest, i, j), _sub(rest, i, j)))
+            nd = d + np.sqrt(dot(sub(rest, i, j), sub(rest, i, j)))
             if nd < dist[j]:
                 dist[j] = nd
                 heapq.heappush(heap, (nd, j))
@@ -281,44 +259,29 @@ def _solve_distance(p, inv_mass, pairs, rest, alpha):
         p[j, 2] -= s * inv_mass[j] * dz
 
 
-@numba.njit(cache=True, inline="always")
-def _sub(p, i, j):
-    return (p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2])
-
-
-@numba.njit(cache=True, inline="always")
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@numba.njit(cache=True, inline="always")
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
 @numba.njit(cache=True)
 def _closest_on_triangle(p, v, a, b, c):
     """Barycentric weights (wa, wb, wc) of the point of triangle abc closest to vertex v, all
     rows of ``p`` (Ericson, Real-Time Collision Detection 5.1.5)."""
-    ab = _sub(p, b, a)
-    ac = _sub(p, c, a)
-    ap = _sub(p, v, a)
-    d1 = _dot(ab, ap)
-    d2 = _dot(ac, ap)
+    ab = sub(p, b, a)
+    ac = sub(p, c, a)
+    ap = sub(p, v, a)
+    d1 = dot(ab, ap)
+    d2 = dot(ac, ap)
     if d1 <= 0.0 and d2 <= 0.0:
         return 1.0, 0.0, 0.0
-    bp = _sub(p, v, b)
-    d3 = _dot(ab, bp)
-    d4 = _dot(ac, bp)
+    bp = sub(p, v, b)
+    d3 = dot(ab, bp)
+    d4 = dot(ac, bp)
     if d3 >= 0.0 and d4 <= d3:
         return 0.0, 1.0, 0.0
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         t = d1 / (d1 - d3)
         return 1.0 - t, t, 0.0
-    cp = _sub(p, v, c)
-    d5 = _dot(ab, cp)
-    d6 = _dot(ac, cp)
+    cp = sub(p, v, c)
+    d5 = dot(ab, cp)
+    d6 = dot(ac, cp)
     if d6 >= 0.0 and d5 <= d6:
         return 0.0, 0.0, 1.0
     vb = d5 * d2 - d1 * d6
@@ -336,8 +299,8 @@ def _closest_on_triangle(p, v, a, b, c):
 @numba.njit(cache=True)
 def _unit_normal(p, a, b, c):
     """Unit normal of triangle abc and whether it is well defined."""
-    n = _cross(_sub(p, b, a), _sub(p, c, a))
-    norm = np.sqrt(_dot(n, n))
+    n = cross(sub(p, b, a), sub(p, c, a))
+    norm = np.sqrt(dot(n, n))
     if norm < 1e-14:
         return (0.0, 0.0, 0.0), False
     return (n[0] / norm, n[1] / norm, n[2] / norm), True
@@ -488,10 +451,10 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
                                 continue  # too far from the face's plane to reach it in time
                             wa, wb, wc = _closest_on_triangle(p, v, a, b, c)
                             d = _offset(p, v, a, b, c, wa, wb, wc)
-                            dist2 = _dot(d, d)
-                            side = _dot(d, normal)
+                            dist2 = dot(d, d)
+                            side = dot(d, normal)
                             rel = _offset(vel, v, a, b, c, wa, wb, wc)
-                            limit = reach + np.sqrt(_dot(rel, rel)) * horizon
+                            limit = reach + np.sqrt(dot(rel, rel)) * horizon
                             if dist2 > limit * limit or side * side < 0.5 * dist2 or count >= max_contacts:
                                 continue
                             if _is_near(adj_ptr, adj, v, a, b, c):
@@ -543,7 +506,7 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
         normal, ok = _unit_normal(p, a, b, c)
         if not ok or inv_mass[v] == 0.0:
             continue  # a grasped vertex would fling a triangle corner by gap / weight
-        gap = c_side[k] * _dot(_offset(p, v, a, b, c, wa, wb, wc), normal) - thickness
+        gap = c_side[k] * dot(_offset(p, v, a, b, c, wa, wb, wc), normal) - thickness
         if gap >= 0.5 * thickness:
             continue
         w = inv_mass[v] + wa * wa * inv_mass[a] + wb * wb * inv_mass[b] + wc * wc * inv_mass[c]
@@ -556,12 +519,12 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
         rel = _offset(p, v, a, b, c, wa, wb, wc)  # relative motion of the pair this substep
         prev = _offset(x_prev, v, a, b, c, wa, wb, wc)
         rel = (rel[0] - prev[0], rel[1] - prev[1], rel[2] - prev[2])
-        rel_n = _dot(rel, normal)
+        rel_n = dot(rel, normal)
         if c_side[k] * rel_n < 0.0:  # approaching: an inelastic contact stops it; it does not glue
             _push(p, inv_mass, v, a, b, c, wa, wb, wc, normal, -(contact_damping * rel_n / w))
             pressed += abs(contact_damping * rel_n)
         slide = (rel[0] - rel_n * normal[0], rel[1] - rel_n * normal[1], rel[2] - rel_n * normal[2])
-        length = np.sqrt(_dot(slide, slide))
+        length = np.sqrt(dot(slide, slide))
         if pressed == 0.0 or length < 1e-12:
             continue
         _push(p, inv_mass, v, a, b, c, wa, wb, wc, slide, -(_friction_share(friction, pressed, length) / w))
@@ -614,8 +577,8 @@ def _solve_tethers(p, inv_mass, anchors, tether):
         for i in range(p.shape[0]):
             if inv_mass[i] == 0.0:
                 continue
-            d = _sub(p, i, a)
-            length = np.sqrt(_dot(d, d))
+            d = sub(p, i, a)
+            length = np.sqrt(dot(d, d))
             if length > tether[k, i]:
                 s = tether[k, i] / length
                 for axis in range(3):
@@ -627,7 +590,7 @@ def _vertex_normals(p, faces):
     normals = np.zeros_like(p)
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        n = _cross(_sub(p, b, a), _sub(p, c, a))
+        n = cross(sub(p, b, a), sub(p, c, a))
         for axis in range(3):
             normals[a, axis] += n[axis]
             normals[b, axis] += n[axis]

@@ -13,7 +13,10 @@ from robot_worker.sim.camera import Camera, render
 from robot_worker.sim.expert import execute, expert_action, fling_pair_score
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.garment import (
+    BACK,
     BODY,
+    FRONT,
+    LAYER_GAP,
     SLEEVE,
     GarmentTemplate,
     garment_set,
@@ -201,21 +204,58 @@ def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
     assert np.median(crossings) < 0.01 * len(rig.cloth.edges)
 
 
+def _sleeves_folded_over(mesh, radius: float = 0.012, under: bool = False) -> np.ndarray:
+    """(V, 3) the canonical shirt with both sleeves folded onto the body along the body's sides,
+    as fold1 lays them: each sleeve's two layers wrap round a cylinder of ``radius`` on the fold
+    line (the outer layer round the inner one, as real cloth bends) and lie flat and turned over
+    on the body beyond it, so no layer passes through another. ``under``: folded under the body
+    instead (the whole state reflected in height), which looks the same from the side."""
+    t = mesh.template
+    line = t.body_width / 2
+    s = np.abs(mesh.rest_2d[:, 0]) - line  # how far beyond the fold line, along the sleeve
+    beyond = (mesh.part == SLEEVE) & (s > 0)
+    middle = LAYER_GAP  # the canonical pose's mid-surface height
+    offset = mesh.canonical[:, 2] - middle  # front layer +, back layer -
+    theta = np.clip(s / radius, 0.0, np.pi)
+    across = np.where(s < np.pi * radius, line - radius * np.sin(theta), line - (s - np.pi * radius))
+    height = middle + radius - radius * np.cos(theta)
+    folded_x = np.sign(mesh.rest_2d[:, 0]) * (across - offset * np.sin(theta))
+    folded_z = height + offset * np.cos(theta)
+    local = mesh.rest_2d.copy()
+    local[beyond, 0] = folded_x[beyond]
+    z = np.where(beyond, folded_z, mesh.canonical[:, 2])
+    out = np.column_stack([template_to_world(local, t), z])
+    if under:
+        out[:, 2] = out[:, 2].max() + LAYER_GAP - out[:, 2]
+    return out
+
+
 def test_count_crossings_sees_a_sheet_through_another():
     mesh = coarse().mesh()
     assert count_crossings(mesh.canonical, mesh) == 0
-    # the right sleeve swung over the body (as fold1 lays it) but tilted so it passes through
-    t = mesh.template
+    folded = _sleeves_folded_over(mesh)
+    assert count_crossings(folded, mesh) == 0  # a sleeve laid over the body is no knot
+    # the right sleeve swung over the body but tilted so it passes through the body: under it
+    # beside the fold line, over it farther in
     sleeve = (mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] < 0)
-    xy = mesh.rest_2d.copy()
-    xy[sleeve, 0] = -t.body_width - xy[sleeve, 0]
-    pierced = mesh.canonical.copy()
-    pierced[:, :2] = template_to_world(xy, t)
-    inward = xy[sleeve, 0] + t.body_width / 2
-    pierced[sleeve, 2] = mesh.rest[sleeve, 2] - 0.01 + 0.2 * inward
-    assert count_crossings(pierced, mesh) > 0
-    pierced[sleeve, 2] = mesh.rest[sleeve, 2] + 0.02  # the same, laid over it: no knot
-    assert count_crossings(pierced, mesh) == 0
+    beyond = np.abs(mesh.rest_2d[sleeve, 0]) - mesh.template.body_width / 2
+    folded[sleeve, 2] = mesh.canonical[sleeve, 2] - 0.01 + 0.2 * beyond
+    assert count_crossings(folded, mesh) > 0
+
+
+def test_count_crossings_sees_the_front_layer_through_the_back():
+    """A 6 cm disc of the front layer pushed under the back: the two layers share their template
+    position there, so only a distance along the mesh (where they meet at the seams alone)
+    tells the crossing from a crease. Counted by template position, this scored 0."""
+    mesh = garment_set("short_sleeve", "train", 1)[0].mesh()
+    centre = np.array([0.0, 0.5 * mesh.template.body_length])
+    disc = (mesh.layer == FRONT) & (np.linalg.norm(mesh.rest_2d - centre, axis=1) < 0.03)
+    assert disc.sum() >= 5
+    pushed = mesh.canonical.copy()
+    pushed[disc, 2] = mesh.canonical[mesh.layer == BACK, 2].min() - LAYER_GAP
+    assert count_crossings(pushed, mesh) > 0
+    pushed[disc, 2] = mesh.canonical[disc, 2] + LAYER_GAP  # the same disc pulled up: a bulge, no knot
+    assert count_crossings(pushed, mesh) == 0
 
 
 @pytest.mark.slow

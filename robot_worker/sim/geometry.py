@@ -1,0 +1,86 @@
+"""Mesh topology and 3-vector helpers shared by the cloth solver and the crossing counter.
+
+Kept apart from ``cloth.py`` so a module that measures the cloth (``crossings.py``) needs none of
+the solver's private names. The vector helpers are numba functions inlined into the kernels that
+call them, so they cost nothing over writing the arithmetic out.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+def mesh_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique mesh edges (E, 2) and bending pairs (B, 2): the two vertices opposite each interior
+    edge (a distance constraint across the hinge resists folding)."""
+    half = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    key = np.sort(half, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, opposite = key[order], opposite[order]
+    edges = np.unique(key, axis=0)
+    same = np.all(key[1:] == key[:-1], axis=1)
+    bends = np.column_stack([opposite[:-1][same], opposite[1:][same]])
+    return edges.astype(np.int64), bends.astype(np.int64)
+
+
+def adjacency(n: int, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CSR vertex neighbours: ``adj[ptr[i]:ptr[i+1]]`` are the neighbours of vertex i."""
+    both = np.vstack([edges, edges[:, ::-1]])
+    both = both[np.lexsort((both[:, 1], both[:, 0]))]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(ptr, both[:, 0] + 1, 1)
+    return np.cumsum(ptr), both[:, 1].copy()
+
+
+@numba.njit(cache=True)
+def within_hops(adj_ptr, adj, sources, targets, hops):
+    """(P,) bool: whether, for row k, some vertex of ``targets[k]`` is at most ``hops`` mesh edges
+    from some vertex of ``sources[k]`` (breadth first from the sources, ``hops`` rings deep).
+    Distance along the mesh, not in the flat template, tells the two layers apart: a point of the
+    front layer and the back-layer point under it are neighbours only through a seam."""
+    n = adj_ptr.shape[0] - 1
+    seen = np.full(n, -1, dtype=np.int64)  # the row that last reached each vertex
+    out = np.zeros(sources.shape[0], dtype=np.bool_)
+    frontier = np.empty(n, dtype=np.int64)
+    following = np.empty(n, dtype=np.int64)
+    for k in range(sources.shape[0]):
+        size = 0
+        for s in sources[k]:
+            if seen[s] != k:
+                seen[s] = k
+                frontier[size] = s
+                size += 1
+        for _ in range(hops):
+            grown = 0
+            for f in range(size):
+                i = frontier[f]
+                for e in range(adj_ptr[i], adj_ptr[i + 1]):
+                    j = adj[e]
+                    if seen[j] != k:
+                        seen[j] = k
+                        following[grown] = j
+                        grown += 1
+            frontier[:grown] = following[:grown]
+            size = grown
+        for t in targets[k]:
+            if seen[t] == k:
+                out[k] = True
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def sub(p, i, j):
+    """Row i minus row j of ``p`` (N, 3), as a tuple."""
+    return (p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2])
+
+
+@numba.njit(cache=True, inline="always")
+def dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(cache=True, inline="always")
+def cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
