@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+from pathlib import Path
 
 import click
+
+from store import accounts
+from store.cli import BOOTSTRAP_ACCOUNTS
+from store.db import Database
 
 log = logging.getLogger(__name__)
 
@@ -24,8 +30,45 @@ def web(host: str, port: int, threads: int, viser_port: int, no_viewer: bool) ->
     from app.viewer import start_viewer
 
     application = create_app()
+    warn_if_exposed(host, application.extensions["foldloop.store"][0])
     if not no_viewer:
         viewer = start_viewer(application, host, viser_port)
         click.echo(f"FoldLoop 3D view (viser) on port {viewer.port}, embedded in the annotation page")
     click.echo(f"FoldLoop web app on http://{host}:{port}/")
     serve(application, host=host, port=port, threads=threads, ident="foldloop")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is reachable from this machine only (a name other than localhost may not be)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def bootstrap_passwords_in_use(db: Database, kept: Path = BOOTSTRAP_ACCOUNTS) -> list[str]:
+    """The accounts whose password is still the one ``users bootstrap`` generated and wrote
+    into ``kept`` (a file anyone who can read it can log in with)."""
+    if not kept.exists():
+        return []
+    pairs = [line.split(maxsplit=1) for line in kept.read_text().splitlines() if line.strip()]
+    return [name for name, password in (pair for pair in pairs if len(pair) == 2)
+            if accounts.authenticate(db, name, password) is not None]
+
+
+def warn_if_exposed(host: str, db: Database, kept: Path = BOOTSTRAP_ACCOUNTS) -> list[str]:
+    """Say loudly (stderr, red) when the app listens beyond this machine while bootstrap
+    passwords still work; the accounts it warned about."""
+    if is_loopback(host):
+        return []
+    names = bootstrap_passwords_in_use(db, kept)
+    if names:
+        click.secho(
+            f"WARNING: serving on {host}, reachable from other machines, while {', '.join(names)} still "
+            f"log in with the bootstrap passwords kept in {kept}. Change them first: "
+            "foldloop users set-password NAME",
+            fg="red", bold=True, err=True,
+        )
+    return names

@@ -98,8 +98,12 @@ def users_set_password(name: str, password: str | None) -> None:
     click.echo(f"password of {name} changed")
 
 
+# where `users bootstrap` keeps the generated credentials; `foldloop web` warns while they still work
+BOOTSTRAP_ACCOUNTS = Path("var/accounts.txt")
+
+
 @users.command("bootstrap")
-@click.option("--out", type=click.Path(path_type=Path), default=Path("var/accounts.txt"), show_default=True,
+@click.option("--out", type=click.Path(path_type=Path), default=BOOTSTRAP_ACCOUNTS, show_default=True,
               help="Where the generated credentials are kept (mode 0600).")
 def users_bootstrap(out: Path) -> None:
     """Create the first admin, operator and annotator with random passwords, once, and print

@@ -335,3 +335,19 @@ def test_secure_cookies_setting_and_proxy_fix(db, tmp_path, accounts, monkeypatc
 def test_cookies_are_not_secure_by_default(app, accounts):
     response = app.test_client().post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
     assert "Secure" not in response.headers["Set-Cookie"]
+
+
+def test_foldloop_web_warns_when_exposed_with_bootstrap_passwords(db, accounts, tmp_path, capsys):
+    from app.cli import warn_if_exposed
+    from store.accounts import set_password
+
+    kept = tmp_path / "accounts.txt"
+    kept.write_text(f"admin {PASSWORD}\noperator {PASSWORD}\nannotator0 not-the-password\n")
+    assert warn_if_exposed("127.0.0.1", db, kept) == []
+    assert warn_if_exposed("::1", db, kept) == []
+    assert warn_if_exposed("0.0.0.0", db, kept) == ["admin", "operator"]
+    assert "WARNING: serving on 0.0.0.0" in capsys.readouterr().err
+    set_password(db, "admin", "a-new-password")
+    set_password(db, "operator", "a-new-password")
+    assert warn_if_exposed("192.0.2.10", db, kept) == []
+    assert capsys.readouterr().err == ""
