@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from learner.losses import ACTION_CODES, ufonet_losses
+from policy import keys
 from policy.config import TINY
 from policy.preprocess import sample_points
 from policy.ufonet import UFONet
@@ -23,11 +24,11 @@ def test_tiny_config_overfits_a_handful_of_samples(make_garment):
         xyz.append(c[idx]), nocs.append(n[idx])
         pick = idx[:2]  # two fixed points of the cloud as the human's fling pair
         fling.append(c[pick]), fling_nocs.append(n[pick])
-    batch = {"xyz": torch.from_numpy(np.stack(xyz))}
+    batch = {keys.XYZ: torch.from_numpy(np.stack(xyz))}
     targets = {
-        "nocs": torch.from_numpy(np.stack(nocs)),
-        "fling_xyz": torch.from_numpy(np.stack(fling)), "fling_nocs": torch.from_numpy(np.stack(fling_nocs)),
-        "action": torch.full((3,), ACTION_CODES[ActionType.fling]), "smoothed": torch.zeros(3),
+        keys.NOCS_TARGET: torch.from_numpy(np.stack(nocs)),
+        keys.FLING_XYZ: torch.from_numpy(np.stack(fling)), keys.FLING_NOCS: torch.from_numpy(np.stack(fling_nocs)),
+        keys.ACTION: torch.full((3,), ACTION_CODES[ActionType.fling]), keys.SMOOTHED: torch.zeros(3),
     }
     model = UFONet(cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
