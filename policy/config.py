@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 from store.questions import UNSAFE_PAIR_DISTANCE_M
-
-BackboneKind = Literal["torch", "spconv"]
 
 
 @dataclass(frozen=True)
@@ -24,8 +22,6 @@ class UFONetConfig:
             N = 4,000 points on a garment lie ~9 mm apart, so on a 2 mm grid the kernel-3 convolutions
             of the two finest levels find almost no neighbours (1.6 % and 6 % of the kernel measured)
             yet pay for every offset; a coarser grid is the tiny preset's shortcut.
-        backbone: ``spconv`` (default) or ``torch`` (numba kernel maps + torch matmuls, no compiled
-            sparse library); both build the same residual U-Net. bench/policy_speed.py times both.
         encoder_channels: channels of the four encoder levels (three stride-2 stages between them).
         decoder_channels: channels of the decoder at levels 0, 1, 2 (after the skip connection).
         first_kernel: kernel size of the first convolution.
@@ -58,7 +54,6 @@ class UFONetConfig:
     min_points: int = 500
     # backbone
     backbone_voxel_size: float | None = None
-    backbone: BackboneKind = "spconv"
     encoder_channels: tuple[int, int, int, int] = (64, 64, 128, 256)
     decoder_channels: tuple[int, int, int] = (64, 64, 128)
     first_kernel: int = 5
@@ -90,8 +85,6 @@ class UFONetConfig:
 
     def _problems(self) -> list[str]:
         p: list[str] = []
-        if self.backbone not in ("torch", "spconv"):
-            p.append(f"backbone={self.backbone!r} is not 'torch' or 'spconv'")
         if not 0 < self.min_points <= self.num_points <= self.num_presample:
             p.append(
                 "need 0 < min_points <= num_points <= num_presample, got "
