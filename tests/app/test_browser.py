@@ -156,8 +156,9 @@ def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
     offsets = [(-70, -40), (70, -40), (-70, 60), (70, 60)]  # left pick, right pick, left place, right place
     for n, (dx, dy) in enumerate(offsets, start=1):
         page.mouse.click(cx + dx, cy + dy)
-        page.wait_for_function(f"document.querySelectorAll('#step-body .swatch.pick').length >= {n}"
-                               f" || document.querySelector('#annotate').dataset.step === 'review'")
+        # a function, not an expression string: the page's CSP (no 'unsafe-eval') blocks Playwright's eval
+        page.wait_for_function("n => document.querySelectorAll('#step-body .swatch.pick').length >= n"
+                               " || document.querySelector('#annotate').dataset.step === 'review'", arg=n)
     page.wait_for_selector("#annotate[data-step=review]")
     page.keyboard.press("Enter")
     wait_for_next(page, sample_id)
