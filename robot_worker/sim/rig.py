@@ -179,8 +179,19 @@ class SimRig:
         order = np.argsort(distances)
         return int(order[0]) if distances[order[0]] <= REACH and point[2] <= MAX_HEIGHT else None
 
-    def _grasp(self, picks: list[np.ndarray]) -> list[np.ndarray]:
-        """Pin the cloth at each pick point; returns the gripper start positions."""
+    def _grasp(self, picks: list[np.ndarray], places: list[np.ndarray] | None = None) -> list[np.ndarray]:
+        """Pin the cloth at each pick point, for a carry to ``places`` when given (their spread
+        bounds what the grippers may hold, see ``_grasp_vertices``); returns the gripper start
+        positions."""
+        vertices, starts = self._grasp_points(picks)
+        targets = starts if places is None else places
+        spread = max(np.linalg.norm(starts[0] - starts[-1]), np.linalg.norm(targets[0] - targets[-1]))
+        self._grasp_vertices(vertices, starts, float(spread))
+        return starts
+
+    def _grasp_points(self, picks: list[np.ndarray]) -> tuple[list[int], list[np.ndarray]]:
+        """The vertex nearest each pick point and where it is, after checking the points are
+        in reach, on the cloth and far enough apart for two grippers."""
         vertices, starts = [], []
         for point in picks:
             if self._arm_for(point) is None:
@@ -193,25 +204,32 @@ class SimRig:
             starts.append(self.cloth.x[nearest].copy())
         if len(starts) == 2 and np.linalg.norm(starts[0] - starts[1]) < 2 * GRIPPER_RADIUS:
             raise GraspError("the two grasp points are closer than the grippers allow")
-        self._grasp_vertices(vertices, starts)
-        return starts
+        return vertices, starts
 
-    def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray]) -> None:
-        """Each gripper closes on the stack of layers around its vertex, except cloth that lies
-        nearer, along the garment, to the other gripper's vertex than its own vertex does: pulling
-        the arms apart would tear that cloth, so on a real rig it slips out of the grip (held, it
-        stretched one edge to the arms' width and snapped back on release)."""
+    def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray], spread: float = 0.0) -> None:
+        """Each gripper closes on the stack of layers around its vertex. With two grippers, cloth
+        held by one that lies nearer, along the garment, to anything the other holds than the two
+        grasped vertices are to each other (or than ``spread``, the farthest apart the primitive
+        takes the grippers) slips out of the grip: pulling the arms apart would tear the cloth
+        between, and on a real rig it slides out instead. Everything both grippers hold is
+        compared, not only the grasped vertices: with both grippers on one cuff, each also closed
+        on the body's side seam below, and the seam between them was held stretched 4.5x for a
+        whole fling. The grasped vertices themselves are always held."""
         self.cloth.release()
-        along = [self.cloth.geodesic(vertex) for vertex in vertices]
         taken = np.zeros(self.mesh.n_vertices, dtype=bool)
-        for gripper, (vertex, start) in enumerate(zip(vertices, starts)):
-            held = np.linalg.norm(self.cloth.x - self.cloth.x[vertex], axis=1) < GRIPPER_RADIUS
-            held &= ~taken
-            for other, other_vertex in enumerate(vertices):
-                if other != gripper:
-                    held &= along[other] >= along[other][vertex]
+        stacks = []
+        for vertex in vertices:
+            held = (np.linalg.norm(self.cloth.x - self.cloth.x[vertex], axis=1) < GRIPPER_RADIUS) & ~taken
             taken |= held
-            self.cloth.pin(np.flatnonzero(held), gripper, start)
+            stacks.append(np.flatnonzero(held))
+        if len(vertices) == 2:
+            limit = max(float(self.cloth.geodesic(vertices[0])[vertices[1]]), spread)
+            along = np.array([self.cloth.geodesic(w) for w in stacks[1]])[:, stacks[0]]  # (held 1, held 0)
+            tearing = along < limit
+            stacks = [stacks[0][~tearing.any(axis=0) | (stacks[0] == vertices[0])],
+                      stacks[1][~tearing.any(axis=1) | (stacks[1] == vertices[1])]]
+        for gripper, (held, start) in enumerate(zip(stacks, starts)):
+            self.cloth.pin(held, gripper, start)
 
     def _move(self, targets: list[np.ndarray], duration: float, arc_lift: float = 0.0) -> None:
         """Move the grippers to ``targets`` along a smooth (cosine) profile, raised by
@@ -243,13 +261,15 @@ class SimRig:
         for q in places:
             if self._arm_for(q) is None:
                 raise GraspError(f"place point out of reach: {np.round(q, 3).tolist()}")
-        self._carry(self._grasp(picks), places, lift)
+        self._carry(self._grasp(picks, places), places, lift)
 
     def _fling(self, p1: np.ndarray, p2: np.ndarray) -> None:
-        starts = self._grasp([p1, p2])
-        a, b = self.cloth.anchors
-        # stretch to the grasp points' flat distance (a force-limited real rig does the same)
-        width = float(np.clip(np.linalg.norm(self.mesh.rest_2d[a] - self.mesh.rest_2d[b]), 0.15, MAX_FLING_WIDTH))
+        (a, b), starts = self._grasp_points([p1, p2])
+        # stretch to the grasp points' flat distance (a force-limited real rig does the same), and
+        # never wider than the cloth between them
+        flat = np.linalg.norm(self.mesh.rest_2d[a] - self.mesh.rest_2d[b])
+        width = float(min(np.clip(flat, 0.15, MAX_FLING_WIDTH), self.cloth.geodesic(a)[b]))
+        self._grasp_vertices([a, b], starts, width)
         left_first = starts[0][0] <= starts[1][0]
         sign = np.array([-1.0, 1.0]) if left_first else np.array([1.0, -1.0])
 

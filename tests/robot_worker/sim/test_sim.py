@@ -17,13 +17,14 @@ from robot_worker.sim.garment import (
     BODY,
     FRONT,
     LAYER_GAP,
+    SEAM,
     SLEEVE,
     GarmentTemplate,
     garment_set,
     template_to_world,
 )
 from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
-from robot_worker.sim.rig import SimRig
+from robot_worker.sim.rig import GRIPPER_RADIUS, SimRig
 
 
 def coarse(category: str = "short_sleeve", index: int = 0) -> GarmentTemplate:
@@ -140,6 +141,38 @@ def test_a_gripper_lets_go_of_cloth_the_other_gripper_would_tear():
     held_right = rig.cloth.pin_vertex[rig.cloth.pin_gripper == 0]
     assert kp["right_shoulder"] in held_right
     assert not np.isin(cuff, held_right).any()
+
+def test_two_grippers_on_one_cuff_do_not_both_hold_the_seam_below():
+    """The right cuff bunched along the body's right side seam, both grippers on the cuff: each
+    also closes on the seam under it, and a fling pulls the grippers as far apart as the cuff
+    between them is long (up to 15 cm), farther than the seam between the two spots. Guarded by
+    distances to the two grasped vertices only, both grippers held the seam (in the issue's
+    fling one edge stayed 4.5x stretched); now no cloth held by one gripper is nearer along the
+    garment to cloth the other holds than the grippers will be apart."""
+    rig = SimRig(coarse("short_sleeve"), seed=0)
+    mesh, x = rig.mesh, rig.positions.copy()
+    t = mesh.template
+    side = np.flatnonzero((mesh.layer == SEAM) & (mesh.part == BODY) & (mesh.rest_2d[:, 0] < 0)
+                          & (mesh.rest_2d[:, 1] < t.body_length - t.shoulder_drop - t.sleeve_width))
+    cuff = np.flatnonzero(np.linalg.norm(mesh.rest_2d - mesh.rest_2d[mesh.keypoints["right_cuff"]], axis=1)
+                          < 0.6 * t.cuff_width)
+    # bunch the cuff onto three seam vertices (7 cm), in its order across the cuff, 1.2 cm above
+    across = np.argsort(np.argsort(mesh.rest_2d[cuff, 1]))
+    seam = side[np.argsort(mesh.rest_2d[side, 1])][:3]
+    x[cuff] = x[seam[across * len(seam) // len(cuff)]] + [0.0, 0.0, 0.012]
+    rig.cloth.set_state(x)
+    grasped = cuff[np.argsort(x[cuff, 1])[[0, -1]]]
+    starts = [x[v].copy() for v in grasped]
+    assert np.linalg.norm(starts[0] - starts[1]) > 0.05
+    reach = [np.flatnonzero(np.linalg.norm(x - x[v], axis=1) < GRIPPER_RADIUS) for v in grasped]
+    assert all(np.isin(seam, r).any() for r in reach)  # each gripper's radius takes in some seam
+    spread = min(0.15, rig.cloth.geodesic(grasped[0])[grasped[1]])  # as wide as a fling stretches them
+    rig._grasp_vertices(list(grasped), starts, spread)
+    held = [rig.cloth.pin_vertex[rig.cloth.pin_gripper == g] for g in (0, 1)]
+    assert all(v in h for v, h in zip(grasped, held))
+    nearest = min(rig.cloth.geodesic(w)[held[0]].min() for w in held[1])
+    assert nearest >= spread - 1e-9
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
