@@ -26,14 +26,14 @@ from typing import Any
 import numpy as np
 from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
-from sqlalchemy import exists, func, select
+from sqlalchemy import func, select
 
 from app import database, store_of
 from app.auth import role_required
 from store import leasing
 from store.enums import AnnotationAction
 from store.errors import InvalidInput, NotFound
-from store.leasing import annotation_by_key, lease_next_sample, release_lease, renew_lease, submit_annotation
+from store.leasing import annotation_by_key, backlog, lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
 from store.payloads import POINT_COUNTS
 from store.questions import questions_for
@@ -65,20 +65,14 @@ def live_lease(token: str, user_id: int) -> Lease:
 
 
 def progress(user_id: int) -> dict[str, int]:
-    """What the page shows beside the questions: answers today and samples still waiting."""
+    """What the page shows beside the questions: answers today, and the backlog's samples this
+    annotator has not answered yet."""
     midnight = dt.datetime.combine(utcnow().date(), dt.time(), tzinfo=dt.timezone.utc)
     with database().session() as session:
         done_today = session.scalar(
             select(func.count(Annotation.id)).where(Annotation.user_id == user_id, Annotation.created_at >= midnight)
         )
-        queue = session.scalar(
-            select(func.count(Sample.id)).where(
-                ~Sample.is_gold,
-                Sample.annotations_done + Sample.leases_live < Sample.annotations_needed,
-                ~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id),
-            )
-        )
-    return {"done_today": int(done_today or 0), "queue": int(queue or 0)}
+    return {"done_today": int(done_today or 0), "queue": backlog(database(), user_id=user_id).samples_waiting}
 
 
 @bp.get("/whoami")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Mapping
+from dataclasses import asdict
 from typing import Any
 
 from flask import Blueprint, flash, jsonify, render_template, url_for
@@ -19,9 +20,10 @@ from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, posted_list, refused
 from store.db import Database
-from store.enums import Backend, CheckpointStatus, GarmentCategory, LeaseStatus, RoundPolicy, RoundStatus
+from store.enums import Backend, CheckpointStatus, GarmentCategory, RoundPolicy, RoundStatus
 from store.errors import FoldLoopError, InvalidInput, NotFound
-from store.models import Checkpoint, CollectionRound, Episode, Garment, Lease, Sample, WorkerHeartbeat, utcnow
+from store.leasing import backlog
+from store.models import Checkpoint, CollectionRound, Episode, Garment, Sample, WorkerHeartbeat, utcnow
 from store.rounds import RoundSpec, change_round, start_round
 
 bp = Blueprint("operate", __name__, url_prefix="/operate")
@@ -126,22 +128,6 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
     ]
 
 
-def _backlog(session: Any) -> dict[str, int]:
-    """What annotators still have to do: samples waiting and answers still needed (gold
-    samples aside: every annotator answers those once), live leases, gold samples."""
-    waiting = (Sample.is_gold.is_(False)) & (Sample.annotations_done < Sample.annotations_needed)
-    samples, answers = session.execute(
-        select(func.count(Sample.id), func.coalesce(func.sum(Sample.annotations_needed - Sample.annotations_done), 0))
-        .where(waiting)
-    ).one()
-    return {
-        "samples_waiting": samples,
-        "answers_needed": int(answers),
-        "leases_live": session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live)),
-        "gold_samples": session.scalar(select(func.count(Sample.id)).where(Sample.is_gold.is_(True))),
-    }
-
-
 def console_snapshot(db: Database) -> dict[str, Any]:
     """Everything the console page shows, as plain data."""
     now = utcnow()
@@ -151,7 +137,7 @@ def console_snapshot(db: Database) -> dict[str, Any]:
         return {
             "rounds": [round_dict(r, counts[r.id]) for r in rounds],
             "workers": _heartbeats(session, now),
-            "backlog": _backlog(session),
+            "backlog": asdict(backlog(db)),
             "garments": [
                 {"id": g.id, "name": g.name, "category": g.category.value, "split": g.split.value}
                 for g in session.scalars(select(Garment).order_by(Garment.category, Garment.name))

@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 from sqlalchemy import func, select
 
-from store import accounts, rounds
+from store import accounts, leasing, rounds
 from store.config import load_settings
 from store.db import Database, open_database
 from store.enums import Backend, EpisodeStatus, GarmentCategory, Role, RoundPolicy, RoundStatus, Split
@@ -298,14 +298,13 @@ def status() -> None:
         total_rounds = session.scalar(select(func.count(CollectionRound.id)))
         episode_counts = dict(session.execute(select(Episode.status, func.count()).group_by(Episode.status)).all())
         samples = session.scalar(select(func.count(Sample.id)))
-        backlog = session.scalar(
-            select(func.count(Sample.id)).where(~Sample.is_gold, Sample.annotations_done < Sample.annotations_needed)
-        )
         current = list(session.scalars(select(CurrentCheckpoint).order_by(CurrentCheckpoint.category)))
     click.echo(f"database   {database.url}")
     click.echo(f"rounds     {total_rounds} ({running} running)")
     click.echo("episodes   " + (", ".join(f"{count} {state.value}" for state, count in sorted(episode_counts.items(), key=lambda item: item[0].value)) or "none"))
-    click.echo(f"samples    {samples} ({backlog} awaiting annotation)")
+    waiting = leasing.backlog(database)
+    click.echo(f"samples    {samples} ({waiting.samples_waiting} awaiting annotation, "
+               f"{waiting.answers_needed} answers needed)")
     if current:
         for pointer in current:
             click.echo(f"checkpoint {pointer.category.value}: v{pointer.checkpoint.version} ({pointer.checkpoint.config_name})")

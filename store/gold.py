@@ -94,7 +94,7 @@ def require_overlap(
                 .where(
                     Sample.is_gold.is_(False),
                     Sample.annotations_needed > 0,
-                    Sample.annotations_done < Sample.annotations_needed,
+                    Sample.is_open,
                     Sample.annotations_needed < annotators,
                 )
                 .order_by(Sample.id)

@@ -66,10 +66,6 @@ def _order_by(order: QueueOrder) -> tuple:
     raise ValueError(f"unknown queue order {order!r}; choose one of {', '.join(QUEUE_ORDERS)}")
 
 
-def _has_room():
-    return Sample.annotations_done + Sample.leases_live < Sample.annotations_needed
-
-
 def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) -> int | None:
     """Reserve room on the first eligible sample; return its id or None when there is none."""
     candidate = (
@@ -77,7 +73,7 @@ def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) 
         .where(
             Sample.is_gold.is_(gold),
             # the plain comparison lets the database walk the queue's partial index
-            Sample.is_gold if gold else and_(Sample.annotations_done < Sample.annotations_needed, _has_room()),
+            Sample.is_gold if gold else and_(Sample.is_open, Sample.has_room),
             ~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id),
             ~exists().where(
                 Lease.sample_id == Sample.id, Lease.user_id == user_id, Lease.status == LeaseStatus.live
@@ -90,11 +86,42 @@ def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) 
     )
     statement = (
         update(Sample)
-        .where(Sample.id == candidate, or_(Sample.is_gold, _has_room()))
+        .where(Sample.id == candidate, or_(Sample.is_gold, Sample.has_room))
         .values(leases_live=Sample.leases_live + 1)
         .returning(Sample.id)
     )
     return session.execute(statement).scalar_one_or_none()
+
+
+@dataclass(frozen=True)
+class Backlog:
+    """What annotators still have to do: the open samples that are not gold, the answers they
+    still need, the leases live now, and the gold (exam) samples, which every annotator
+    answers once and so never count as waiting."""
+
+    samples_waiting: int
+    answers_needed: int
+    leases_live: int
+    gold_samples: int
+
+
+def backlog(db: Database, *, user_id: int | None = None) -> Backlog:
+    """The annotation backlog as the CLI, the operator console and the annotation page show
+    it; for one annotator (``user_id``) only the waiting samples they have not answered."""
+    waiting = [Sample.is_gold.is_(False), Sample.is_open]
+    if user_id is not None:
+        waiting.append(~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id))
+    with db.session() as session:
+        samples, answers = session.execute(
+            select(func.count(Sample.id), func.coalesce(func.sum(Sample.annotations_needed - Sample.annotations_done), 0))
+            .where(*waiting)
+        ).one()
+        return Backlog(
+            samples_waiting=samples,
+            answers_needed=int(answers),
+            leases_live=session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live)),
+            gold_samples=session.scalar(select(func.count(Sample.id)).where(Sample.is_gold.is_(True))),
+        )
 
 
 def lease_next_sample(

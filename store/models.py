@@ -28,6 +28,7 @@ from sqlalchemy import (
     UniqueConstraint,
     text,
 )
+from sqlalchemy.ext.hybrid import hybrid_property
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from werkzeug.security import check_password_hash, generate_password_hash
 
@@ -221,10 +222,6 @@ class Episode(Base):
     samples: Mapped[list[Sample]] = relationship(back_populates="episode", order_by="Sample.step")
 
 
-# a sample that still needs answers; the queue's partial indexes cover only these rows
-_OPEN = text("annotations_done < annotations_needed")
-
-
 class Sample(Base):
     """One step of an episode: what was seen, predicted and done, and how much annotation it
     still needs. ``leases_live`` and ``annotations_done`` are kept on the row (not counted
@@ -235,9 +232,6 @@ class Sample(Base):
     __table_args__ = (
         UniqueConstraint("episode_id", "step"),
         CheckConstraint("leases_live >= 0", name="leases_live_nonnegative"),
-        # the annotation queue walks samples still open for answers in one of these orders
-        Index("ix_samples_open_newest", "created_at", "id", sqlite_where=_OPEN, postgresql_where=_OPEN),
-        Index("ix_samples_open_uncertain", "uncertainty", "id", sqlite_where=_OPEN, postgresql_where=_OPEN),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -269,6 +263,23 @@ class Sample(Base):
     )
 
     episode: Mapped[Episode] = relationship(back_populates="samples")
+
+    @hybrid_property
+    def is_open(self) -> bool:
+        """Still needs answers: the one definition of the annotation backlog (gold samples are
+        exams, counted apart by ``store.leasing.backlog``)."""
+        return self.annotations_done < self.annotations_needed
+
+    @hybrid_property
+    def has_room(self) -> bool:
+        """Open, and not every answer it still needs is already being given under a live lease."""
+        return self.annotations_done + self.leases_live < self.annotations_needed
+
+
+# the annotation queue walks the open samples in one of these orders
+Index("ix_samples_open_newest", Sample.created_at, Sample.id, sqlite_where=Sample.is_open, postgresql_where=Sample.is_open)
+Index("ix_samples_open_uncertain", Sample.uncertainty, Sample.id, sqlite_where=Sample.is_open,
+      postgresql_where=Sample.is_open)
 
 
 class Lease(Base):

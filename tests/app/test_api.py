@@ -4,7 +4,6 @@ refused with a 4xx JSON message and nothing written."""
 import base64
 import copy
 import datetime as dt
-import math
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from store import questions
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus
-from store.models import Annotation, Lease, Sample
+from store.models import Annotation, Lease, Sample, User
 from store.migrate import upgrade
 from store.samples import load_arrays
 
@@ -230,4 +229,13 @@ def test_queue_order_and_gold_rate_come_from_the_settings(world):
     gold_app = create_app({**world["config"], "GOLD_RATE": 1.0})
     grant = gold_app.test_client().post("/api/lease", headers=headers(world, "annotator1"), json={}).get_json()
     assert grant["lease"]["sample_id"] == gold.id
-    assert grant["progress"]["queue"] >= 0 and math.isfinite(grant["progress"]["done_today"])
+    with world["db"].session() as session:  # the backlog by hand: open, not gold, not answered by annotator1
+        user_id = session.scalar(select(User.id).where(User.username == "annotator1"))
+        answered = set(session.scalars(select(Annotation.sample_id).where(Annotation.user_id == user_id)))
+        rows = session.scalars(select(Sample)).all()
+        midnight = dt.datetime.combine(dt.datetime.now(dt.timezone.utc).date(), dt.time(), tzinfo=dt.timezone.utc)
+        done_today = session.scalar(select(func.count(Annotation.id)).where(Annotation.user_id == user_id,
+                                                                           Annotation.created_at >= midnight))
+    waiting = [r for r in rows if not r.is_gold and r.annotations_done < r.annotations_needed and r.id not in answered]
+    assert 0 < len(waiting) < len(rows)
+    assert grant["progress"] == {"queue": len(waiting), "done_today": done_today}

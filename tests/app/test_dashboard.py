@@ -5,17 +5,19 @@ from store.enums import EpisodeStatus
 from store.leasing import lease_next_sample, submit_annotation
 from store.rounds import finish_episode
 
-PLOTS = ("rounds", "checkpoints", "annotations", "throughput")
+# each plot and what it says while the database holds nothing for it
+EMPTY = {"rounds": b"no finished episodes yet", "checkpoints": b"no finished episodes yet",
+         "annotations": b"no annotations in the last 48 hours", "throughput": b"no annotations in the last 7 days"}
 
 
 def test_plots_without_data_say_so(client, auth, accounts):
     auth.login("operator")
     page = client.get("/dashboard/").data
-    for name in PLOTS:
+    for name, message in EMPTY.items():
         assert f"/dashboard/plots/{name}.svg".encode() in page
         response = client.get(f"/dashboard/plots/{name}.svg")
         assert response.status_code == 200 and response.mimetype == "image/svg+xml"
-        assert b"<svg" in response.data and b"no " in response.data
+        assert b"<svg" in response.data and message in response.data, name
     assert client.get("/dashboard/plots/nothing.svg").status_code == 404
 
 

@@ -11,6 +11,8 @@ from sqlalchemy import func, select, update
 
 from store.errors import InvalidInput, LeaseError
 from store.leasing import (
+    Backlog,
+    backlog,
     lease_next_sample,
     release_lease,
     renew_lease,
@@ -175,3 +177,21 @@ def test_gold_samples_are_mixed_in_for_everyone(pool, blobs):
     submit_annotation(db, blobs, a.token, alice, FLING, "g")
     assert lease_next_sample(db, alice, gold_rate=1.0, rng=always).sample_id != gold
     assert lease_next_sample(db, bob, gold_rate=0.0).sample_id != gold  # no gold at rate 0
+
+
+def test_backlog_is_the_open_samples_that_are_not_gold(pool, blobs):
+    """One definition for the CLI, the operator console and the annotation page."""
+    db, (alice, bob, _), samples = pool
+    newest = samples[-1].id  # leased first
+    with db.transaction() as session:
+        session.execute(update(Sample).where(Sample.id == samples[0].id).values(is_gold=True))
+        session.execute(update(Sample).where(Sample.id == newest).values(annotations_needed=2))
+    assert backlog(db) == Backlog(samples_waiting=3, answers_needed=4, leases_live=0, gold_samples=1)
+    grant = lease_next_sample(db, alice)
+    assert grant.sample_id == newest and backlog(db).leases_live == 1 and backlog(db).samples_waiting == 3
+    submit_annotation(db, blobs, grant.token, alice, FLING, "a")
+    assert backlog(db) == Backlog(samples_waiting=3, answers_needed=3, leases_live=0, gold_samples=1)
+    assert backlog(db, user_id=alice).samples_waiting == 2  # she answered the newest already
+    assert backlog(db, user_id=bob).samples_waiting == 3
+    submit_annotation(db, blobs, lease_next_sample(db, bob).token, bob, FLING, "b")
+    assert backlog(db).samples_waiting == 2  # the newest has both its answers
