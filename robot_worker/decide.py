@@ -138,16 +138,11 @@ class OutOfWorkspace(Exception):
 
 # ---- the two deciders ----------------------------------------------------------------------
 
-def snap(points: np.ndarray, cloud: np.ndarray) -> np.ndarray:
-    """Each grasp point moved onto its nearest observed point (the paper's inference rule)."""
-    nearest = np.argmin(np.linalg.norm(cloud[None, :, :] - points[:, None, :], axis=2), axis=1)
-    return cloud[nearest].astype(np.float64)
-
-
 class ModelDecider:
     """UFONet's choice. Unfolding: the unfolding head's action (fling: the best R_CA pair, or
     with ``exploration_rate`` a top pair; drag / pick-and-place: their predicted points) until
-    the smoothed score passes the threshold; then fold1's, then fold2's predicted points."""
+    the smoothed score passes the threshold; then fold1's, then fold2's predicted points.
+    ``Policy.predict`` already puts every grasp on an observed point."""
 
     def __init__(self, policy: Policy, checkpoint_version: int | None, exploration_rate: float) -> None:
         self.policy = policy
@@ -165,14 +160,11 @@ class ModelDecider:
         elif action_type not in (ActionType.fling, ActionType.drag, ActionType.pick_and_place):
             action_type = ActionType.fling  # the unfolding head chose among these; be explicit
         exploratory = False
-        cloud = np.asarray(frame.points_xyz, dtype=np.float64)
         if action_type is ActionType.fling:
             pair, exploratory = choose_fling_pair(prediction, self.exploration_rate, rng)
-            grasps = snap(prediction.candidates_xyz[list(pair)].astype(np.float64), cloud)
-            points = np.array(sorted(grasps, key=lambda p: p[0]))
+            points = np.array(sorted(prediction.candidates_xyz[list(pair)], key=lambda p: p[0]))  # left first
         else:
-            pick, place = prediction.pick_place(action_type)
-            points = np.vstack([snap(pick.astype(np.float64), cloud), place])
+            points = np.vstack(prediction.pick_place(action_type))
         return Decision(Action(action_type, points), prediction, exploratory,
                         uncertainty=uncertainty(prediction, action_type), arrays=prediction.arrays())
 

@@ -18,8 +18,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from robot_worker.decide import Decider, Decision, OutOfWorkspace, Stage, drag_into_reach
-from robot_worker.rig import Action, Frame, GroundTruth, Outcome, Rig, execute
+from robot_worker.rig import Action, Frame, GroundTruth, Outcome, Rig, RigStopped, execute
 from store.enums import ActionType, EpisodeStatus
+from store.errors import InvalidInput
 
 log = logging.getLogger(__name__)
 
@@ -84,10 +85,12 @@ class GarmentState:
 
     config: EpisodeConfig
     stage: str = Stage.unfolding
+    executed: int = 0
     unfold_steps: int = 0
     fold_tries: int = 0
 
     def after_step(self, action: ActionType, outcome: Outcome | None, after: GroundTruth | None) -> None:
+        self.executed += 1
         if self.stage == Stage.unfolding and action is ActionType.fold1:
             self.stage = Stage.fold1  # the decider judged the garment smooth
         if self.stage == Stage.unfolding:
@@ -105,35 +108,47 @@ def run_episode(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.rando
                 record: Callable[[Step], None], stop: Callable[[], str | None]) -> EpisodeResult:
     """Run from the rig's current (reset) state. ``record`` logs each step before the next
     begins; ``stop`` is asked before each step and returns why to stop (abort, shutdown) or None."""
-    state, executed, index, after = GarmentState(config), 0, 0, rig.metrics()
-    while state.stage == Stage.done or executed < config.max_steps:
+    state = GarmentState(config)
+    try:
+        return _steps(rig, decider, config, rng, record, stop, state)
+    except RigStopped as error:
+        return _result(EpisodeStatus.failed, False, None, state.executed, f"the rig stopped: {error}")
+
+
+def _steps(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.random.Generator,
+           record: Callable[[Step], None], stop: Callable[[], str | None], state: GarmentState) -> EpisodeResult:
+    after = rig.metrics()
+    while state.stage == Stage.done or state.executed < config.max_steps:
         reason = stop()
         if reason is not None:
-            return _result(EpisodeStatus.aborted, False, after, executed, reason)
+            return _result(EpisodeStatus.aborted, False, after, state.executed, reason)
         frame, before = rig.observe(), rig.metrics()
         if len(frame.points_xyz) < config.min_points:
-            return _result(EpisodeStatus.failed, False, before, executed, "the garment left the camera's view")
+            return _result(EpisodeStatus.failed, False, before, state.executed, "the garment left the camera's view")
         cloth = np.array(rig.positions, dtype=np.float32) if isinstance(rig, HasClothState) else None
-        if state.stage == Stage.done:
-            record(Step(index, frame, Decision(Action(ActionType.done, np.zeros((0, 3)))), None, before, before, cloth))
+        if state.stage == Stage.done:  # logged so the classifier learns "done" too; nothing runs
+            done = Decision(Action(ActionType.done, np.zeros((0, 3))))
+            record(Step(state.executed, frame, done, None, before, before, cloth))
             success = before is None or bool(before.fold1 and before.fold2)
-            return _result(EpisodeStatus.succeeded if success else EpisodeStatus.failed, success, before, executed,
-                           "folded" if success else "both folds ran but the garment is not folded")
-        decision = decider.decide(frame, state.stage, rng)
+            return _result(EpisodeStatus.succeeded if success else EpisodeStatus.failed, success, before,
+                           state.executed, "folded" if success else "both folds ran but the garment is not folded")
+        try:
+            decision = decider.decide(frame, state.stage, rng)
+        except InvalidInput as error:  # e.g. too few points for UFONet: a view nothing can act on
+            return _result(EpisodeStatus.failed, False, before, state.executed, f"no decision possible: {error}")
         try:
             drag = drag_into_reach(rig, frame, decision.action)
         except OutOfWorkspace as error:
-            return _result(EpisodeStatus.failed, False, before, executed, str(error))
+            return _result(EpisodeStatus.failed, False, before, state.executed, str(error))
         if drag is not None:
             decision = replace(decision, action=drag, fallback="drag")
         outcome = execute(rig, decision.action)
         after = rig.metrics()
         if outcome is not None and not outcome.ok:
-            log.info("step %d: %s did not run: %s", index, decision.action.action_type.value, outcome.reason)
-        record(Step(index, frame, decision, outcome, before, after, cloth))
+            log.info("step %d: %s did not run: %s", state.executed, decision.action.action_type.value, outcome.reason)
+        record(Step(state.executed, frame, decision, outcome, before, after, cloth))
         state.after_step(decision.action.action_type, outcome, after)
-        executed, index = executed + 1, index + 1
-    return _result(EpisodeStatus.failed, False, after, executed, f"not folded within {config.max_steps} steps")
+    return _result(EpisodeStatus.failed, False, after, state.executed, f"not folded within {config.max_steps} steps")
 
 
 def _result(status: EpisodeStatus, success: bool, metrics: GroundTruth | None, steps: int, reason: str) -> EpisodeResult:

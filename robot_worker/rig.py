@@ -21,6 +21,7 @@ What a lab implements for its own dual-arm rig (a class with these methods, noth
 - ``reset(recipe)``: on a real rig a person (or a scripted crumple) prepares the garment; return
   the recipe and an outcome.
 - ``metrics()``: ground truth when the rig has it (the simulator), else None.
+- raise ``RigStopped`` from any of them when the episode cannot go on (an emergency stop).
 """
 
 from __future__ import annotations
@@ -78,6 +79,11 @@ class Action:
     def picks(self) -> np.ndarray:
         """(2, 3) the left and right grasp points (empty for done)."""
         return self.points[:2]
+
+
+class RigStopped(Exception):
+    """The rig cannot go on with this episode (a recording ran out, an emergency stop); the
+    episode fails with this message."""
 
 
 class Outcome(Protocol):

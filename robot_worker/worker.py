@@ -143,10 +143,15 @@ class Claimed:
 
 
 class Worker:
-    """``run()`` until there is nothing to do (``once``) or a signal says stop."""
+    """``run()`` until there is nothing to do (``once``) or a signal says stop.
 
-    def __init__(self, db: Database, blobs: BlobStore, config: WorkerConfig) -> None:
+    ``make_rig`` builds the rig for a claimed episode; by default the simulator or the replay
+    rig of ``config.backend``. A lab passes its own to drive its arms (see ``robot_worker.rig``)."""
+
+    def __init__(self, db: Database, blobs: BlobStore, config: WorkerConfig,
+                 make_rig: Callable[[Claimed], Rig] | None = None) -> None:
         self.db, self.blobs, self.config = db, blobs, config
+        self.make_rig = make_rig or self._rig
         self.checkpoints = CheckpointCache(db, blobs)
         self.stopping = threading.Event()
         self.state, self.episode_id, self.step, self.version = "starting", None, None, None
@@ -249,7 +254,7 @@ class Worker:
     def _run(self, claimed: Claimed) -> None:
         self._set("running", claimed.episode_id, 0)
         try:
-            rig = self._rig(claimed)
+            rig = self.make_rig(claimed)
             rig.reset(claimed.recipe or None)
         except (Refused, ValueError) as error:  # a garment or recording this backend cannot use
             log.error("episode %d cannot run: %s", claimed.episode_id, error)

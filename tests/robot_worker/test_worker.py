@@ -1,0 +1,197 @@
+"""The worker in this process: rounds end to end (simulator and mock rig), checkpoints reloaded
+hot or kept when a new one is broken, round pause / resume / abort mid-episode, heartbeats."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mocks.mock_rig import MockRig, publish_tiny, sim_garment, start
+from sqlalchemy import select
+
+from foldloop.cli import main
+from robot_worker.episode import EpisodeConfig
+from robot_worker.worker import Refused, Worker, WorkerConfig
+from store.checkpoints import add_checkpoint, publish_checkpoint
+from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
+from store.models import CollectionRound, Episode, Sample, WorkerHeartbeat
+from store.rounds import change_round
+
+FAST = WorkerConfig(backend=Backend.sim, worker_id="w1", once=True, poll_seconds=0.1, heartbeat_seconds=0.2,
+                    episode=EpisodeConfig(max_steps=2, max_unfold_steps=1), sim_spacing=0.035, image_scale=0.25)
+OBSERVATION_ARRAYS = {"xyz", "rgb", "image", "depth", "mask", "nocs", "vertex", "sim_state"}
+
+
+def _episodes(db, round_id):
+    with db.session() as session:
+        return list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
+
+
+def _samples(db, episode_id):
+    with db.session() as session:
+        return list(session.scalars(select(Sample).where(Sample.episode_id == episode_id).order_by(Sample.step)))
+
+
+def _mock_worker(db, blobs, rigs, **config):
+    """A worker whose n-th claimed episode runs on ``rigs[n]``."""
+    claimed = iter(rigs)
+    return Worker(db, blobs, dataclasses.replace(FAST, **config), make_rig=lambda _claim: next(claimed))
+
+
+def test_one_worker_runs_a_round_of_three(any_db, blobs):
+    """Every episode finished once by this worker, every step logged once with the contract's
+    arrays and the checkpoint version, the prediction's per-point arrays beside them."""
+    garment = sim_garment(any_db)
+    version = publish_tiny(any_db, blobs)
+    collection_round = start(any_db, garment, episodes=3)
+    _mock_worker(any_db, blobs, [MockRig(seed=i) for i in range(3)]).run()
+    episodes = _episodes(any_db, collection_round.id)
+    assert [e.status for e in episodes] == [EpisodeStatus.failed] * 3  # an untrained model does not fold
+    assert all(e.worker_id == "w1" and e.checkpoint_version == version and e.steps == 2 for e in episodes)
+    for episode in episodes:
+        samples = _samples(any_db, episode.id)
+        assert [s.step for s in samples] == list(range(len(samples))) and len(samples) >= 2
+        for sample in samples:
+            assert OBSERVATION_ARRAYS | {"pred_nocs", "pred_index"} <= set(sample.blobs)
+            assert sample.checkpoint_version == version and sample.prediction is not None
+            assert set(sample.camera) == {"intrinsics", "extrinsics", "width", "height"}
+            assert 0.0 <= sample.metrics_before["coverage"] and "fold2" in sample.metrics_after
+    with any_db.session() as session:
+        assert session.get(CollectionRound, collection_round.id).status is RoundStatus.done
+        beat = session.get(WorkerHeartbeat, "w1")
+        assert beat.state == "stopped" and beat.checkpoint_version == version
+
+
+@pytest.mark.slow
+def test_the_simulator_runs_a_checkpoint_episode(db, blobs):
+    garment = sim_garment(db)
+    version = publish_tiny(db, blobs)
+    collection_round = start(db, garment, episodes=1)
+    Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=1))).run()
+    (episode,) = _episodes(db, collection_round.id)
+    (sample,) = _samples(db, episode.id)
+    assert episode.status is EpisodeStatus.failed and episode.checkpoint_version == version
+    assert OBSERVATION_ARRAYS | {"pred_nocs", "pred_index"} <= set(sample.blobs)
+    assert 0 < sample.metrics_before["coverage"] <= 1.5 and sample.prediction["action_type"]
+
+
+@pytest.mark.slow
+def test_an_expert_round_logs_demonstrations_in_the_stores_point_order(db, blobs):
+    garment = sim_garment(db, category="short_sleeve")
+    collection_round = start(db, garment, episodes=1, policy=RoundPolicy.expert, seed=2)
+    Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=6))).run()
+    (episode,) = _episodes(db, collection_round.id)
+    samples = _samples(db, episode.id)
+    assert episode.status in (EpisodeStatus.succeeded, EpisodeStatus.failed) and samples
+    for sample in samples:
+        assert sample.prediction is None and sample.checkpoint_version is None
+        assert sample.annotations_needed == 0  # demonstrations train directly, nobody annotates them
+        points = np.array(sample.action_points).reshape(-1, 3)
+        if len(points) == 4:  # (left pick, right pick, left place, right place): left at smaller x
+            assert points[0, 0] <= points[1, 0]
+    vertex = blobs.get_array(samples[0].blobs["vertex"])
+    assert blobs.get_array(samples[0].blobs["sim_state"]).shape[1] == 3 and vertex.dtype == np.int32
+
+
+def test_a_checkpoint_published_mid_round_is_used_from_the_next_episode(db, blobs):
+    garment = sim_garment(db)
+    first = publish_tiny(db, blobs)
+    collection_round = start(db, garment, episodes=2)
+    published = []
+
+    def publish_during_first_episode(rig, n):
+        if not published:
+            published.append(publish_tiny(db, blobs, seed=1))
+
+    rigs = [MockRig(seed=0), MockRig(seed=1)]
+    rigs[0].on_execute = publish_during_first_episode
+    _mock_worker(db, blobs, rigs).run()
+    one, two = _episodes(db, collection_round.id)
+    assert (one.checkpoint_version, two.checkpoint_version) == (first, published[0])
+    assert {s.checkpoint_version for s in _samples(db, one.id)} == {first}
+    assert {s.checkpoint_version for s in _samples(db, two.id)} == {published[0]}
+
+
+def test_a_checkpoint_that_fails_to_load_leaves_the_previous_one_in_use(db, blobs):
+    garment = sim_garment(db)
+    good = publish_tiny(db, blobs)
+    collection_round = start(db, garment, episodes=2)
+    broken = []
+
+    def publish_broken(rig, n):
+        if not broken:
+            data = b"FOLDLOOP-UFONET\n" + b"\x00" * 40  # right magic, no usable header
+            broken.append(add_checkpoint(db, blobs, data, category=GarmentCategory.long_sleeve,
+                                         config_name="tiny").version)
+            publish_checkpoint(db, broken[0], actor="test")
+
+    rigs = [MockRig(seed=0), MockRig(seed=1)]
+    rigs[0].on_execute = publish_broken
+    worker = _mock_worker(db, blobs, rigs)
+    worker.run()
+    assert [e.checkpoint_version for e in _episodes(db, collection_round.id)] == [good, good]
+    assert f"checkpoint v{broken[0]} failed to load" in worker.checkpoints.problem
+    with db.session() as session:
+        assert f"still using v{good}" in session.get(WorkerHeartbeat, "w1").message
+
+
+def test_without_a_usable_checkpoint_the_worker_refuses_the_round(db, blobs, monkeypatch):
+    garment = sim_garment(db)
+    collection_round = start(db, garment, episodes=1)
+    with pytest.raises(Refused, match="no published long_sleeve checkpoint"):
+        _mock_worker(db, blobs, [MockRig()], round_id=collection_round.id).run()
+    assert _episodes(db, collection_round.id)[0].status is EpisodeStatus.pending  # nothing claimed
+    monkeypatch.setenv("FOLDLOOP_DATABASE_URL", db.url)
+    result = CliRunner().invoke(main, ["worker", "--round", str(collection_round.id), "--once"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.output.strip().splitlines()[-1].startswith("Error: no published long_sleeve checkpoint")
+
+
+def test_a_paused_round_finishes_its_episode_and_claims_nothing_until_resumed(db, blobs):
+    garment = sim_garment(db)
+    publish_tiny(db, blobs)
+    collection_round = start(db, garment, episodes=2)
+
+    def pause(rig, n):
+        if n == 1:
+            change_round(db, collection_round.id, "pause", actor="test")
+
+    rigs = [MockRig(seed=0), MockRig(seed=1)]
+    rigs[0].on_execute = pause
+    worker = _mock_worker(db, blobs, rigs)
+    worker.run()
+    one, two = _episodes(db, collection_round.id)
+    assert one.status is EpisodeStatus.failed and one.steps == 2  # ran to its step limit
+    assert two.status is EpisodeStatus.pending and len(worker.results) == 1
+    change_round(db, collection_round.id, "resume", actor="test")
+    _mock_worker(db, blobs, rigs[1:]).run()
+    assert _episodes(db, collection_round.id)[1].status is EpisodeStatus.failed
+
+
+def test_an_aborted_round_stops_after_the_step_in_flight(db, blobs):
+    garment = sim_garment(db)
+    publish_tiny(db, blobs)
+    collection_round = start(db, garment, episodes=2)
+    seen = {}
+
+    def abort_and_look(rig, n):
+        deadline = time.monotonic() + 10
+        while not seen.get("episode") and time.monotonic() < deadline:  # the heartbeat thread reports it
+            with db.session() as session:
+                beat = session.get(WorkerHeartbeat, "w1")
+                if beat is not None:
+                    seen.update(state=beat.state, episode=beat.episode_id, step=beat.step)
+            time.sleep(0.05)
+        change_round(db, collection_round.id, "abort", actor="test")
+
+    rig = MockRig()
+    rig.on_execute = abort_and_look
+    worker = _mock_worker(db, blobs, [rig], episode=EpisodeConfig(max_steps=5), heartbeat_seconds=0.05)
+    worker.run()
+    one, two = _episodes(db, collection_round.id)
+    assert one.status is EpisodeStatus.aborted and one.steps == 1 and len(_samples(db, one.id)) == 1
+    assert two.status is EpisodeStatus.aborted and len(rig.calls) == 1
+    assert seen == {"state": "running", "episode": one.id, "step": 0}
