@@ -22,10 +22,15 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from collections.abc import Callable
 
 from flask import Flask, Response, current_app, request, session
+from itsdangerous import BadSignature
 from sqlalchemy import delete, func, select, update
+from werkzeug.http import parse_cookie
 from werkzeug.middleware.proxy_fix import ProxyFix
+
+from app import store_of
 
 from store.db import Database
 from store.models import LoginFailure, User, utcnow
@@ -86,15 +91,47 @@ def start_session(user: User) -> None:
     session[SESSION_VERSION_KEY] = user.session_version
 
 
+def _is_current(user: User | None, version: object) -> bool:
+    return user is not None and user.active and version == user.session_version
+
+
 def session_is_current(user: User) -> bool:
-    """Whether this request's session cookie was issued since the user's last logout."""
-    return session.get(SESSION_VERSION_KEY) == user.session_version
+    """Whether this request's session cookie was issued since the user's last logout (and
+    the account is still active)."""
+    return _is_current(user, session.get(SESSION_VERSION_KEY))
+
+
+def cookie_session_user(app: Flask) -> Callable[[str], int | None]:
+    """For the 3D view's websocket handshake, which reaches viser's port with the app's
+    cookies (cookies ignore ports): the user whose current login session a Cookie header
+    carries, or None. Read with the app's own session serializer, as Flask reads it."""
+    serializer = app.session_interface.get_signing_serializer(app)  # type: ignore[attr-defined]
+    name, max_age = app.config["SESSION_COOKIE_NAME"], int(app.permanent_session_lifetime.total_seconds())
+
+    def user_of(cookie_header: str) -> int | None:
+        value = parse_cookie(cookie_header).get(name)
+        try:
+            data = serializer.loads(value, max_age=max_age) if value and serializer else {}
+        except BadSignature:
+            return None
+        user_id = str(data.get("_user_id", ""))
+        if not user_id.isdigit():
+            return None
+        with store_of(app)[0].session() as reader:
+            user = reader.get(User, int(user_id))
+        return user.id if user is not None and _is_current(user, data.get(SESSION_VERSION_KEY)) else None
+
+    return user_of
 
 
 def end_sessions(db: Database, user_id: int) -> None:
-    """Logout: every session cookie this user holds, anywhere, stops working."""
+    """Logout: every session cookie this user holds, anywhere, stops working, and so do the
+    3D views opened in them."""
     with db.transaction() as transaction:
         transaction.execute(update(User).where(User.id == user_id).values(session_version=User.session_version + 1))
+    viewer = current_app.extensions.get("foldloop.viewer")
+    if viewer is not None:
+        viewer.close_views(user_id)
 
 
 # --- login rate limit ---------------------------------------------------------------------------

@@ -10,8 +10,12 @@ How a viser client is bound to a person (viser itself has no authentication):
    own ``?websocket=`` parameter). The page and viser are different origins (ports), so the
    token cannot travel through viser's localStorage; it travels in the websocket URL.
 3. When the client connects, the server reads the handshake path of that websocket, checks
-   the signature, the age and that the view still belongs to the signed user, and attaches
-   the client to the view. A client without a valid token gets an empty scene saying so.
+   the signature, the age and that the view still belongs to the signed user, and that the
+   handshake carries that user's current login session (the browser sends the app's cookies to
+   viser's port too: cookies ignore ports), and attaches the client to the view. A client
+   without a valid token, or from another session, gets an empty scene saying so; so the
+   iframe URL is of no use to anyone but the logged-in user who got it.
+   Logging out closes the user's views (``close_views``) and empties their clients' scenes.
 4. Only ``POST /api/view/<view>`` puts a sample into a view, and only after checking that the
    caller owns the view *and* holds a live lease on the sample. Every node is added to the
    client's own scene (``client.scene``), never the shared one, so no client ever receives
@@ -45,6 +49,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from store.errors import Forbidden, InvalidInput, NotFound
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import viser
 
 log = logging.getLogger(__name__)
@@ -173,12 +179,16 @@ class View:
 class Viewer:
     """The views of one web process and the viser server that draws them."""
 
-    def __init__(self, server: viser.ViserServer, secret_key: str, *, bind_seconds: int = BIND_SECONDS) -> None:
+    def __init__(self, server: viser.ViserServer, secret_key: str, *, bind_seconds: int = BIND_SECONDS,
+                 session_user: Callable[[str], int | None] | None = None) -> None:
+        """``session_user`` maps a handshake's Cookie header to the user of its current login
+        session (``app.security.cookie_session_user``); None skips that check."""
         if not hasattr(server, "_websock_server") or not hasattr(server._websock_server, "_live_connections"):
             raise RuntimeError("this viser version does not expose websocket handshakes; the 3D view cannot bind clients")
         self.server = server
         self._serializer = URLSafeTimedSerializer(secret_key, salt=BIND_SALT)
         self._bind_seconds = bind_seconds
+        self._session_user = session_user
         self._views: dict[str, View] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connected)
@@ -228,12 +238,22 @@ class Viewer:
             return ""
         return parse_qs(urlsplit(connection.request.path).query).get("bind", [""])[0]
 
+    def _check_session(self, client: viser.ClientHandle, view: View) -> None:
+        """Refuse a handshake that does not carry the view's user's current login session."""
+        if self._session_user is None:
+            return
+        connection = self.server._websock_server._live_connections.get(client.client_id)
+        cookie = connection.request.headers.get("Cookie", "") if connection is not None else ""
+        if self._session_user(cookie) != view.user_id:
+            raise Forbidden("this 3D view belongs to another login session; log in and reload the page")
+
     def _connected(self, client: viser.ClientHandle) -> None:
         client.gui.configure_theme(show_logo=False, show_share_button=False)
         client.gui.main_panel.minimize()
         client.scene.set_up_direction("+z")
         try:
             view = self.view_for_token(self._handshake_token(client))
+            self._check_session(client, view)
         except Forbidden as error:
             log.warning("viser client %d refused: %s", client.client_id, error)
             client.scene.add_label("/refused", str(error), position=(0.0, 0.0, 0.0))
@@ -265,6 +285,22 @@ class Viewer:
         if view.user_id != user_id:
             raise Forbidden("this 3D view belongs to someone else")
         return view
+
+    def close_views(self, user_id: int) -> int:
+        """Logout: close every view of this user and empty the scenes of their clients, so
+        nothing more is streamed and their bind tokens stop working; how many were closed."""
+        with self._lock:
+            mine = [view for view in self._views.values() if view.user_id == user_id]
+            for view in mine:
+                del self._views[view.id]
+        for view in mine:
+            with view.lock:
+                if view.client is not None:
+                    view.client.scene.reset()
+                    view.client.scene.add_label("/closed", "logged out", position=(0.0, 0.0, 0.0))
+                view.client, view.nodes, view.candidate_nodes = None, {}, []
+                view.xyz = view.rgb = view.sample_id = None
+        return len(mine)
 
     def check_owner(self, view_id: str, user_id: int) -> None:
         self._own(view_id, user_id)
@@ -389,7 +425,9 @@ def start_viewer(app: Any, host: str, port: int) -> Viewer:
     import viser
 
     server = viser.ViserServer(host=host, port=port, label="FoldLoop", verbose=False)
-    viewer = Viewer(server, app.config["SECRET_KEY"])
+    from app.security import cookie_session_user
+
+    viewer = Viewer(server, app.config["SECRET_KEY"], session_user=cookie_session_user(app))
     app.extensions["foldloop.viewer"] = viewer
     log.info("3D view (viser) on %s:%d", host, viewer.port)
     return viewer

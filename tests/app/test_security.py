@@ -351,3 +351,62 @@ def test_foldloop_web_warns_when_exposed_with_bootstrap_passwords(db, accounts, 
     set_password(db, "operator", "a-new-password")
     assert warn_if_exposed("192.0.2.10", db, kept) == []
     assert capsys.readouterr().err == ""
+
+
+# --- (5) the 3D view's bind token is tied to the login session ------------------------------
+
+
+@pytest.fixture
+def served_viewer(app):
+    from app.viewer import start_viewer
+
+    viewer = start_viewer(app, "127.0.0.1", 0)
+    yield viewer
+    viewer.server.stop()
+
+
+def _handshake(viewer, caplog, token: str, cookie: str) -> bool:
+    """Open the viser websocket as the iframe does; whether the viewer bound it to a view
+    (it logs either "bound to view" or "refused" once its connect callback ran)."""
+    import msgspec
+    import viser
+    from viser._messages import ViewerCameraMessage
+    from websockets.sync.client import connect
+
+    caplog.clear()
+    # viser counts a client as connected at its first camera message, as the browser sends it
+    camera = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 1.0), fov=1.3, near=0.01, far=100.0,
+                                 image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
+    with connect(f"ws://127.0.0.1:{viewer.port}/?bind={token}", additional_headers={"Cookie": cookie},
+                 subprotocols=[f"viser-v{viser.__version__}"]) as websocket:
+        websocket.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            messages = [record.getMessage() for record in caplog.records]
+            if any("bound to view" in message for message in messages):
+                return True
+            if any("refused" in message for message in messages):
+                return False
+            time.sleep(0.02)
+    raise AssertionError("the viewer never answered the handshake")
+
+
+def test_the_3d_view_binds_only_its_users_current_session(app, accounts, served_viewer, caplog):
+    """Before: the iframe URL worked for anyone who had it, from any session, and went on
+    streaming after its user logged out."""
+    owner, stranger = app.test_client(), app.test_client()
+    owner.post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    stranger.post("/auth/login", data={"username": "annotator1", "password": PASSWORD})
+    caplog.set_level("INFO", logger="app.viewer")
+    owner_cookie = f"session={owner.get_cookie('session').value}"
+    stranger_cookie = f"session={stranger.get_cookie('session').value}"
+
+    _, token = served_viewer.open_view(accounts.annotators[0].id)
+    assert not _handshake(served_viewer, caplog, token, stranger_cookie)
+    assert not _handshake(served_viewer, caplog, token, "")
+    assert _handshake(served_viewer, caplog, token, owner_cookie)
+
+    owner.post("/auth/logout")
+    assert served_viewer.close_views(accounts.annotators[0].id) == 0  # logout closed them already
+    _, fresh = served_viewer.open_view(accounts.annotators[0].id)
+    assert not _handshake(served_viewer, caplog, fresh, owner_cookie)  # the copied cookie died at logout
