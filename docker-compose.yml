@@ -61,6 +61,19 @@ services:
       migrate: {condition: service_completed_successfully}
       minio: {condition: service_started}
 
+  # one learner per garment category: fine-tunes on new annotations and publishes checkpoints;
+  # its resumable training state survives restarts in a volume
+  learner:
+    build: .
+    command: foldloop learner --category long_sleeve
+    environment: *foldloop-env
+    volumes: [learner-state:/srv/foldloop/var/learner]
+    stop_grace_period: 60s
+    depends_on:
+      migrate: {condition: service_completed_successfully}
+      minio: {condition: service_started}
+
 volumes:
   postgres-data:
   minio-data:
+  learner-state:
