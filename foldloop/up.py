@@ -23,7 +23,7 @@ import os
 import secrets
 import shutil
 import signal
-import socket
+import shlex
 import subprocess
 import sys
 import threading
@@ -186,28 +186,64 @@ def foldloop_command() -> list[str]:
 
 @dataclass(frozen=True)
 class UpConfig:
+    """What runs: ``workers`` simulator workers, the learner for ``category``, the web app on
+    ``host:port`` and optionally the simulated annotator; ``*_args`` are extra options of each
+    role's own command (``foldloop worker --help`` and so on), passed through unchanged."""
+
     workers: int = 1
     with_sim_annotator: bool = False
     category: str = "long_sleeve"
     host: str = "127.0.0.1"
     port: int = 5000
     viser_port: int = 8080
+    worker_args: Sequence[str] = ()
+    learner_args: Sequence[str] = ()
+    annotator_args: Sequence[str] = ()
 
 
 def children(config: UpConfig, annotator_token: str | None = None) -> list[Child]:
     """The processes of the whole system, each the same command a lab would run on its own."""
     foldloop = foldloop_command()
-    host = socket.gethostname()
     listed = [Child("web", [*foldloop, "web", "--host", config.host, "--port", str(config.port),
                             "--viser-port", str(config.viser_port)])]
-    listed += [Child(f"worker-{i}", [*foldloop, "worker", "--backend", "sim", "--worker-id", f"{host}-up-{i}"])
+    listed += [Child(f"worker-{i}", [*foldloop, "worker", "--backend", "sim", *config.worker_args])
                for i in range(config.workers)]
-    listed.append(Child("learner", [*foldloop, "learner", "--category", config.category]))
+    listed.append(Child("learner", [*foldloop, "learner", "--category", config.category, *config.learner_args]))
     if annotator_token is not None:
         url = f"http://{config.host}:{config.port}"
-        listed.append(Child("annotator", [*foldloop, "annotate-sim", "--url", url],
+        listed.append(Child("annotator", [*foldloop, "annotate-sim", "--url", url, *config.annotator_args],
                             env={"FOLDLOOP_API_TOKEN": annotator_token}))
     return listed
+
+
+# the first-run checkpoint of ``--prepare``: tiny UFONet on a few expert episodes, a few minutes
+FIRST_PRETRAIN = ("--config", "tiny", "--episodes", "6", "--steps", "200", "--minutes", "2", "--eval-episodes", "0")
+FIRST_ROUND_EPISODES = 20
+
+
+def prepare_store(db, category: str, say: Callable[[str], None]) -> None:  # noqa: ANN001 - store.db.Database
+    """Make a fresh store ready to run: a tiny stage-1 checkpoint for ``category`` when it has
+    none yet (then reused), and a collection round of the category when none is running. Each
+    is the command an operator would type, run in the foreground (with its progress bar)."""
+    from sqlalchemy import select
+
+    from store.checkpoints import current_checkpoint
+    from store.enums import GarmentCategory, RoundPolicy, RoundStatus
+    from store.models import CollectionRound
+
+    foldloop = foldloop_command()
+    garment_category = GarmentCategory(category)
+    if current_checkpoint(db, garment_category) is None:
+        say(f"no {category} checkpoint yet: pretraining a tiny one on expert episodes (once, a few minutes)")
+        _step([*foldloop, "pretrain", "--category", category, *FIRST_PRETRAIN])
+    with db.session() as session:
+        running = session.scalar(select(CollectionRound.id).where(
+            CollectionRound.category == garment_category, CollectionRound.status == RoundStatus.running,
+            CollectionRound.policy == RoundPolicy.checkpoint).limit(1))
+    if running is None:
+        _step([*foldloop, "rounds", "start", "--category", category, "--episodes", str(FIRST_ROUND_EPISODES)])
+    else:
+        say(f"round {running} is running; workers go on with it")
 
 
 def annotator_token(db) -> tuple[int, str]:  # noqa: ANN001 - store.db.Database, imported lazily
@@ -231,6 +267,20 @@ def install_stop_signals(stop: Callable[[], None]) -> None:
         signal.signal(sig, lambda _signum, _frame: stop())
 
 
+def _step(argv: list[str]) -> None:
+    """Run one preparation command in the foreground; its failure stops ``up`` with one line."""
+    code = subprocess.run(argv).returncode
+    if code:
+        raise click.ClickException(f"'foldloop {' '.join(argv[len(foldloop_command()):])}' failed (exit {code})")
+
+
+def _split(_context: click.Context, _parameter: click.Parameter, value: str) -> list[str]:
+    try:
+        return shlex.split(value)
+    except ValueError as error:
+        raise click.BadParameter(str(error)) from None
+
+
 @click.command()
 @click.option("--workers", type=click.IntRange(0, 64), default=1, show_default=True, help="Simulator workers.")
 @click.option("--with-sim-annotator", is_flag=True, help="Also run the simulated annotator against the web app.")
@@ -239,16 +289,25 @@ def install_stop_signals(stop: Callable[[], None]) -> None:
 @click.option("--host", default="127.0.0.1", show_default=True, help="Where the web app listens.")
 @click.option("--port", default=5000, show_default=True, type=click.IntRange(1, 65535))
 @click.option("--viser-port", default=8080, show_default=True, type=click.IntRange(0, 65535))
+@click.option("--worker-args", default="", callback=_split, help="Extra options of each 'foldloop worker'.")
+@click.option("--learner-args", default="", callback=_split, help="Extra options of 'foldloop learner'.")
+@click.option("--annotator-args", default="", callback=_split, help="Extra options of 'foldloop annotate-sim'.")
 @click.option("--max-restarts", type=click.IntRange(0, 100), default=3, show_default=True,
               help="Restarts in a row after which a crashing child is given up on.")
+@click.option("--prepare", is_flag=True,
+              help="First pretrain a tiny checkpoint if the category has none, and start a round if none runs.")
 def up(workers: int, with_sim_annotator: bool, category: str, host: str, port: int, viser_port: int,
-       max_restarts: int) -> None:
+       worker_args: list[str], learner_args: list[str], annotator_args: list[str], max_restarts: int,
+       prepare: bool) -> None:
     """Run the web app, N simulator workers and the learner (and the simulated annotator) as
     child processes on this machine; Ctrl-C stops them all."""
     from store.db import open_database
 
-    config = UpConfig(workers, with_sim_annotator, category, host, port, viser_port)
+    config = UpConfig(workers, with_sim_annotator, category, host, port, viser_port, worker_args, learner_args,
+                      annotator_args)
     database = open_database()
+    if prepare:
+        prepare_store(database, category, lambda line: click.echo(f"up | {line}"))
     token_id, token = annotator_token(database) if with_sim_annotator else (None, None)
     supervisor = Supervisor(children(config, token), max_restarts=max_restarts)
     install_stop_signals(supervisor.stop)

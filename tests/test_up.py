@@ -97,9 +97,11 @@ def test_the_system_is_the_same_commands_a_lab_runs_with_the_token_kept_out_of_a
     listed = children(UpConfig(workers=2, with_sim_annotator=True, port=5050), "secret-token")
     assert [child.name for child in listed] == ["web", "worker-0", "worker-1", "learner", "annotator"]
     assert listed[0].argv[-6:] == ["--host", "127.0.0.1", "--port", "5050", "--viser-port", "8080"]
-    assert listed[1].argv[-4:-1] == ["--backend", "sim", "--worker-id"] and listed[3].argv[-1] == "long_sleeve"
+    assert listed[1].argv[-2:] == ["--backend", "sim"] and listed[3].argv[-1] == "long_sleeve"
     annotator = listed[-1]
     assert annotator.argv[-3:] == ["annotate-sim", "--url", "http://127.0.0.1:5050"]
     assert annotator.env == {"FOLDLOOP_API_TOKEN": "secret-token"}
     assert all("secret-token" not in " ".join(child.argv) for child in listed)
     assert [child.name for child in children(UpConfig(workers=0))] == ["web", "learner"]
+    extra = children(UpConfig(worker_args=["--max-steps", "3"], learner_args=["--min-new", "2"]))
+    assert extra[1].argv[-2:] == ["--max-steps", "3"] and extra[2].argv[-2:] == ["--min-new", "2"]
