@@ -25,6 +25,7 @@ from store.errors import FoldLoopError, InvalidInput, NotFound
 from store.leasing import backlog
 from store.models import Checkpoint, CollectionRound, Episode, Garment, Sample, WorkerHeartbeat, utcnow
 from store.rounds import RoundSpec, change_round, start_round
+from store.workers import requeue_silent
 
 bp = Blueprint("operate", __name__, url_prefix="/operate")
 
@@ -120,7 +121,9 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
             "state": row.state,
             "backend": row.backend.value if row.backend else None,
             "episode_id": row.episode_id,
+            "step": row.step,
             "checkpoint_version": row.checkpoint_version,
+            "message": row.message,
             "age_seconds": round((now - row.last_seen).total_seconds(), 1),
             "stale": (now - row.last_seen).total_seconds() > HEARTBEAT_STALE_SECONDS,
         }
@@ -129,7 +132,9 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
 
 
 def console_snapshot(db: Database) -> dict[str, Any]:
-    """Everything the console page shows, as plain data."""
+    """Everything the console page shows, as plain data. Episodes of workers silent too long
+    are given back first (idempotent), so the page never shows a dead worker's episode running."""
+    requeue_silent(db, actor="operator console")
     now = utcnow()
     with db.session() as session:
         rounds = list(session.scalars(select(CollectionRound).order_by(CollectionRound.id.desc()).limit(ROUNDS_SHOWN)))
