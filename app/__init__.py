@@ -48,6 +48,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         DATABASE_URL=settings.resolved_database_url(),
         BLOB_DIR=str(settings.resolved_blob_dir()),
         LEASE_SECONDS=settings.lease_seconds,
+        MAX_LIVE_LEASES=settings.max_live_leases,
         QUEUE_ORDER=settings.queue_order,
         GOLD_RATE=settings.gold_rate,
         SESSION_COOKIE_HTTPONLY=True,

@@ -5,7 +5,7 @@ with its session cookie and an ``X-CSRFToken`` header, so people and scripts tak
 path through validation. Every refusal is a 4xx with ``{"error": message}`` (``app.errors``),
 and a refused request writes nothing.
 
-    POST /api/lease       {"view"?}                     -> {"lease": {...} | null, "progress": {...}}
+    POST /api/lease       {"view"?, "idempotency_key"?} -> {"lease": {...} | null, "progress": {...}}
     POST /api/heartbeat   {"token"}                     -> {"expires_at"}
     GET  /api/sample      X-Lease-Token, ?arrays=xyz,rgb -> the sample, its prediction, its questions
     POST /api/submit      {"token", "idempotency_key", "annotation"} -> {"annotation_id", ...}
@@ -90,7 +90,9 @@ def progress_view():
 @bp.post("/lease")
 @role_required(*ANNOTATORS)
 def lease():
-    """The next sample for this annotator in the configured queue order, gold mixed in."""
+    """The next sample for this annotator in the configured queue order, gold mixed in. A
+    retry with the same idempotency key gets the same lease; an annotator holds at most
+    MAX_LIVE_LEASES live leases (their oldest are given back first)."""
     body = request.get_json(silent=True) or {}
     view = str(body["view"]) if isinstance(body, dict) and body.get("view") else None
     if view is not None:
@@ -102,6 +104,8 @@ def lease():
         order=config["QUEUE_ORDER"],
         gold_rate=float(config["GOLD_RATE"]),
         lease_seconds=int(config["LEASE_SECONDS"]),
+        max_live=int(config["MAX_LIVE_LEASES"]),
+        idempotency_key=_text(body, "idempotency_key") if isinstance(body, dict) and "idempotency_key" in body else None,
     )
     if grant is None:
         return jsonify(lease=None, progress=progress(current_user.id))

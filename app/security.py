@@ -33,6 +33,7 @@ from werkzeug.middleware.proxy_fix import ProxyFix
 from app import store_of
 
 from store.db import Database
+from store.leasing import release_all_leases
 from store.models import LoginFailure, User, utcnow
 
 ACCOUNT_FAILURES = 10
@@ -125,10 +126,11 @@ def cookie_session_user(app: Flask) -> Callable[[str], int | None]:
 
 
 def end_sessions(db: Database, user_id: int) -> None:
-    """Logout: every session cookie this user holds, anywhere, stops working, and so do the
-    3D views opened in them."""
+    """Logout: every session cookie this user holds, anywhere, stops working, their leases
+    go back to the queue and their 3D views close."""
     with db.transaction() as transaction:
         transaction.execute(update(User).where(User.id == user_id).values(session_version=User.session_version + 1))
+    release_all_leases(db, user_id)
     viewer = current_app.extensions.get("foldloop.viewer")
     if viewer is not None:
         viewer.close_views(user_id)

@@ -31,6 +31,8 @@ class Settings(BaseSettings):
     # annotation queue: lease length, order ("newest" first so feedback is on the current
     # policy, "uncertain" first, or "random") and the share of gold (exam) samples mixed in
     lease_seconds: int = Field(default=300, gt=0)
+    # live leases one annotator may hold; their oldest are given back when they lease more
+    max_live_leases: int = Field(default=1, ge=1, le=100)
     queue_order: Literal["newest", "uncertain", "random"] = "newest"
     gold_rate: float = Field(default=0.05, ge=0.0, le=1.0)
 

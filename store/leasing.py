@@ -30,8 +30,8 @@ from store import questions
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import LeaseStatus
-from store.errors import InvalidInput, LeaseError, NotFound
-from store.models import Annotation, Lease, Sample, utcnow
+from store.errors import Conflict, InvalidInput, LeaseError, NotFound
+from store.models import Annotation, Lease, Sample, User, utcnow
 from store.payloads import AnnotationPayload, parse_annotation
 from store.samples import load_arrays
 
@@ -133,9 +133,21 @@ def lease_next_sample(
     lease_seconds: int = DEFAULT_LEASE_SECONDS,
     rng: random.Random | None = None,
     now: dt.datetime | None = None,
+    max_live: int | None = None,
+    idempotency_key: str | None = None,
 ) -> LeaseGrant | None:
     """Lease the next sample this annotator may answer, or None when the queue is empty for
-    them. With probability ``gold_rate`` a gold sample they have not answered comes first."""
+    them. With probability ``gold_rate`` a gold sample they have not answered comes first.
+
+    ``max_live`` caps the annotator's live leases: their oldest leases beyond it are given
+    back first, so repeated calls (a reloaded page, a lost reply) never lock up the queue.
+    A request with an ``idempotency_key`` the annotator already used for a live lease gets
+    that lease again, under a new token (the old token's reply may never have arrived, and
+    only its hash is kept); a key of a closed lease is a ``Conflict``."""
+    if max_live is not None and max_live < 1:
+        raise ValueError(f"max_live must be at least 1, got {max_live}")
+    if idempotency_key is not None:
+        _check_key(idempotency_key)
     if not 0.0 <= gold_rate <= 1.0:
         raise ValueError(f"gold_rate must be within [0, 1], got {gold_rate}")
     if lease_seconds <= 0:
@@ -146,6 +158,15 @@ def lease_next_sample(
     for attempt in range(3):
         try:
             with db.transaction() as session:
+                if max_live is not None or idempotency_key is not None:
+                    # one lease request per annotator at a time (SQLite's writes are serial already)
+                    session.execute(select(User.id).where(User.id == user_id).with_for_update())
+                if idempotency_key is not None:
+                    again = _grant_again(session, user_id, idempotency_key, now or utcnow())
+                    if again is not None:
+                        return again
+                if max_live is not None:
+                    _release_oldest(session, user_id, keep=max_live - 1, now=now or utcnow())
                 sample_id = None
                 if want_gold:
                     sample_id = _take_one(session, user_id, gold=True, order=order)
@@ -163,6 +184,7 @@ def lease_next_sample(
                     token_hash=hash_token(token),
                     created_at=granted_at,
                     expires_at=granted_at + dt.timedelta(seconds=lease_seconds),
+                    idempotency_key=idempotency_key,
                 )
                 session.add(lease)
                 session.flush()
@@ -172,6 +194,45 @@ def lease_next_sample(
             # the same annotator raced themselves (two tabs) onto one sample: try again
             log.debug("lease race for user %d, attempt %d", user_id, attempt)
     return None
+
+
+def _grant_again(session: Session, user_id: int, key: str, now: dt.datetime) -> LeaseGrant | None:
+    """The annotator's live lease granted under ``key``, with a fresh token; None if the key is new."""
+    lease = session.scalar(select(Lease).where(Lease.user_id == user_id, Lease.idempotency_key == key))
+    if lease is None:
+        return None
+    if lease.status is not LeaseStatus.live or lease.expires_at <= now:
+        state = lease.status.value if lease.status is not LeaseStatus.live else "expired"
+        raise Conflict(f"lease key {key!r} was used for lease {lease.id}, which is {state}; send a new key")
+    token = secrets.token_urlsafe(32)
+    lease.token_hash = hash_token(token)
+    log.info("lease %d of sample %d granted again to user %d", lease.id, lease.sample_id, user_id)
+    return LeaseGrant(token, lease.id, lease.sample_id, lease.expires_at)
+
+
+def _release_oldest(session: Session, user_id: int, *, keep: int, now: dt.datetime) -> int:
+    """Give back the annotator's live leases beyond their ``keep`` newest; how many."""
+    live = session.execute(
+        select(Lease.id, Lease.sample_id)
+        .where(Lease.user_id == user_id, Lease.status == LeaseStatus.live)
+        .order_by(Lease.created_at.desc(), Lease.id.desc())
+        .with_for_update()
+    ).all()
+    surplus = live[keep:]
+    if surplus:
+        session.execute(
+            update(Lease).where(Lease.id.in_([lease_id for lease_id, _ in surplus]))
+            .values(status=LeaseStatus.released, closed_at=now)
+        )
+        _give_back_room(session, Counter(sample_id for _, sample_id in surplus))
+        log.info("gave back %d live leases of user %d", len(surplus), user_id)
+    return len(surplus)
+
+
+def release_all_leases(db: Database, user_id: int, *, now: dt.datetime | None = None) -> int:
+    """Give back every live lease of this annotator (they logged out); how many."""
+    with db.transaction() as session:
+        return _release_oldest(session, user_id, keep=0, now=now or utcnow())
 
 
 def expire_leases(db: Database, *, now: dt.datetime | None = None) -> int:

@@ -297,6 +297,8 @@ class Lease(Base):
             postgresql_where=text("status = 'live'"),
         ),
         Index("ix_leases_expiry", "status", "expires_at"),
+        # a retried lease request (its reply was lost) finds the lease it was granted
+        Index("uq_leases_user_key", "user_id", "idempotency_key", unique=True),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -307,6 +309,7 @@ class Lease(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[dt.datetime]
     closed_at: Mapped[Optional[dt.datetime]]
+    idempotency_key: Mapped[Optional[str]] = mapped_column(String(128))
 
 
 class Annotation(Base):

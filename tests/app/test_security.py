@@ -17,7 +17,7 @@ from app import create_app
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus, RoundStatus
-from store.models import CollectionRound, Lease, LoginFailure, User
+from store.models import CollectionRound, Lease, LoginFailure, Sample, User
 
 INT32_MAX = 2**31 - 1
 
@@ -410,3 +410,75 @@ def test_the_3d_view_binds_only_its_users_current_session(app, accounts, served_
     assert served_viewer.close_views(accounts.annotators[0].id) == 0  # logout closed them already
     _, fresh = served_viewer.open_view(accounts.annotators[0].id)
     assert not _handshake(served_viewer, caplog, fresh, owner_cookie)  # the copied cookie died at logout
+
+
+# --- (5) leases: a cap per annotator, idempotent lease requests, release at logout ----------
+
+
+def _lease(client: FlaskClient, headers: dict[str, str], **body) -> dict:
+    response = client.post("/api/lease", json=body, headers=headers)
+    assert response.status_code == 200, response.get_json()
+    return response.get_json()["lease"]
+
+
+def _user_live_leases(db: Database, user_id: int) -> int:
+    with db.session() as session:
+        return session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live,
+                                                                 Lease.user_id == user_id))
+
+
+def test_one_annotator_holds_one_live_lease_by_default(any_app, any_db, tmp_path):
+    """Before: one token held 25 live leases from 25 calls, locking the queue."""
+    from factories import make_accounts
+    from store.blobs import LocalBlobStore
+
+    accounts = make_accounts(any_db)
+    make_samples(any_db, LocalBlobStore(tmp_path / "blobs"), 6, points=300)
+    _, token = create_token(any_db, "annotator0", "script")
+    headers = {"Authorization": f"Bearer {token}"}
+    client = any_app.test_client()
+    grants = [_lease(client, headers) for _ in range(6)]
+    assert _user_live_leases(any_db, accounts.annotators[0].id) == 1
+    assert client.post("/api/heartbeat", json={"token": grants[-1]["token"]}, headers=headers).status_code == 200
+    assert client.post("/api/heartbeat", json={"token": grants[0]["token"]}, headers=headers).status_code == 409
+
+
+def test_the_live_lease_cap_is_a_setting(db, accounts, blobs, tmp_path, monkeypatch):
+    monkeypatch.setenv("FOLDLOOP_MAX_LIVE_LEASES", "3")
+    served = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path / "blobs"),
+                         "SECRET_KEY": "test-secret", "WTF_CSRF_ENABLED": False})
+    make_samples(db, blobs, 5, points=300)
+    _, token = create_token(db, "annotator0", "script")
+    for _ in range(5):
+        _lease(served.test_client(), {"Authorization": f"Bearer {token}"})
+    assert _user_live_leases(db, accounts.annotators[0].id) == 3
+
+
+def test_a_retried_lease_request_gets_the_same_lease(app, db, accounts, blobs):
+    """Before: /api/lease had no idempotency key, so a lease whose reply was lost stayed live."""
+    make_samples(db, blobs, 3, points=300)
+    _, token = create_token(db, "annotator0", "script")
+    headers = {"Authorization": f"Bearer {token}"}
+    client = app.test_client()
+    lost = _lease(client, headers, idempotency_key="page-1")
+    again = _lease(client, headers, idempotency_key="page-1")
+    assert (again["lease_id"], again["sample_id"]) == (lost["lease_id"], lost["sample_id"])
+    assert _user_live_leases(db, accounts.annotators[0].id) == 1
+    # the reply that came through is the one that works
+    assert client.post("/api/heartbeat", json={"token": again["token"]}, headers=headers).status_code == 200
+    assert client.post("/api/skip", json={"token": again["token"]}, headers=headers).status_code == 200
+    reused = client.post("/api/lease", json={"idempotency_key": "page-1"}, headers=headers)
+    assert reused.status_code == 409 and "released" in reused.get_json()["error"]
+
+
+def test_logout_gives_the_users_leases_back(app, db, accounts, blobs):
+    """Before: logging out left the lease live for the whole lease time."""
+    make_samples(db, blobs, 2, points=300)
+    client = app.test_client()
+    client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    _lease(client, {})
+    assert _user_live_leases(db, accounts.annotators[0].id) == 1
+    client.post("/auth/logout")
+    assert _user_live_leases(db, accounts.annotators[0].id) == 0
+    with db.session() as session:
+        assert session.scalar(select(func.sum(Sample.leases_live))) == 0
