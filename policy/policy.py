@@ -84,8 +84,11 @@ class Policy:
 
 
 def _nearest(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(Q, 3), (N, 3) -> (Q,) index of the nearest point to each query (Euclidean)."""
-    return np.argmin(((queries[:, None, :] - points[None, :, :]) ** 2).sum(axis=-1), axis=1)
+    """(Q, 3), (N, 3) -> (Q,) index of the nearest point to each query (Euclidean).
+
+    Summed coordinate by coordinate: numpy's reduction over a last axis of 3 took ~3 ms here."""
+    squared = sum((queries[:, None, c] - points[None, :, c]) ** 2 for c in range(points.shape[1]))  # (Q, N)
+    return np.argmin(squared, axis=1)
 
 
 def _mask_diagonal(m: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 Each test names the deliberate breakage of the code it was seen to catch (issue 12, item 6)."""
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -16,15 +17,27 @@ from policy.types import POINT_ACTIONS, Observation
 from policy.ufonet import PairScorer, UFONet
 
 
-class Fixed(nn.Module):
-    """A stub head: returns ``values`` (P,) for every batch row, whatever the embedding."""
+class Stub(nn.Module):
+    """A stand-in head: records each input and answers ``answer(input)``."""
 
-    def __init__(self, values: list[float]) -> None:
+    def __init__(self, answer: Callable[[torch.Tensor], torch.Tensor]) -> None:
         super().__init__()
-        self.values = torch.tensor(values)
+        self.answer = answer
+        self.seen: list[torch.Tensor] = []
 
-    def forward(self, e: torch.Tensor) -> torch.Tensor:  # (2B, P, E) -> (2B, P, 1)
-        return self.values.expand(*e.shape[:-1])[..., None]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.seen.append(x)
+        return self.answer(x)
+
+
+def per_pair(values: list[float]) -> Stub:
+    """A score head answering ``values`` (P,) for every row, whatever the embedding (2B, P, E)."""
+    return Stub(lambda e: torch.tensor(values).expand(*e.shape[:-1])[..., None])
+
+
+def returns(value: np.ndarray) -> Stub:
+    """A head answering ``value`` (as float32, batch of one) whatever its input."""
+    return Stub(lambda x: torch.tensor(value[None], dtype=torch.float32))
 
 
 def scorer_inputs(b: int = 1, n: int = 40, seed: int = 0):
@@ -37,7 +50,7 @@ def scorer_inputs(b: int = 1, n: int = 40, seed: int = 0):
 def test_a_pair_good_on_canonicalisation_beats_one_good_on_alignment():
     """R_CA = 0.7 R_C + 0.3 R_A. Caught: R_C / R_A heads swapped; the weight back at 0.7 on R_A."""
     scorer = PairScorer(TINY)
-    scorer.r_c, scorer.r_a = Fixed([1.0, 0.0]), Fixed([0.0, 1.0])
+    scorer.r_c, scorer.r_a = per_pair([1.0, 0.0]), per_pair([0.0, 1.0])
     dense, nocs, xyz = scorer_inputs()
     pairs = xyz[:, :4].reshape(1, 2, 2, 3)  # two pairs of cloud points
     s = scorer(dense, nocs, xyz, pairs)
@@ -46,32 +59,6 @@ def test_a_pair_good_on_canonicalisation_beats_one_good_on_alignment():
     assert torch.allclose(s[keys.R_CA], torch.tensor([[0.7, 0.3]]))
     assert s[keys.R_CA][0, 0] > s[keys.R_CA][0, 1]
     assert torch.equal(s[keys.ALIGNMENT_WEIGHT], torch.full((1, 2), TINY.alignment_weight))
-
-
-class Returns(nn.Module):
-    """A stub head that returns ``value`` whatever its input, and records the input."""
-
-    def __init__(self, value: torch.Tensor) -> None:
-        super().__init__()
-        self.value = value
-        self.seen: list[torch.Tensor] = []
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        self.seen.append(x)
-        return self.value
-
-
-class Recording(nn.Module):
-    """Passes through ``inner``, recording the input."""
-
-    def __init__(self, inner: nn.Module) -> None:
-        super().__init__()
-        self.inner = inner
-        self.seen: list[torch.Tensor] = []
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        self.seen.append(x)
-        return self.inner(x)
 
 
 def softmax_over_points(logits: np.ndarray) -> np.ndarray:
@@ -88,7 +75,7 @@ def test_fling_candidates_are_offset_votes_in_nocs_mapped_by_exp_minus_50_d():
     nocs, xyz = rng.random((n, 3)), rng.random((n, 3)) * 0.5
     raw = rng.normal(0, 2, (n, 5 * k))
     model = UFONet(TINY)
-    model.fling_head = Returns(torch.tensor(raw[None], dtype=torch.float32))
+    model.fling_head = returns(raw)
     dense = torch.zeros(1, n, TINY.dense_channels[-1])
     out = model._fling(dense, torch.tensor(nocs[None], dtype=torch.float32), torch.tensor(xyz[None], dtype=torch.float32))
     att, offsets = softmax_over_points(raw[:, :k]), raw[:, k:4 * k].reshape(n, k, 3)
@@ -110,7 +97,7 @@ def test_action_points_are_attention_weighted_offsets_from_the_cloud():
     xyz = rng.random((n, 3)) * 0.5
     raw = rng.normal(0, 2, (n, 4 * count))
     model = UFONet(TINY)
-    model.points_head = Returns(torch.tensor(raw[None], dtype=torch.float32))
+    model.points_head = returns(raw)
     got = model._action_points(torch.zeros(1, n, TINY.dense_channels[-1]), torch.tensor(xyz[None], dtype=torch.float32))
     att, offsets = softmax_over_points(raw[:, :count]), raw[:, count:].reshape(n, count, 3)
     want = np.stack([(att[:, i, None] * (xyz + offsets[:, i])).sum(0) for i in range(count)])
@@ -124,7 +111,7 @@ def test_pair_embedding_reads_features_and_nocs_interpolated_at_each_end_in_both
     dense, nocs, xyz = scorer_inputs(n=12, seed=3)
     scorer = PairScorer(TINY)
     embed = scorer.embed
-    scorer.embed = Recording(embed)
+    scorer.embed = Stub(embed)
     pairs = torch.stack([xyz[:, 0] + 0.01, xyz[:, 5]], dim=1)[:, None]  # (1, 1, 2, 3): one pair
     s = scorer(dense, nocs, xyz, pairs)
     seen = scorer.embed.seen[0]  # (2B, P, 2 (F + 6))
