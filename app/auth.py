@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from urllib.parse import urlparse
 
 from flask import Blueprint, Flask, Response, abort, flash, g, jsonify, redirect, render_template, request, url_for
+from flask import session as cookie_session
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import CSRFProtect
@@ -172,6 +173,8 @@ def init_app(app: Flask) -> None:
             return
         if token_user() is not None:
             return
+        if request.headers.get("Authorization", "").startswith("Bearer ") and "_user_id" not in cookie_session:
+            return  # a script with a bad token and no cookie session: nothing to forge; role_required says 401
         csrf.protect()
 
     @app.route("/")
