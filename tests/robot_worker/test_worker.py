@@ -96,43 +96,37 @@ def test_an_expert_round_logs_demonstrations_in_the_stores_point_order(db, blobs
     assert blobs.get_array(samples[0].blobs["sim_state"]).shape[1] == 3 and vertex.dtype == np.int32
 
 
-def test_a_checkpoint_published_mid_round_is_used_from_the_next_episode(db, blobs):
-    garment = sim_garment(db)
+def _two_episodes_publishing(db, blobs, publish):
+    """Run a 2-episode round from a fresh tiny checkpoint; ``publish()`` runs once, during the
+    first episode. Returns the worker, the round's episodes and the first checkpoint's version."""
     first = publish_tiny(db, blobs)
-    collection_round = start(db, garment, episodes=2)
-    published = []
-
-    def publish_during_first_episode(rig, n):
-        if not published:
-            published.append(publish_tiny(db, blobs, seed=1))
-
+    collection_round = start(db, sim_garment(db), episodes=2)
     rigs = [MockRig(seed=0), MockRig(seed=1)]
-    rigs[0].on_execute = publish_during_first_episode
-    _mock_worker(db, blobs, rigs).run()
-    one, two = _episodes(db, collection_round.id)
+    rigs[0].on_execute = lambda rig, n: publish() if n == 1 else None
+    worker = _mock_worker(db, blobs, rigs)
+    worker.run()
+    return worker, _episodes(db, collection_round.id), first
+
+
+def test_a_checkpoint_published_mid_round_is_used_from_the_next_episode(db, blobs):
+    published = []
+    publish = lambda: published.append(publish_tiny(db, blobs, seed=1))  # noqa: E731
+    _, (one, two), first = _two_episodes_publishing(db, blobs, publish)
     assert (one.checkpoint_version, two.checkpoint_version) == (first, published[0])
     assert {s.checkpoint_version for s in _samples(db, one.id)} == {first}
     assert {s.checkpoint_version for s in _samples(db, two.id)} == {published[0]}
 
 
 def test_a_checkpoint_that_fails_to_load_leaves_the_previous_one_in_use(db, blobs):
-    garment = sim_garment(db)
-    good = publish_tiny(db, blobs)
-    collection_round = start(db, garment, episodes=2)
     broken = []
 
-    def publish_broken(rig, n):
-        if not broken:
-            data = b"FOLDLOOP-UFONET\n" + b"\x00" * 40  # right magic, no usable header
-            broken.append(add_checkpoint(db, blobs, data, category=GarmentCategory.long_sleeve,
-                                         config_name="tiny").version)
-            publish_checkpoint(db, broken[0], actor="test")
+    def publish_broken():
+        data = b"FOLDLOOP-UFONET\n" + b"\x00" * 40  # right magic, no usable header
+        broken.append(add_checkpoint(db, blobs, data, category=GarmentCategory.long_sleeve, config_name="tiny").version)
+        publish_checkpoint(db, broken[0], actor="test")
 
-    rigs = [MockRig(seed=0), MockRig(seed=1)]
-    rigs[0].on_execute = publish_broken
-    worker = _mock_worker(db, blobs, rigs)
-    worker.run()
-    assert [e.checkpoint_version for e in _episodes(db, collection_round.id)] == [good, good]
+    worker, episodes, good = _two_episodes_publishing(db, blobs, publish_broken)
+    assert [e.checkpoint_version for e in episodes] == [good, good]
     assert f"checkpoint v{broken[0]} failed to load" in worker.checkpoints.problem
     with db.session() as session:
         assert f"still using v{good}" in session.get(WorkerHeartbeat, "w1").message

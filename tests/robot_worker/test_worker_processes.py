@@ -73,13 +73,19 @@ def test_worker_processes_share_a_round(any_db, blobs, tmp_path):
                 Sample.episode_id == episode.id, Sample.checkpoint_version != version)) == 0
 
 
-def test_a_killed_workers_episode_is_given_back_and_finished_by_another(db, blobs, tmp_path):
+def _worker_mid_episode(db, blobs, tmp_path: Path, name: str):
+    """(worker process, round, its episode id, recordings) once the worker has logged a step."""
     replay = _recordings(tmp_path, frames=8)
     publish_tiny(db, blobs)
     collection_round = start(db, make_garment(db), episodes=1, backend=Backend.replay)
     (episode_id,) = [e.id for e in _episodes(db, collection_round.id)]
-    doomed = _worker(db, tmp_path, replay, "doomed", "--max-steps", "8")
+    worker = _worker(db, tmp_path, replay, name, "--max-steps", "8")
     _wait_for(lambda: _count_samples(db, episode_id) >= 1, timeout=120)
+    return worker, collection_round, episode_id, replay
+
+
+def test_a_killed_workers_episode_is_given_back_and_finished_by_another(db, blobs, tmp_path):
+    doomed, collection_round, episode_id, replay = _worker_mid_episode(db, blobs, tmp_path, "doomed")
     doomed.send_signal(signal.SIGKILL)
     doomed.wait(timeout=10)
     kept = _count_samples(db, episode_id)
@@ -95,12 +101,7 @@ def test_a_killed_workers_episode_is_given_back_and_finished_by_another(db, blob
 
 
 def test_sigterm_finishes_the_step_in_flight_and_gives_the_episode_back(db, blobs, tmp_path):
-    replay = _recordings(tmp_path, frames=8)
-    publish_tiny(db, blobs)
-    collection_round = start(db, make_garment(db), episodes=1, backend=Backend.replay)
-    (episode_id,) = [e.id for e in _episodes(db, collection_round.id)]
-    worker = _worker(db, tmp_path, replay, "polite", "--max-steps", "8")
-    _wait_for(lambda: _count_samples(db, episode_id) >= 1, timeout=120)
+    worker, collection_round, _, _ = _worker_mid_episode(db, blobs, tmp_path, "polite")
     worker.send_signal(signal.SIGTERM)
     log = worker.communicate(timeout=60)[0]
     assert worker.returncode == 0 and "got SIGTERM: finishing the step in flight" in log, log
