@@ -31,7 +31,8 @@ from sqlalchemy import func, select
 from app import database, store_of
 from app.auth import role_required
 from store import leasing
-from store.enums import AnnotationAction
+from policy.types import POINT_ACTIONS, Prediction
+from store.enums import ActionType, AnnotationAction
 from store.errors import InvalidInput, NotFound
 from store.leasing import annotation_by_key, backlog, lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
@@ -148,20 +149,24 @@ def _wire(array: np.ndarray, dtype: np.dtype) -> dict[str, Any]:
     return {"dtype": dtype.str, "shape": list(data.shape), "base64": base64.b64encode(data.tobytes()).decode()}
 
 
+def prediction_of(sample: Sample) -> Prediction | None:
+    """The sample's prediction as the policy wrote it; None for a step no model predicted."""
+    return None if sample.prediction is None else Prediction.from_dict(sample.prediction)
+
+
 def suggested_points(sample: Sample) -> dict[str, list[list[float]]]:
     """Per action type, the points the "accept the model's points" key fills in: the model's
-    best fling pair and its fold pick/place points (left pick, right pick, left place, right
-    place), and the executed points for the executed action type when the model has none."""
-    prediction = sample.prediction or {}
+    best fling pair and the pick/place points of every other action with points (left pick,
+    right pick, left place, right place; none from a model older than that action's head),
+    and the executed points for the executed action type when the model has none."""
+    prediction = prediction_of(sample)
     suggestions: dict[str, list[list[float]]] = {}
-    candidates = prediction.get("candidates_xyz") or []
-    best = prediction.get("best_pair")
-    if best is not None and len(candidates) > max(best):
-        suggestions["fling"] = [list(candidates[best[0]]), list(candidates[best[1]])]
-    for fold in ("fold1", "fold2"):
-        pick, place = prediction.get(f"{fold}_pick"), prediction.get(f"{fold}_place")
-        if pick and place:
-            suggestions[fold] = [list(point) for point in [*pick, *place]]
+    if prediction is not None:
+        suggestions[ActionType.fling.value] = prediction.best_pair_xyz.tolist()
+        for action in POINT_ACTIONS:
+            points = np.concatenate(prediction.pick_place(action))  # (4, 3) world
+            if np.isfinite(points).all():
+                suggestions[action.value] = points.tolist()
     executed = sample.action_type.value if sample.action_type is not None else None
     if executed is not None and executed not in suggestions and sample.action_points:
         if len(sample.action_points) == POINT_COUNTS[AnnotationAction(executed)]:
@@ -249,8 +254,9 @@ def _show_in_view(view_id: str, token: str) -> None:
         row = session.get(Sample, lease.sample_id)
     assert row is not None
     arrays = load_arrays(blobs, row, ["xyz", "rgb"])
-    candidates = np.asarray((row.prediction or {}).get("candidates_xyz") or np.zeros((0, 3)), np.float32)
-    viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates.reshape(-1, 3))
+    prediction = prediction_of(row)
+    candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
+    viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
 
 
 @bp.get("/view/<view_id>")

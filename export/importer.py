@@ -7,41 +7,30 @@ they had), rows through the ORM in one transaction, so a failure on the way roll
 
 Rounds, episodes, samples and annotations are new rows with this store's ids; garments are
 matched by name and users by username (a missing user is created inactive, with an unusable
-random password, so the import grants nobody a login). An export imports once: its id is
+random password, by ``store.accounts``, so the import grants nobody a login). Rows are built from
+the records the reader validated (``export.records``), field by field as the records name them. An export imports once: its id is
 recorded in the audit log and a second import of it is refused.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import logging
-import secrets
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
-from werkzeug.security import generate_password_hash
 
 from export.mcap_reader import ExportedSample, iter_samples, read_info
-from store import audit
+from export.records import EpisodeRecord, GarmentRecord, RoundRecord, row_values
+from store import accounts, audit
 from store.blobs import BlobStore
 from store.db import Database
-from store.enums import (
-    ActionType,
-    AnnotationAction,
-    Backend,
-    EpisodeStatus,
-    GarmentCategory,
-    Role,
-    RoundStatus,
-    Split,
-)
 from store.errors import Conflict
 from store.models import Annotation, AuditEvent, CollectionRound, Episode, Garment, Sample, User
+from store.payloads import Point
 
 log = logging.getLogger(__name__)
 
@@ -68,132 +57,87 @@ class _Ids:
     annotations: int = 0
 
 
-def _time(value: str | None) -> dt.datetime | None:
-    return None if value is None else dt.datetime.fromisoformat(value)
-
-
 def _user_id(session: Session, ids: _Ids, username: str) -> int:
     if username not in ids.users:
         user = session.scalar(select(User).where(User.username == username))
         if user is None:
-            user = User(username=username, role=Role.annotator, active=False,
-                        password_hash=generate_password_hash(secrets.token_urlsafe(32)))
-            session.add(user)
-            session.flush()
+            user = accounts.add_placeholder_user(session, username, actor="import")
             log.info("import created inactive user %s (%d)", username, user.id)
         ids.users[username] = user.id
     return ids.users[username]
 
 
-def _garment_id(session: Session, ids: _Ids, record: dict[str, Any]) -> int:
-    name = record["name"]
-    if name not in ids.garments:
-        garment = session.scalar(select(Garment).where(Garment.name == name))
+def _garment_id(session: Session, ids: _Ids, record: GarmentRecord) -> int:
+    if record.name not in ids.garments:
+        garment = session.scalar(select(Garment).where(Garment.name == record.name))
         if garment is None:
-            garment = Garment(
-                name=name, category=GarmentCategory(record["category"]), split=Split(record["split"]),
-                width_m=record["width_m"], length_m=record["length_m"], material=record["material"],
-                template_params=record["template_params"],
-            )
+            garment = Garment(**row_values(record, Garment))
             session.add(garment)
             session.flush()
-        elif garment.category.value != record["category"]:
-            raise Conflict(f"garment {name} is {garment.category.value} here but {record['category']} in the export")
-        ids.garments[name] = garment.id
-    return ids.garments[name]
+        elif garment.category is not record.category:
+            raise Conflict(f"garment {record.name} is {garment.category.value} here but {record.category.value} in the export")
+        ids.garments[record.name] = garment.id
+    return ids.garments[record.name]
 
 
-def _round_id(session: Session, ids: _Ids, record: dict[str, Any]) -> int:
-    if record["round_id"] not in ids.rounds:
-        garment_ids = [_garment_id(session, ids, garment) for garment in record["garments"]]
-        collection_round = CollectionRound(
-            name=record["name"],
-            category=GarmentCategory(record["category"]),
-            target_episodes=record["target_episodes"],
-            pinned_checkpoint_version=record["pinned_checkpoint_version"],
-            exploration_rate=record["exploration_rate"],
-            backend=Backend(record["backend"]),
-            status=RoundStatus(record["status"]),
-            created_by_id=None if record["created_by"] is None else _user_id(session, ids, record["created_by"]),
-            created_at=_time(record["created_at"]),
-            started_at=_time(record["started_at"]),
-            finished_at=_time(record["finished_at"]),
+def _round_id(session: Session, ids: _Ids, record: RoundRecord) -> int:
+    if record.round_id not in ids.rounds:
+        garment_ids = [_garment_id(session, ids, garment) for garment in record.garments]
+        collection_round = CollectionRound(**row_values(
+            record, CollectionRound,
+            created_by_id=None if record.created_by is None else _user_id(session, ids, record.created_by),
             garments=[session.get(Garment, garment_id) for garment_id in garment_ids],
-        )
+        ))
         session.add(collection_round)
         session.flush()
-        ids.rounds[record["round_id"]] = collection_round.id
-    return ids.rounds[record["round_id"]]
+        ids.rounds[record.round_id] = collection_round.id
+    return ids.rounds[record.round_id]
 
 
-def _episode_id(session: Session, ids: _Ids, record: dict[str, Any]) -> int:
-    if record["episode_id"] not in ids.episodes:
-        episode = Episode(
-            round_id=_round_id(session, ids, record["round"]),
-            index=record["index"],
-            garment_id=_garment_id(session, ids, record["garment"]),
-            worker_id=record["worker_id"],
-            checkpoint_version=record["checkpoint_version"],
-            init_recipe=record["init_recipe"],
-            seed=record["seed"],
-            status=EpisodeStatus(record["status"]),
-            success=record["success"],
-            final_coverage=record["final_coverage"],
-            final_iou=record["final_iou"],
-            steps=record["steps"],
-            created_at=_time(record["created_at"]),
-            claimed_at=_time(record["claimed_at"]),
-            finished_at=_time(record["finished_at"]),
-        )
+def _episode_id(session: Session, ids: _Ids, record: EpisodeRecord) -> int:
+    if record.episode_id not in ids.episodes:
+        episode = Episode(**row_values(
+            record, Episode,
+            round_id=_round_id(session, ids, record.round), garment_id=_garment_id(session, ids, record.garment),
+        ))
         session.add(episode)
         session.flush()
-        ids.episodes[record["episode_id"]] = episode.id
-    return ids.episodes[record["episode_id"]]
+        ids.episodes[record.episode_id] = episode.id
+    return ids.episodes[record.episode_id]
+
+
+def _points(points: list[Point] | None) -> list[list[float]] | None:
+    """Points as the store's JSON columns keep them (lists, not tuples)."""
+    return None if points is None else [list(point) for point in points]
 
 
 def _import_sample(session: Session, blobs: BlobStore, ids: _Ids, exported: ExportedSample) -> None:
     record = exported.record
-    sample = Sample(
+    sample = Sample(**row_values(
+        record, Sample,
         episode_id=_episode_id(session, ids, exported.episode),
-        step=record["step"],
-        created_at=_time(record["created_at"]),
-        blobs={name: blobs.put_array(exported.arrays[name]) for name in record["arrays"]},
-        camera=record["camera"],
+        blobs={name: blobs.put_array(exported.arrays[name]) for name in record.arrays},
         prediction=exported.prediction,
-        checkpoint_version=record["checkpoint_version"],
-        action_type=None if record["action_type"] is None else ActionType(record["action_type"]),
-        action_points=record["action_points"],
-        exploratory=record["exploratory"],
-        fallback=record["fallback"],
-        metrics_before=record["metrics_before"],
-        metrics_after=record["metrics_after"],
-        uncertainty=record["uncertainty"],
-        annotations_needed=record["annotations_needed"],
-        annotations_done=record["annotations_done"],
-        is_gold=record["is_gold"],
-    )
+        action_points=_points(record.action_points),
+        gold_annotation_id=None,
+    ))
     session.add(sample)
     session.flush()
     annotation_ids: dict[int, int] = {}  # the reader checked references stay inside the sample
     for answer in exported.annotations:
-        annotation = Annotation(
+        annotation = Annotation(**row_values(
+            answer, Annotation,
             sample_id=sample.id,
-            user_id=_user_id(session, ids, answer["annotator"]),
-            action=AnnotationAction(answer["action"]),
-            invalid_reason=answer["invalid_reason"],
-            action_points=answer["action_points"],
-            comparisons=answer["comparisons"],
-            best_vs_all=answer["best_vs_all"],
-            seconds_spent=answer["seconds_spent"],
-            idempotency_key=answer["idempotency_key"],
-            supersedes_id=None if answer["supersedes_id"] is None else annotation_ids[answer["supersedes_id"]],
-            created_at=_time(answer["created_at"]),
-        )
+            user_id=_user_id(session, ids, answer.annotator),
+            action_points=_points(answer.action_points),
+            comparisons=[comparison.model_dump(mode="json") for comparison in answer.comparisons],
+            supersedes_id=None if answer.supersedes_id is None else annotation_ids[answer.supersedes_id],
+        ))
         session.add(annotation)
         session.flush()
-        annotation_ids[answer["annotation_id"]] = annotation.id
-    if record["gold_annotation_id"] is not None:
-        sample.gold_annotation_id = annotation_ids[record["gold_annotation_id"]]
+        annotation_ids[answer.annotation_id] = annotation.id
+    if record.gold_annotation_id is not None:
+        sample.gold_annotation_id = annotation_ids[record.gold_annotation_id]
         session.flush()
     ids.annotations += len(exported.annotations)
 

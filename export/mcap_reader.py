@@ -10,7 +10,6 @@ held them; anything malformed on the way raises ``InvalidExport`` too.
 
 from __future__ import annotations
 
-import datetime as dt
 import io
 import json
 import struct
@@ -19,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jsonschema
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -32,13 +30,15 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
+from pydantic import ValidationError
+from zstandard import ZstdError
 
 from export import foxglove
+from export.records import JSON_RECORDS, AnnotationRecord, EpisodeRecord, Record, SampleRecord
 from export.schemas import (
     ANNOTATION_TOPIC,
     DEPTH_RAW_TOPIC,
     EPISODE_TOPIC,
-    JSON_TOPICS,
     MASK_TOPIC,
     METADATA_NAME,
     POINTS_TOPIC,
@@ -49,14 +49,15 @@ from export.schemas import (
     SCHEMA_VERSION,
 )
 from store.errors import InvalidInput
-from store.payloads import parse_annotation
+from store.questions import FlingChoices, check_candidate_indices
 
 _PROTOBUF_CLASSES = {
     cls.DESCRIPTOR.full_name: cls
     for cls in (PointCloud, CompressedImage, RawImage, CameraCalibration, FrameTransform, SceneUpdate)
 }
-# what can go wrong inside the mcap library on a damaged file
-_DAMAGE = (McapError, struct.error, EOFError, OSError, ValueError, KeyError, IndexError)
+# what can go wrong inside the mcap library on a damaged file (a damaged chunk fails in its
+# decompressor: zstandard raises ZstdError, lz4 a RuntimeError)
+_DAMAGE = (McapError, struct.error, EOFError, OSError, ValueError, KeyError, IndexError, ZstdError, RuntimeError)
 
 
 class InvalidExport(InvalidInput):
@@ -83,36 +84,21 @@ class ExportInfo:
 @dataclass
 class ExportedSample:
     """One sample as the export holds it. ``record`` is the ``/sample`` message (row fields,
-    ids of the exporting store), ``episode`` the ``/episode`` message of its episode, and
-    ``annotations`` every annotation of the sample, oldest first."""
+    ids of the exporting store), ``episode`` the ``/episode`` message of its episode,
+    ``prediction`` the policy's ``Prediction.to_dict()`` and ``annotations`` every annotation of
+    the sample, oldest first."""
 
-    record: dict[str, Any]
-    episode: dict[str, Any]
+    record: SampleRecord
+    episode: EpisodeRecord
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     prediction: dict[str, Any] | None = None
-    annotations: list[dict[str, Any]] = field(default_factory=list)
+    annotations: list[AnnotationRecord] = field(default_factory=list)
 
     @property
-    def current_annotations(self) -> list[dict[str, Any]]:
+    def current_annotations(self) -> list[AnnotationRecord]:
         """The annotations no later edit supersedes: the answers that count for training."""
-        superseded = {annotation["supersedes_id"] for annotation in self.annotations}
-        return [annotation for annotation in self.annotations if annotation["annotation_id"] not in superseded]
-
-
-def _is_aware_time(value: object) -> bool:
-    if not isinstance(value, str):
-        return True  # the type keyword reports non-strings
-    try:
-        return dt.datetime.fromisoformat(value).tzinfo is not None
-    except ValueError:
-        return False
-
-
-_FORMATS = jsonschema.FormatChecker(formats=())
-_FORMATS.checks("date-time")(_is_aware_time)
-_VALIDATORS = {
-    topic: jsonschema.Draft202012Validator(schema, format_checker=_FORMATS) for topic, schema in JSON_TOPICS.items()
-}
+        superseded = {annotation.supersedes_id for annotation in self.annotations}
+        return [annotation for annotation in self.annotations if annotation.annotation_id not in superseded]
 
 
 def read_info(path: str | Path) -> ExportInfo:
@@ -159,16 +145,18 @@ def read_info(path: str | Path) -> ExportInfo:
     )
 
 
-def _decode_json(topic: str, message: Message) -> dict[str, Any]:
+def _decode_json(topic: str, message: Message) -> Record:
+    """The topic's record, validated by its model (the one its channel's schema came from)."""
     try:
-        record = json.loads(message.data)
+        data = json.loads(message.data)
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise InvalidExport(f"a {topic} message is not JSON") from None
-    error = jsonschema.exceptions.best_match(_VALIDATORS[topic].iter_errors(record))
-    if error is not None:
-        where = "/".join(str(part) for part in error.absolute_path) or "message"
-        raise InvalidExport(f"a {topic} message does not match its schema at {where}: {error.message}")
-    return record
+    try:
+        return JSON_RECORDS[topic].model_validate(data)
+    except ValidationError as error:
+        first = error.errors()[0]
+        where = "/".join(str(part) for part in first["loc"]) or "message"
+        raise InvalidExport(f"a {topic} message does not match its schema at {where}: {first['msg']}") from None
 
 
 def _decode_protobuf(topic: str, schema: Schema | None, message: Message) -> Any:
@@ -186,15 +174,15 @@ class _Assembler:
     checks the sample is whole before it is handed on."""
 
     def __init__(self) -> None:
-        self.episode: dict[str, Any] | None = None
+        self.episode: EpisodeRecord | None = None
         self.current: ExportedSample | None = None
         self.stamp = 0
         self.attachments: dict[str, Attachment] = {}
 
-    def start(self, record: dict[str, Any], stamp: int) -> ExportedSample | None:
+    def start(self, record: SampleRecord, stamp: int) -> ExportedSample | None:
         done = self.finish()
-        if self.episode is None or self.episode["episode_id"] != record["episode_id"]:
-            raise InvalidExport(f"sample {record['sample_id']} comes without its /episode message")
+        if self.episode is None or self.episode.episode_id != record.episode_id:
+            raise InvalidExport(f"sample {record.sample_id} comes without its /episode message")
         self.current, self.stamp = ExportedSample(record=record, episode=self.episode), stamp
         return done
 
@@ -203,7 +191,7 @@ class _Assembler:
         if sample is None:
             raise InvalidExport(f"a {topic} message comes before any /sample message")
         if stamp != self.stamp:
-            raise InvalidExport(f"a {topic} message of sample {sample.record['sample_id']} is not at the sample's time")
+            raise InvalidExport(f"a {topic} message of sample {sample.record.sample_id} is not at the sample's time")
         if topic == POINTS_TOPIC:
             sample.arrays.update(foxglove.read_point_cloud(decoded))
         elif topic == RGB_RAW_TOPIC:
@@ -213,31 +201,31 @@ class _Assembler:
         elif topic == MASK_TOPIC:
             sample.arrays["mask"] = foxglove.read_mask(decoded)
         elif topic == PREDICTION_TOPIC:
-            sample.prediction = decoded["prediction"]
+            sample.prediction = decoded.prediction
         elif topic == ANNOTATION_TOPIC:
-            sample.annotations = decoded["annotations"]
+            sample.annotations = decoded.annotations
 
     def finish(self) -> ExportedSample | None:
         """The sample collected so far, checked, or None when there is none."""
         sample, self.current = self.current, None
         if sample is None:
             return None
-        sample_id = sample.record["sample_id"]
-        for name, entry in sample.record["arrays"].items():
-            if "attachment" in entry:
-                attachment = self.attachments.pop(entry["attachment"], None)
+        sample_id = sample.record.sample_id
+        for name, entry in sample.record.arrays.items():
+            if entry.attachment is not None:
+                attachment = self.attachments.pop(entry.attachment, None)
                 if attachment is None:
-                    raise InvalidExport(f"sample {sample_id}'s array {name} is missing (no attachment {entry['attachment']})")
+                    raise InvalidExport(f"sample {sample_id}'s array {name} is missing (no attachment {entry.attachment})")
                 sample.arrays[name] = np.load(io.BytesIO(attachment.data), allow_pickle=False)
             array = sample.arrays.get(name)
             if array is None:
-                raise InvalidExport(f"sample {sample_id}'s array {name} is missing from {entry.get('topic')}")
-            if array.dtype.str != entry["dtype"] or list(array.shape) != entry["shape"]:
+                raise InvalidExport(f"sample {sample_id}'s array {name} is missing from {entry.topic}")
+            if array.dtype.str != entry.dtype or list(array.shape) != entry.shape:
                 raise InvalidExport(
                     f"sample {sample_id}'s array {name} is {array.dtype.str} {list(array.shape)}, "
-                    f"the export says {entry['dtype']} {entry['shape']}"
+                    f"the export says {entry.dtype} {entry.shape}"
                 )
-        unlisted = set(sample.arrays) - set(sample.record["arrays"])
+        unlisted = set(sample.arrays) - set(sample.record.arrays)
         if unlisted:
             raise InvalidExport(f"sample {sample_id} carries arrays its /sample message does not list: {', '.join(sorted(unlisted))}")
         _check_annotations(sample)
@@ -245,22 +233,23 @@ class _Assembler:
 
 
 def _check_annotations(sample: ExportedSample) -> None:
-    """Each annotation is one the store would accept for this sample, and its references
+    """Each annotation is one the store would accept for this sample (its record model holds
+    it to ``store.payloads``; the candidates it names are the sample's), and its references
     (the edit it supersedes, the sample's gold answer) point inside the sample."""
     seen: set[int] = set()
-    candidates = len((sample.prediction or {}).get("candidates_xyz") or [])
+    choices = FlingChoices.of(sample.prediction)
+    candidates = 0 if choices is None else len(choices.candidates)
     for annotation in sample.annotations:
-        answer = parse_annotation({key: annotation[key] for key in (
-            "action", "action_points", "invalid_reason", "comparisons", "best_vs_all", "seconds_spent")})
-        if answer.max_candidate_index() >= candidates:
-            raise InvalidExport(f"annotation {annotation['annotation_id']} names candidate {answer.max_candidate_index()} "
-                                f"but its sample has {candidates}")
-        if annotation["supersedes_id"] is not None and annotation["supersedes_id"] not in seen:
-            raise InvalidExport(f"annotation {annotation['annotation_id']} supersedes one its sample does not have")
-        seen.add(annotation["annotation_id"])
-    gold = sample.record["gold_annotation_id"]
+        try:
+            check_candidate_indices(annotation, candidates)
+        except InvalidInput as error:
+            raise InvalidExport(f"annotation {annotation.annotation_id}: {error}") from None
+        if annotation.supersedes_id is not None and annotation.supersedes_id not in seen:
+            raise InvalidExport(f"annotation {annotation.annotation_id} supersedes one its sample does not have")
+        seen.add(annotation.annotation_id)
+    gold = sample.record.gold_annotation_id
     if gold is not None and gold not in seen:
-        raise InvalidExport(f"sample {sample.record['sample_id']}'s gold annotation {gold} is not among its annotations")
+        raise InvalidExport(f"sample {sample.record.sample_id}'s gold annotation {gold} is not among its annotations")
 
 
 def _samples(stream: io.BufferedReader) -> Iterator[ExportedSample]:
@@ -279,7 +268,7 @@ def _samples(stream: io.BufferedReader) -> Iterator[ExportedSample]:
             if channel is None:
                 raise InvalidExport(f"a message names channel {record.channel_id}, which the file never declares")
             topic = channel.topic
-            if topic in JSON_TOPICS:
+            if topic in JSON_RECORDS:
                 decoded = _decode_json(topic, record)
             elif topic in PROTOBUF_TOPICS:
                 decoded = _decode_protobuf(topic, schemas.get(channel.schema_id), record)

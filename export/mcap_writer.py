@@ -26,8 +26,18 @@ from mcap_protobuf.schema import register_schema
 from sqlalchemy import Select, exists, func, select
 from sqlalchemy.orm import Session
 
-import foldloop
 from export import foxglove
+from export.records import (
+    JSON_RECORDS,
+    AnnotationRecord,
+    AnnotationsRecord,
+    ArrayEntry,
+    EpisodeRecord,
+    PredictionRecord,
+    Record,
+    SampleRecord,
+    schema_bytes,
+)
 from export.schemas import (
     ANNOTATION_POINTS_TOPIC,
     ANNOTATION_TOPIC,
@@ -38,7 +48,6 @@ from export.schemas import (
     DEPTH_RAW_TOPIC,
     EPISODE_TOPIC,
     EXECUTED_TOPIC,
-    JSON_TOPICS,
     MASK_TOPIC,
     METADATA_NAME,
     POINTS_TOPIC,
@@ -50,12 +59,14 @@ from export.schemas import (
     SCHEMA_VERSION,
     TF_TOPIC,
 )
+from policy.types import Prediction
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import GarmentCategory
 from store.errors import InvalidInput
-from store.models import Annotation, CollectionRound, Episode, Garment, Sample, User
+from store.models import Annotation, CollectionRound, Episode, Sample, User
 from store.samples import load_arrays
+from store.version import __version__
 
 Compression = Literal["zstd", "lz4", "none"]
 COMPRESSIONS: dict[str, CompressionType] = {
@@ -135,10 +146,6 @@ def nanoseconds(moment: dt.datetime) -> int:
     return (moment - EPOCH) // dt.timedelta(microseconds=1) * 1000
 
 
-def _iso(moment: dt.datetime | None) -> str | None:
-    return None if moment is None else moment.isoformat()
-
-
 class _Sink:
     """The byte stream the MCAP writer writes to: it keeps what was written until ``take``
     hands it on, and counts the position the writer asks for with ``tell``."""
@@ -171,7 +178,7 @@ class _TopicWriter:
         if compression not in COMPRESSIONS:
             raise InvalidInput(f"unknown compression {compression!r}; choose one of {', '.join(COMPRESSIONS)}")
         self.mcap = Writer(sink, chunk_size=CHUNK_SIZE, compression=COMPRESSIONS[compression])
-        self.mcap.start(profile="", library=f"foldloop/{foldloop.__version__} {LIBRARY_IDENTIFIER}")
+        self.mcap.start(profile="", library=f"foldloop/{__version__} {LIBRARY_IDENTIFIER}")
         self._channels: dict[str, int] = {}
 
     def _channel(self, topic: str, register: Callable[[], int], encoding: str) -> int:
@@ -185,109 +192,21 @@ class _TopicWriter:
         channel = self._channel(topic, lambda: register_schema(self.mcap, type(message)), "protobuf")
         self.mcap.add_message(channel, log_time=stamp_ns, publish_time=stamp_ns, data=message.SerializeToString())
 
-    def json(self, topic: str, record: dict[str, Any], stamp_ns: int, *, what: str) -> None:
-        schema = JSON_TOPICS[topic]
+    def json(self, topic: str, record: Record, stamp_ns: int, *, what: str) -> None:
+        record_class = JSON_RECORDS[topic]
+        if type(record) is not record_class:
+            raise TypeError(f"{topic} carries {record_class.__name__}, not {type(record).__name__}")
+        title = record_class.model_json_schema()["title"]
         channel = self._channel(
             topic,
-            lambda: self.mcap.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()),
+            lambda: self.mcap.register_schema(name=title, encoding="jsonschema", data=schema_bytes(record_class)),
             "json",
         )
         try:
-            data = json.dumps(record, allow_nan=False, separators=(",", ":")).encode()
+            data = json.dumps(record.model_dump(mode="json"), allow_nan=False, separators=(",", ":")).encode()
         except ValueError:
             raise InvalidInput(f"{what} holds a NaN or infinite number, which JSON cannot carry") from None
         self.mcap.add_message(channel, log_time=stamp_ns, publish_time=stamp_ns, data=data)
-
-
-# ---------------------------------------------------------------- rows to JSON records
-
-
-def _garment_record(garment: Garment) -> dict[str, Any]:
-    return {
-        "name": garment.name,
-        "category": garment.category.value,
-        "split": garment.split.value,
-        "width_m": garment.width_m,
-        "length_m": garment.length_m,
-        "material": garment.material,
-        "template_params": garment.template_params,
-    }
-
-
-def _episode_record(session: Session, episode: Episode) -> dict[str, Any]:
-    collection_round = episode.round
-    creator = None if collection_round.created_by_id is None else session.get(User, collection_round.created_by_id)
-    return {
-        "episode_id": episode.id,
-        "round": {
-            "round_id": collection_round.id,
-            "name": collection_round.name,
-            "category": collection_round.category.value,
-            "target_episodes": collection_round.target_episodes,
-            "pinned_checkpoint_version": collection_round.pinned_checkpoint_version,
-            "exploration_rate": collection_round.exploration_rate,
-            "backend": collection_round.backend.value,
-            "status": collection_round.status.value,
-            "created_by": None if creator is None else creator.username,
-            "created_at": _iso(collection_round.created_at),
-            "started_at": _iso(collection_round.started_at),
-            "finished_at": _iso(collection_round.finished_at),
-            "garments": [_garment_record(garment) for garment in collection_round.garments],
-        },
-        "index": episode.index,
-        "garment": _garment_record(episode.garment),
-        "worker_id": episode.worker_id,
-        "checkpoint_version": episode.checkpoint_version,
-        "init_recipe": episode.init_recipe,
-        "seed": episode.seed,
-        "status": episode.status.value,
-        "success": episode.success,
-        "final_coverage": episode.final_coverage,
-        "final_iou": episode.final_iou,
-        "steps": episode.steps,
-        "created_at": _iso(episode.created_at),
-        "claimed_at": _iso(episode.claimed_at),
-        "finished_at": _iso(episode.finished_at),
-    }
-
-
-def _sample_record(sample: Sample, arrays: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    return {
-        "sample_id": sample.id,
-        "episode_id": sample.episode_id,
-        "step": sample.step,
-        "created_at": _iso(sample.created_at),
-        "camera": sample.camera,
-        "checkpoint_version": sample.checkpoint_version,
-        "action_type": None if sample.action_type is None else sample.action_type.value,
-        "action_points": sample.action_points,
-        "exploratory": sample.exploratory,
-        "fallback": sample.fallback,
-        "metrics_before": sample.metrics_before,
-        "metrics_after": sample.metrics_after,
-        "uncertainty": sample.uncertainty,
-        "annotations_needed": sample.annotations_needed,
-        "annotations_done": sample.annotations_done,
-        "is_gold": sample.is_gold,
-        "gold_annotation_id": sample.gold_annotation_id,
-        "arrays": arrays,
-    }
-
-
-def _annotation_record(annotation: Annotation) -> dict[str, Any]:
-    return {
-        "annotation_id": annotation.id,
-        "annotator": annotation.user.username,
-        "action": annotation.action.value,
-        "action_points": annotation.action_points,
-        "invalid_reason": annotation.invalid_reason,
-        "comparisons": annotation.comparisons,
-        "best_vs_all": annotation.best_vs_all,
-        "seconds_spent": annotation.seconds_spent,
-        "idempotency_key": annotation.idempotency_key,
-        "supersedes_id": annotation.supersedes_id,
-        "created_at": _iso(annotation.created_at),
-    }
 
 
 # ---------------------------------------------------------------- arrays
@@ -353,20 +272,25 @@ def _action_entity(entity_id: str, points: Sequence[Sequence[float]] | None, pre
     return [foxglove.labelled_points(entity_id, xyz, labels, color, stamp_ns, lines=lines)]
 
 
-def _candidate_entities(prediction: dict[str, Any] | None, stamp_ns: int) -> list:
-    """The K fling candidates as labelled spheres and the chosen pair as a line."""
+def _prediction(sample: Sample) -> Prediction | None:
+    """The sample's prediction, read as the policy wrote it; a sample whose stored prediction
+    is not one is refused (the importer would refuse the file)."""
+    if sample.prediction is None:
+        return None
     try:
-        candidates = np.asarray((prediction or {}).get("candidates_xyz") or [], dtype=float)  # (K, 3) world
-    except (TypeError, ValueError):
+        return Prediction.from_dict(sample.prediction)
+    except (InvalidInput, TypeError, ValueError) as error:
+        raise InvalidInput(f"sample {sample.id}'s prediction is not a policy Prediction: {error}") from None
+
+
+def _candidate_entities(prediction: Prediction | None, stamp_ns: int) -> list:
+    """The K fling candidates as labelled spheres and the chosen pair as a line."""
+    if prediction is None or len(prediction.candidates_xyz) == 0:
         return []
-    if candidates.ndim != 2 or candidates.shape[1] != 3 or len(candidates) == 0:
-        return []
-    best = (prediction or {}).get("best_pair")
-    lines = []
-    if isinstance(best, list) and len(best) == 2 and all(isinstance(i, int) and 0 <= i < len(candidates) for i in best):
-        lines = [(best[0], best[1])]
+    candidates = prediction.candidates_xyz.astype(float)  # (K, 3) world
     labels = [f"c{k}" for k in range(len(candidates))]
-    return [foxglove.labelled_points("candidates", candidates, labels, CANDIDATE_COLOR, stamp_ns, lines=lines)]
+    return [foxglove.labelled_points("candidates", candidates, labels, CANDIDATE_COLOR, stamp_ns,
+                                     lines=[prediction.best_pair])]
 
 
 # ---------------------------------------------------------------- one sample
@@ -375,21 +299,20 @@ def _candidate_entities(prediction: dict[str, Any] | None, stamp_ns: int) -> lis
 def _write_sample(writer: _TopicWriter, blobs: BlobStore, sample: Sample, annotations: list[Annotation]) -> None:
     stamp = nanoseconds(sample.created_at)
     arrays = load_arrays(blobs, sample)
-    carriers: dict[str, dict[str, Any]] = {}
+    carriers: dict[str, ArrayEntry] = {}
     for name, array in arrays.items():
         topic = _lossless_topic(name, array, arrays)
-        carriers[name] = {"dtype": array.dtype.str, "shape": list(array.shape)}
-        if topic is not None:
-            carriers[name]["topic"] = topic
-            continue
-        carriers[name]["attachment"] = attachment_name(sample.id, name)
-        writer.mcap.add_attachment(stamp, stamp, carriers[name]["attachment"], "application/x-npy", _npy_bytes(array))
+        attachment = None if topic is not None else attachment_name(sample.id, name)
+        carriers[name] = ArrayEntry(dtype=array.dtype.str, shape=list(array.shape), topic=topic, attachment=attachment)
+        if attachment is not None:
+            writer.mcap.add_attachment(stamp, stamp, attachment, "application/x-npy", _npy_bytes(array))
 
     def on_topic(name: str) -> bool:
-        return carriers.get(name, {}).get("topic") is not None
+        return name in carriers and carriers[name].topic is not None
 
     what = f"sample {sample.id}"
-    writer.json(SAMPLE_TOPIC, _sample_record(sample, carriers), stamp, what=what)
+    prediction = _prediction(sample)
+    writer.json(SAMPLE_TOPIC, SampleRecord.of(sample, carriers), stamp, what=what)
     camera = _camera_matrices(sample.camera)
     if camera is not None:
         intrinsics, extrinsics, width, height = camera
@@ -406,19 +329,17 @@ def _write_sample(writer: _TopicWriter, blobs: BlobStore, sample: Sample, annota
         writer.protobuf(DEPTH_RAW_TOPIC, foxglove.raw_image(arrays["depth"], "32FC1", stamp), stamp)
     if on_topic("mask"):
         writer.protobuf(MASK_TOPIC, foxglove.mask_image(arrays["mask"], stamp), stamp)
-    if sample.prediction is not None:
-        record = {"sample_id": sample.id, "checkpoint_version": sample.checkpoint_version, "prediction": sample.prediction}
+    if prediction is not None:
+        record = PredictionRecord(sample_id=sample.id, checkpoint_version=sample.checkpoint_version,
+                                  prediction=prediction.to_dict())
         writer.json(PREDICTION_TOPIC, record, stamp, what=f"{what}'s prediction")
-    writer.protobuf(CANDIDATES_TOPIC, foxglove.scene_update(_candidate_entities(sample.prediction, stamp), stamp), stamp)
+    writer.protobuf(CANDIDATES_TOPIC, foxglove.scene_update(_candidate_entities(prediction, stamp), stamp), stamp)
     action = "" if sample.action_type is None else f"{sample.action_type.value} "
     executed = _action_entity("executed", sample.action_points, action, EXECUTED_COLOR, stamp)
     writer.protobuf(EXECUTED_TOPIC, foxglove.scene_update(executed, stamp), stamp)
     if annotations:
-        record = {
-            "sample_id": sample.id,
-            "checkpoint_version": sample.checkpoint_version,
-            "annotations": [_annotation_record(annotation) for annotation in annotations],
-        }
+        record = AnnotationsRecord(sample_id=sample.id, checkpoint_version=sample.checkpoint_version,
+                                   annotations=[AnnotationRecord.of(annotation) for annotation in annotations])
         writer.json(ANNOTATION_TOPIC, record, stamp, what=f"{what}'s annotations")
     drawn = [
         entity
@@ -429,6 +350,13 @@ def _write_sample(writer: _TopicWriter, blobs: BlobStore, sample: Sample, annota
         )
     ]
     writer.protobuf(ANNOTATION_POINTS_TOPIC, foxglove.scene_update(drawn, stamp), stamp)
+
+
+def _creator(session: Session, collection_round: CollectionRound) -> str | None:
+    """The username of who started the round, if a user did."""
+    if collection_round.created_by_id is None:
+        return None
+    return session.get(User, collection_round.created_by_id).username
 
 
 def _annotations_by_sample(session: Session, sample_ids: list[int]) -> dict[int, list[Annotation]]:
@@ -458,7 +386,7 @@ def iter_export(
         METADATA_NAME,
         {
             "schema_version": str(SCHEMA_VERSION),
-            "foldloop_version": foldloop.__version__,
+            "foldloop_version": __version__,
             "export_id": uuid.uuid4().hex,
             "exported_at": dt.datetime.now(dt.timezone.utc).isoformat(),
             "filters": json.dumps(filters.describe()),
@@ -475,8 +403,8 @@ def iter_export(
             for sample in batch:
                 if sample.episode_id != last_episode:
                     episode = sample.episode
-                    writer.json(EPISODE_TOPIC, _episode_record(session, episode), nanoseconds(sample.created_at),
-                                what=f"episode {episode.id}")
+                    writer.json(EPISODE_TOPIC, EpisodeRecord.of(episode, _creator(session, episode.round)),
+                                nanoseconds(sample.created_at), what=f"episode {episode.id}")
                     last_episode = sample.episode_id
                 _write_sample(writer, blobs, sample, annotations.get(sample.id, []))
                 if on_sample is not None:

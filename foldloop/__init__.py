@@ -1,8 +1,5 @@
 """FoldLoop: human-in-the-loop annotation and online learning for robotic garment folding."""
 
-from importlib.metadata import PackageNotFoundError, version
+from store.version import __version__
 
-try:
-    __version__ = version("foldloop")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+source"
+__all__ = ["__version__"]

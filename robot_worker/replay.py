@@ -157,7 +157,7 @@ def _mcap_recordings(path: Path) -> list[list[Recorded]]:
 
     episodes: dict[int, list[tuple[int, Recorded]]] = {}
     for sample in iter_samples(path):
-        record, arrays, camera = sample.record, sample.arrays, sample.record.get("camera") or {}
+        record, arrays, camera = sample.record, sample.arrays, sample.record.camera or {}
         if not {"xyz", "image", "depth", "mask"} <= set(arrays) or "intrinsics" not in camera:
             continue  # a sample without a whole observation cannot be replayed
         n = len(arrays["xyz"])
@@ -168,7 +168,7 @@ def _mcap_recordings(path: Path) -> list[list[Recorded]]:
             points_nocs=arrays.get("nocs"), points_vertex=arrays.get("vertex"),
             intrinsics=np.asarray(camera["intrinsics"], float), extrinsics=np.asarray(camera["extrinsics"], float),
         )
-        recorded = Recorded(frame, RecordedMetrics.from_dict(record["metrics_before"]),
-                            RecordedMetrics.from_dict(record["metrics_after"]))
-        episodes.setdefault(record["episode_id"], []).append((record["step"], recorded))
+        recorded = Recorded(frame, RecordedMetrics.from_dict(record.metrics_before),
+                            RecordedMetrics.from_dict(record.metrics_after))
+        episodes.setdefault(record.episode_id, []).append((record.step, recorded))
     return [[recorded for _, recorded in sorted(steps, key=lambda s: s[0])] for _, steps in sorted(episodes.items())]

@@ -11,6 +11,7 @@ import secrets
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 from werkzeug.security import check_password_hash, generate_password_hash
 
 from store import audit
@@ -47,6 +48,20 @@ def create_user(db: Database, username: str, password: str, role: Role | str, *,
             audit.record(session, actor, "user.create", "user", user.id, role=user.role.value)
     except IntegrityError:
         raise Conflict(f"user {username!r} already exists") from None
+    return user
+
+
+def add_placeholder_user(session: Session, username: str, *, actor: str) -> User:
+    """An inactive annotator with an unusable random password, for answers that name a user
+    this store does not have (an import): the row keeps who answered and grants nobody a login.
+    Added to ``session``, the caller's transaction."""
+    if not _USERNAME.match(username):
+        raise InvalidInput(f"{username!r} is not a username: 2-64 letters, digits, '.', '_' or '-'")
+    user = User(username=username, role=Role.annotator, active=False)
+    user.set_password(secrets.token_urlsafe(32))
+    session.add(user)
+    session.flush()
+    audit.record(session, actor, "user.create", "user", user.id, role=user.role.value, active=False)
     return user
 
 

@@ -15,10 +15,10 @@ from sqlalchemy import select, update
 
 from store.blobs import LocalBlobStore
 from store.db import Database
-from store.enums import ActionType, GarmentCategory
+from store.enums import ActionType, GarmentCategory, RoundPolicy
 from store.leasing import amend_annotation, lease_next_sample, submit_annotation
 from store.migrate import upgrade
-from store.models import Annotation, Sample
+from store.models import Annotation, CollectionRound, Sample
 from store.samples import SampleFields, log_sample
 
 POINTS = 2_000
@@ -47,6 +47,9 @@ def fling_answer(prediction: dict, label: str = "first_better") -> dict:
             {"first": {"xyz": [xyz[0], xyz[1]], "candidates": [0, 1]},
              "second": {"xyz": [xyz[2], xyz[3]], "candidates": [2, 3]},
              "label": label, "shown_first": "second"},
+            {"first": {"xyz": [xyz[0], xyz[2]], "candidates": [0, 2]},
+             "second": {"xyz": [xyz[4], xyz[5]], "candidates": [4, 5]},
+             "label": "cant_tell"},
         ],
         "best_vs_all": True,  # the store adds the comparisons it stands for
         "seconds_spent": 12.5,
@@ -95,6 +98,9 @@ def exportable(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Exportable]
     with db.session() as session:
         prediction = session.get(Sample, sample_a).prediction
     amend_annotation(db, blobs, annotation_a, first.id, fling_answer(prediction, "equal"), "a-2")
+    with db.transaction() as session:  # the short-sleeve round is an expert round: its policy travels too
+        session.execute(update(CollectionRound).where(CollectionRound.category == GarmentCategory.short_sleeve)
+                        .values(policy=RoundPolicy.expert))
     with db.transaction() as session:  # sample b becomes a gold sample whose answer is b's annotation
         gold_answer = session.scalar(select(Annotation.id).where(Annotation.sample_id == sample_b))
         session.execute(update(Sample).where(Sample.id == sample_b).values(is_gold=True, gold_annotation_id=gold_answer))

@@ -3,18 +3,23 @@ an unknown schema version, damaged inside, or contradicting the target store."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import jsonschema
 import pytest
+from factories import make_samples
+from mcap.reader import make_reader
 from mcap.writer import Writer
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 
 from export import mcap_writer
 from export.importer import import_mcap
 from export.mcap_reader import InvalidExport, iter_samples
 from export.mcap_writer import ExportFilters, write_export
+from export.records import JSON_RECORDS, schema_bytes
 from store.enums import GarmentCategory, Split
-from store.errors import Conflict
+from store.errors import Conflict, InvalidInput
 from store.models import AuditEvent, CollectionRound, Garment, Sample, User
 
 
@@ -72,7 +77,7 @@ def test_an_unknown_schema_version_is_refused(exportable, empty_store, tmp_path,
     path = tmp_path / "future.mcap"
     with path.open("wb") as stream:
         write_export(exportable.db, exportable.blobs, stream, ExportFilters())
-    refused(empty_store, path, "schema version 99; this FoldLoop reads version 1")
+    refused(empty_store, path, "schema version 99; this FoldLoop reads version 2")
 
 
 def test_damage_inside_a_chunk_is_refused_before_anything_is_written(good_export, empty_store, tmp_path):
@@ -106,3 +111,75 @@ def test_the_reader_reports_the_file_it_refuses(good_export, tmp_path):
     path.write_bytes(good_export[: len(good_export) // 3])
     with pytest.raises(InvalidExport, match=str(path)):
         list(iter_samples(path))
+
+
+def rewritten(good_export: bytes, path: Path, topic: str, change) -> Path:
+    """A copy of the good export with ``change(record)`` applied to the first ``topic`` message
+    (a JSON record, edited in place), everything else as it was, in file order."""
+    source = path.with_suffix(".source.mcap")
+    source.write_bytes(good_export)
+    changed = False
+    with source.open("rb") as stream, path.open("wb") as out:
+        reader = make_reader(stream)
+        writer = Writer(out)
+        writer.start()
+        for metadata in reader.iter_metadata():
+            writer.add_metadata(metadata.name, metadata.metadata)
+        for attachment in reader.iter_attachments():
+            writer.add_attachment(attachment.create_time, attachment.log_time, attachment.name,
+                                  attachment.media_type, attachment.data)
+        schemas, channels = {}, {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+            data = message.data
+            if channel.topic == topic and not changed:
+                record = json.loads(data)
+                change(record)
+                data, changed = json.dumps(record).encode(), True
+            writer.add_message(channels[channel.id], message.log_time, data, message.publish_time)
+        writer.finish()
+    assert changed
+    return path
+
+
+def _annotation_names_candidate_99(record):
+    record["annotations"][0]["comparisons"][0]["second"]["candidates"] = [2, 99]
+
+
+@pytest.mark.parametrize(("topic", "change", "message"), [
+    ("/sample", lambda r: r.update(colour="red"), "/sample message does not match its schema at colour: Extra inputs"),
+    ("/episode", lambda r: r["round"].update(policy="oracle"), "/episode message does not match its schema at round/policy"),
+    ("/sample", lambda r: r.update(created_at="2026-01-01T00:00:00"), "at created_at: Input should have timezone info"),
+    ("/annotation", _annotation_names_candidate_99, "names candidate 99 but this sample has 8"),
+])
+def test_a_record_its_model_refuses_is_refused(good_export, empty_store, tmp_path, topic, change, message):
+    """The importer validates each message with the record model the writer built it from."""
+    refused(empty_store, rewritten(good_export, tmp_path / "edited.mcap", topic, change), message)
+
+
+def test_each_json_channel_schema_is_its_records_and_every_message_matches_it(good_export, tmp_path):
+    """The schema Foxglove reads is the model's model_json_schema(), and what the writer
+    serialises validates against it (checked by an independent JSON Schema validator)."""
+    path = tmp_path / "good.mcap"
+    path.write_bytes(good_export)
+    seen = set()
+    with path.open("rb") as stream:
+        for schema, channel, message in make_reader(stream).iter_messages(topics=list(JSON_RECORDS)):
+            record_class = JSON_RECORDS[channel.topic]
+            assert (schema.encoding, schema.data) == ("jsonschema", schema_bytes(record_class))
+            assert schema.name == record_class.model_json_schema()["title"]
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            seen.add(channel.topic)
+    assert seen == set(JSON_RECORDS)
+
+
+def test_the_writer_refuses_a_stored_prediction_that_is_not_the_policys(db, blobs, tmp_path):
+    (sample,) = make_samples(db, blobs, 1, points=200)
+    with db.transaction() as session:
+        session.execute(update(Sample).where(Sample.id == sample.id).values(prediction={"candidates_xyz": []}))
+    with pytest.raises(InvalidInput, match=f"sample {sample.id}'s prediction is not a policy Prediction: "
+                                           "not a Prediction dict: missing"), (tmp_path / "x.mcap").open("wb") as out:
+        write_export(db, blobs, out, ExportFilters())

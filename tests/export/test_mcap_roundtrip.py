@@ -208,8 +208,9 @@ def test_import_into_an_empty_store_rebuilds_it_exactly(exportable, empty_store,
         source_episodes = list(session.scalars(select(Episode).order_by(Episode.id)))
     assert sorted(users) == ["annotator0", "annotator1"] and not any(u.active for u in users.values())
     assert authenticate(target_db, "annotator0", "correct-horse-battery") is None
-    assert [(r.name, r.category, r.status, r.started_at) for r in rounds] == \
-        [(r.name, r.category, r.status, r.started_at) for r in source_rounds]
+    assert [(r.name, r.category, r.policy, r.status, r.started_at) for r in rounds] == \
+        [(r.name, r.category, r.policy, r.status, r.started_at) for r in source_rounds]
+    assert [r.policy.value for r in rounds] == ["checkpoint", "expert"]
     assert [(e.index, e.seed, e.status, e.worker_id, e.init_recipe) for e in episodes] == \
         [(e.index, e.seed, e.status, e.worker_id, e.init_recipe) for e in source_episodes]
     assert garments == ["ls-train-000", "ss-train-000"] and round_garments == [["ls-train-000"], ["ss-train-000"]]
@@ -232,17 +233,17 @@ def test_dataset_yields_exact_arrays_predictions_and_annotations(exportable, tmp
     assert len(dataset) == 6
     seen = []
     for item in dataset:
-        sample = samples[item.record["sample_id"]]
+        sample = samples[item.record.sample_id]
         stored = load_arrays(exportable.blobs, sample)
         assert item.arrays.keys() == stored.keys()
         assert all(item.arrays[n].dtype == a.dtype and np.array_equal(item.arrays[n], a) for n, a in stored.items())
         assert item.prediction == sample.prediction
         current = [a for a in annotations if a.sample_id == sample.id and not any(b.supersedes_id == a.id for b in annotations)]
-        assert [a["annotation_id"] for a in item.current_annotations] == [a.id for a in current]
+        assert [a.annotation_id for a in item.current_annotations] == [a.id for a in current]
         seen.append(sample.id)
     assert sorted(seen) == sorted(exportable.all_ids)
     annotated = McapDataset(path, annotated_only=True)
-    assert len(annotated) == 2 and sorted(s.record["sample_id"] for s in annotated) == exportable.annotated_ids
+    assert len(annotated) == 2 and sorted(s.record.sample_id for s in annotated) == exportable.annotated_ids
     assert read_info(path).sample_count == 6
 
 
