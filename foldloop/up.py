@@ -24,6 +24,7 @@ import secrets
 import shutil
 import signal
 import shlex
+import socket
 import subprocess
 import sys
 import threading
@@ -43,11 +44,23 @@ ANNOTATOR_USER = "sim-annotator"
 
 @dataclass(frozen=True)
 class Child:
-    """A command to keep running: its name (the log prefix), argv and extra environment."""
+    """A command to keep running: its name (the log prefix), argv, extra environment, and the
+    (host, port) that must accept connections before it starts (a client of the web app waits
+    for it, as a person would, instead of crashing through its restarts while it starts)."""
 
     name: str
     argv: Sequence[str]
     env: dict[str, str] = field(default_factory=dict)
+    wait_for: tuple[str, int] | None = None
+
+    def ready(self) -> bool:
+        if self.wait_for is None:
+            return True
+        try:
+            with socket.create_connection(self.wait_for, timeout=0.5):
+                return True
+        except OSError:
+            return False
 
 
 @dataclass
@@ -56,7 +69,7 @@ class _Running:
     process: subprocess.Popen[bytes] | None = None
     started: float = 0.0
     restarts: int = 0  # consecutive restarts after crashes
-    restart_at: float | None = None  # when a crashed child is due to start again
+    start_at: float | None = 0.0  # when the child is due to start (again); None: not to be started
     tail: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=TAIL_LINES))
     reader: threading.Thread | None = None
 
@@ -66,7 +79,7 @@ class Supervisor:
     them all when ``stop()`` is called (from a signal handler or another thread)."""
 
     def __init__(self, children: Sequence[Child], *, max_restarts: int = 3, backoff: float = 1.0,
-                 grace: float = 10.0, out: IO[str] | None = None) -> None:
+                 grace: float = 20.0, out: IO[str] | None = None) -> None:
         names = [child.name for child in children]
         if len(set(names)) != len(names):
             raise ValueError(f"child names must differ: {names}")
@@ -82,9 +95,14 @@ class Supervisor:
 
     # ---- output ----------------------------------------------------------------------------
     def say(self, name: str, line: str) -> None:
+        """One prefixed line; when the output is gone (a closed pipe) lines are dropped, so
+        stopping the children never fails for want of somewhere to say so."""
         with self._lock:
-            self.out.write(f"{name:<{self.width}} | {line}\n")
-            self.out.flush()
+            try:
+                self.out.write(f"{name:<{self.width}} | {line}\n")
+                self.out.flush()
+            except (OSError, ValueError):
+                pass
 
     def _pump(self, entry: _Running, stream: IO[bytes]) -> None:
         for raw in stream:
@@ -100,7 +118,7 @@ class Supervisor:
             list(entry.child.argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True,
         )
-        entry.started, entry.restart_at = time.monotonic(), None
+        entry.started, entry.start_at = time.monotonic(), None
         assert entry.process.stdout is not None
         entry.reader = threading.Thread(target=self._pump, args=(entry, entry.process.stdout), daemon=True,
                                         name=f"output-{entry.child.name}")
@@ -125,23 +143,22 @@ class Supervisor:
             return
         delay = self.backoff * 2 ** entry.restarts
         entry.restarts += 1
-        entry.restart_at = time.monotonic() + delay
+        entry.start_at = time.monotonic() + delay
         self.say("up", f"{entry.child.name} exited with code {code}; restart {entry.restarts}/{self.max_restarts} "
                        f"in {delay:.1f} s")
 
     def run(self, poll: float = 0.2) -> int:
         """Run until stopped or until no child is left; 1 when any child was given up on."""
-        for entry in self.running:
-            self._start(entry)
         try:
             while not self._stopping.is_set():
                 now = time.monotonic()
                 for entry in self.running:
                     if entry.process is not None and (code := entry.process.poll()) is not None:
                         self._exited(entry, code)
-                    elif entry.process is None and entry.restart_at is not None and now >= entry.restart_at:
+                    elif entry.process is None and entry.start_at is not None and now >= entry.start_at \
+                            and entry.child.ready():
                         self._start(entry)
-                if all(entry.process is None and entry.restart_at is None for entry in self.running):
+                if all(entry.process is None and entry.start_at is None for entry in self.running):
                     break
                 self._stopping.wait(poll)
         finally:
@@ -212,7 +229,7 @@ def children(config: UpConfig, annotator_token: str | None = None) -> list[Child
     if annotator_token is not None:
         url = f"http://{config.host}:{config.port}"
         listed.append(Child("annotator", [*foldloop, "annotate-sim", "--url", url, *config.annotator_args],
-                            env={"FOLDLOOP_API_TOKEN": annotator_token}))
+                            env={"FOLDLOOP_API_TOKEN": annotator_token}, wait_for=(config.host, config.port)))
     return listed
 
 

@@ -105,3 +105,41 @@ def test_the_system_is_the_same_commands_a_lab_runs_with_the_token_kept_out_of_a
     assert [child.name for child in children(UpConfig(workers=0))] == ["web", "learner"]
     extra = children(UpConfig(worker_args=["--max-steps", "3"], learner_args=["--min-new", "2"]))
     assert extra[1].argv[-2:] == ["--max-steps", "3"] and extra[2].argv[-2:] == ["--min-new", "2"]
+
+
+def test_a_client_child_starts_only_once_its_server_accepts_connections() -> None:
+    import socket
+    import threading
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    out = io.StringIO()
+    supervisor = Supervisor([Child("client", python("print('connected')"), wait_for=("127.0.0.1", port))], out=out)
+    runner = threading.Thread(target=supervisor.run)
+    runner.start()
+    time.sleep(1.0)
+    assert "started client" not in out.getvalue()  # nothing listens yet: not started, not a crash
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", port))
+        server.listen()
+        runner.join(timeout=30)
+    assert "client | connected" in out.getvalue() and supervisor.gave_up == []
+
+
+def test_children_are_stopped_even_when_the_output_is_gone() -> None:
+    import threading
+
+    out = io.StringIO()
+    supervisor = Supervisor([Child("sleeper", python("import time; time.sleep(120)"))], out=out, grace=1.0)
+    runner = threading.Thread(target=supervisor.run)
+    runner.start()
+    deadline = time.monotonic() + 30
+    while supervisor.running[0].process is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process = supervisor.running[0].process
+    assert process is not None
+    out.close()  # as when the terminal or the pipe reading ``foldloop up`` goes away
+    supervisor.stop()
+    runner.join(timeout=30)
+    assert not runner.is_alive() and process.poll() is not None
