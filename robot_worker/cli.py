@@ -32,9 +32,11 @@ from store.enums import Backend
               help="Simulated cloth grid step in metres (coarser is faster; default each garment's ~2 cm).")
 @click.option("--image-scale", type=click.FloatRange(0.1, 1.0), default=1.0, show_default=True,
               help="Simulated camera resolution relative to 640 x 480.")
+@click.option("--threads", "torch_threads", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Torch threads for predict (one measured as fast as two for the tiny model on a busy 2-core machine).")
 def worker(backend: str, round_id: int | None, worker_id: str, once: bool, replay_source: Path | None,
            max_steps: int, poll_seconds: float, heartbeat_seconds: float, silent_seconds: float,
-           sim_spacing: float | None, image_scale: float) -> None:
+           sim_spacing: float | None, image_scale: float, torch_threads: int) -> None:
     """Claim episodes of running rounds, run them and log every step; Ctrl-C or SIGTERM finishes
     the step in flight, gives the episode back and exits."""
     from robot_worker.episode import EpisodeConfig
@@ -46,6 +48,6 @@ def worker(backend: str, round_id: int | None, worker_id: str, once: bool, repla
         backend=Backend(backend), worker_id=worker_id, round_id=round_id, once=once, poll_seconds=poll_seconds,
         heartbeat_seconds=heartbeat_seconds, silent_seconds=silent_seconds,
         episode=EpisodeConfig(max_steps=max_steps, max_unfold_steps=min(8, max(1, max_steps - 2))), sim_spacing=sim_spacing,
-        image_scale=image_scale, replay_source=replay_source,
+        image_scale=image_scale, replay_source=replay_source, torch_threads=torch_threads,
     )
     Worker(open_database(), open_blob_store(), config).run(handle_signals=True)

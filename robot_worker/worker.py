@@ -163,6 +163,10 @@ class Worker:
         import torch
 
         torch.set_num_threads(self.config.torch_threads)
+        if self.config.backend is Backend.replay:
+            from robot_worker.replay import load_recordings
+
+            load_recordings(Path(self.config.replay_source))  # a bad recording fails here, before any claim
         if handle_signals:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(signum, self._on_signal)
@@ -256,7 +260,7 @@ class Worker:
         try:
             rig = self.make_rig(claimed)
             rig.reset(claimed.recipe or None)
-        except (Refused, ValueError) as error:  # a garment or recording this backend cannot use
+        except (FoldLoopError, ValueError) as error:  # a garment or recording this backend cannot use
             log.error("episode %d cannot run: %s", claimed.episode_id, error)
             finish_episode(self.db, claimed.episode_id, self.config.worker_id, status=EpisodeStatus.failed,
                            success=False, final_coverage=None, final_iou=None, steps=0)
