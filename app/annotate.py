@@ -15,9 +15,29 @@ from flask import Blueprint, current_app, render_template, request, url_for
 from flask_login import current_user
 
 from app.auth import role_required
+from store.enums import AnnotationAction
+from store.payloads import POINT_NAMES
 from store.questions import COMPARISONS
 
 bp = Blueprint("annotate", __name__, url_prefix="/annotate")
+
+# the key that chooses each answer on the page and the page's words for it, in the page's order
+ACTION_KEYS: dict[AnnotationAction, tuple[str, str]] = {
+    AnnotationAction.fling: ("f", "fling"),
+    AnnotationAction.drag: ("d", "drag"),
+    AnnotationAction.pick_and_place: ("p", "pick and place"),
+    AnnotationAction.fold1: ("1", "fold1"),
+    AnnotationAction.fold2: ("2", "fold2"),
+    AnnotationAction.done: ("n", "done (folded)"),
+    AnnotationAction.invalid: ("x", "invalid sample…"),
+}
+
+
+def action_choices() -> list[dict[str, object]]:
+    """Every answer an annotator may give, as the page offers it: its value, key, label and the
+    names of its points in the store's order, so the page copies none of them."""
+    return [{"value": action.value, "key": key, "label": label, "points": list(POINT_NAMES[action])}
+            for action, (key, label) in ACTION_KEYS.items()]
 
 
 def _page_host() -> str:
@@ -38,6 +58,7 @@ def index():
         "view": view_id,
         "lease_seconds": int(current_app.config["LEASE_SECONDS"]),
         "comparisons": COMPARISONS,
+        "actions": action_choices(),
         "urls": {
             "lease": url_for("api.lease"),
             "sample": url_for("api.sample"),

@@ -62,9 +62,10 @@ from export.schemas import (
 from policy.types import Prediction
 from store.blobs import BlobStore
 from store.db import Database
-from store.enums import GarmentCategory
+from store.enums import AnnotationAction, GarmentCategory
 from store.errors import InvalidInput
 from store.models import Annotation, CollectionRound, Episode, Sample, User
+from store.payloads import POINT_NAMES
 from store.samples import load_arrays
 from store.version import __version__
 
@@ -254,21 +255,18 @@ def _camera_matrices(camera: dict[str, Any] | None) -> tuple[np.ndarray, np.ndar
 # ---------------------------------------------------------------- scenes
 
 
-def point_labels(count: int) -> list[str]:
-    """Names of an action's points in the store's order (store.payloads.POINT_COUNTS)."""
-    if count == 2:
-        return ["left", "right"]
-    if count == 4:
-        return ["left pick", "right pick", "left place", "right place"]
-    return [f"p{i}" for i in range(count)]
-
-
-def _action_entity(entity_id: str, points: Sequence[Sequence[float]] | None, prefix: str, color: foxglove.RGBA, stamp_ns: int) -> list:
+def _action_entity(entity_id: str, action: str | None, points: Sequence[Sequence[float]] | None, prefix: str,
+                   color: foxglove.RGBA, stamp_ns: int) -> list:
+    """An action's points as spheres labelled "<prefix><action> <point name>" (names of
+    ``store.payloads.POINT_NAMES``), each pick joined to its place."""
     xyz = np.asarray(points or [], dtype=float).reshape(-1, 3)  # (M, 3) world
     if len(xyz) == 0:
         return []
+    names = POINT_NAMES.get(AnnotationAction(action), ()) if action is not None else ()
+    if len(names) != len(xyz):  # points logged for no action, or not as many as it has
+        names = tuple(f"p{i}" for i in range(len(xyz)))
     lines = [(0, 1)] if len(xyz) == 2 else [(0, 2), (1, 3)] if len(xyz) == 4 else []
-    labels = [f"{prefix}{label}" for label in point_labels(len(xyz))]
+    labels = [f"{prefix}{action or ''} {name}".lstrip() for name in names]
     return [foxglove.labelled_points(entity_id, xyz, labels, color, stamp_ns, lines=lines)]
 
 
@@ -334,8 +332,8 @@ def _write_sample(writer: _TopicWriter, blobs: BlobStore, sample: Sample, annota
                                   prediction=prediction.to_dict())
         writer.json(PREDICTION_TOPIC, record, stamp, what=f"{what}'s prediction")
     writer.protobuf(CANDIDATES_TOPIC, foxglove.scene_update(_candidate_entities(prediction, stamp), stamp), stamp)
-    action = "" if sample.action_type is None else f"{sample.action_type.value} "
-    executed = _action_entity("executed", sample.action_points, action, EXECUTED_COLOR, stamp)
+    executed_action = None if sample.action_type is None else sample.action_type.value
+    executed = _action_entity("executed", executed_action, sample.action_points, "", EXECUTED_COLOR, stamp)
     writer.protobuf(EXECUTED_TOPIC, foxglove.scene_update(executed, stamp), stamp)
     if annotations:
         record = AnnotationsRecord(sample_id=sample.id, checkpoint_version=sample.checkpoint_version,
@@ -345,8 +343,8 @@ def _write_sample(writer: _TopicWriter, blobs: BlobStore, sample: Sample, annota
         entity
         for annotation in annotations
         for entity in _action_entity(
-            f"annotation/{annotation.id}", annotation.action_points,
-            f"{annotation.user.username} {annotation.action.value} ", ANNOTATION_COLOR, stamp,
+            f"annotation/{annotation.id}", annotation.action.value, annotation.action_points,
+            f"{annotation.user.username} ", ANNOTATION_COLOR, stamp,
         )
     ]
     writer.protobuf(ANNOTATION_POINTS_TOPIC, foxglove.scene_update(drawn, stamp), stamp)

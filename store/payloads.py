@@ -12,17 +12,20 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from store.enums import AnnotationAction, ComparisonLabel
 from store.errors import InvalidInput
 
-# how many world-frame points each answer carries: fling and drag grasp with left and right
-# arm; pick-and-place and the folds are (left pick, right pick, left place, right place)
-POINT_COUNTS: dict[AnnotationAction, int] = {
-    AnnotationAction.fling: 2,
-    AnnotationAction.drag: 2,
-    AnnotationAction.pick_and_place: 4,
-    AnnotationAction.fold1: 4,
-    AnnotationAction.fold2: 4,
-    AnnotationAction.done: 0,
-    AnnotationAction.invalid: 0,
+_GRASPS = ("left grasp", "right grasp")
+_PICK_AND_PLACE = ("left pick", "right pick", "left place", "right place")
+# the world-frame points each answer carries, in this order: fling and drag grasp with the left
+# and the right arm; pick-and-place and the folds pick with both arms and place with both
+POINT_NAMES: dict[AnnotationAction, tuple[str, ...]] = {
+    AnnotationAction.fling: _GRASPS,
+    AnnotationAction.drag: _GRASPS,
+    AnnotationAction.pick_and_place: _PICK_AND_PLACE,
+    AnnotationAction.fold1: _PICK_AND_PLACE,
+    AnnotationAction.fold2: _PICK_AND_PLACE,
+    AnnotationAction.done: (),
+    AnnotationAction.invalid: (),
 }
+POINT_COUNTS: dict[AnnotationAction, int] = {action: len(names) for action, names in POINT_NAMES.items()}
 
 Point = tuple[float, float, float]
 

@@ -9,8 +9,11 @@ import pytest
 from factories import PASSWORD, make_samples
 
 from app import create_app
+from app.annotate import ACTION_KEYS
 from app.viewer import Overlay, View, Viewer, nearest_point
+from store.enums import AnnotationAction
 from store.errors import Forbidden
+from store.payloads import POINT_COUNTS
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +40,19 @@ def test_annotators_get_the_page_and_operators_do_not(client, auth, accounts):
     config = page_config(response.data)
     assert config["view"] is None and config["urls"]["lease"] == "/api/lease"
     assert b"No 3D view runs in this web process" in response.data
+
+
+def test_the_page_offers_every_answer_with_its_key_and_point_names(client, auth, accounts):
+    """The page copies no action keys, labels or point counts: they come in its config."""
+    auth.login("annotator0")
+    actions = page_config(client.get("/annotate/").data)["actions"]
+    assert [a["value"] for a in actions] == [action.value for action in ACTION_KEYS]
+    assert {a["value"] for a in actions} == {action.value for action in AnnotationAction}
+    assert len({a["key"] for a in actions}) == len(actions)
+    assert {a["value"]: len(a["points"]) for a in actions} == {a.value: n for a, n in POINT_COUNTS.items()}
+    assert next(a for a in actions if a["value"] == "pick_and_place") == {
+        "value": "pick_and_place", "key": "p", "label": "pick and place",
+        "points": ["left pick", "right pick", "left place", "right place"]}
 
 
 def test_the_page_drives_the_api_with_its_session_and_csrf_token(db, tmp_path, accounts, viser_server):

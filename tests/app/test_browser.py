@@ -178,6 +178,26 @@ def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
     page.context.close()
 
 
+def test_pick_and_place_with_the_models_points(browser, site):
+    """Every action the expert demonstrates can be chosen, pick-and-place included (key p)."""
+    page = log_in(browser, site, "annotator2")
+    sample_id = current_sample(page)
+    page.wait_for_selector("#step-body li:has-text('pick and place')")
+    page.keyboard.press("p")
+    page.wait_for_selector("#annotate[data-step=points]")
+    assert "Click the 4 pick_and_place points" in page.inner_text("#step-title")
+    page.keyboard.press("a")  # the model's pick-and-place points
+    page.wait_for_selector("#annotate[data-step=review]")
+    page.keyboard.press("Enter")
+    wait_for_next(page, sample_id)
+
+    [annotation] = annotation_of(site, sample_id)
+    prediction = sample_row(site, sample_id).prediction
+    assert annotation.action.value == "pick_and_place"
+    assert annotation.action_points == [*prediction["pick_and_place_pick"], *prediction["pick_and_place_place"]]
+    page.context.close()
+
+
 def test_annotators_cannot_open_the_operator_console(browser, site):
     page = log_in(browser, site, "annotator2")
     response = page.goto(f"{site['url']}/operate/")

@@ -104,7 +104,7 @@ def test_every_message_decodes_and_matches_the_store(exportable, tmp_path):
         _check_candidates(candidates[sample_id], sample.prediction)
         (entity,) = executed[sample_id].entities
         assert [[s.pose.position.x, s.pose.position.y, s.pose.position.z] for s in entity.spheres] == sample.action_points
-        assert [t.text for t in entity.texts] == ["fling left", "fling right"]
+        assert [t.text for t in entity.texts] == ["fling left grasp", "fling right grasp"]
 
     annotated = by_sample(messages, "/annotation")
     assert sorted(annotated) == exportable.annotated_ids

@@ -9,14 +9,9 @@
   const root = document.getElementById("annotate");
   const $ = (id) => document.getElementById(id);
 
-  const ACTIONS = { f: "fling", 1: "fold1", 2: "fold2", d: "drag", n: "done", x: "invalid" };
-  const POINT_LABELS = {
-    fling: ["left grasp", "right grasp"],
-    drag: ["left grasp", "right grasp"],
-    pick_and_place: ["left pick", "right pick", "left place", "right place"],
-    fold1: ["left pick", "right pick", "left place", "right place"],
-    fold2: ["left pick", "right pick", "left place", "right place"],
-  };
+  // every answer's key, label and point names come from the server (app/annotate.py)
+  const ACTIONS = Object.fromEntries(cfg.actions.map((a) => [a.key, a.value]));
+  const POINT_LABELS = Object.fromEntries(cfg.actions.map((a) => [a.value, a.points]));
   const LABELS = { 3: "equal", 4: "cant_tell" };
 
   let s = null; // the sample being answered, see fresh()
@@ -50,7 +45,7 @@
     box.classList.toggle("error", Boolean(isError));
   }
 
-  function needed() { return (s && s.action) ? (s.sample.point_counts[s.action] || 0) : 0; }
+  function needed() { return (s && s.action) ? POINT_LABELS[s.action].length : 0; }
   function questions() { return s ? s.sample.comparisons : []; }
 
   // the steps an answer walks through, given its action type
@@ -165,8 +160,7 @@
     const step = s.step;
     if (step === "action") {
       title = "1 · Which action is best here?";
-      body = "<ul class='keys'>" + li("f", "fling") + li("1", "fold1") + li("2", "fold2") + li("d", "drag") +
-        li("n", "done (folded)") + li("x", "invalid sample…") + "</ul>";
+      body = "<ul class='keys'>" + cfg.actions.map((a) => li(a.key, a.label)).join("") + "</ul>";
       stepText = "action type";
     } else if (step === "reason") {
       title = "Why is the sample invalid?";
