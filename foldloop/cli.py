@@ -69,7 +69,7 @@ class LazyGroup(click.Group):
 
         try:
             return super().invoke(ctx)
-        except (FoldLoopError, ValueError) as error:
+        except FoldLoopError as error:  # what a user can cause; anything else is a bug, with its traceback
             raise click.ClickException(str(error)) from None
         except OperationalError as error:
             reason = str(error.orig).strip().splitlines()[0] if error.orig else str(error)

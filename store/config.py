@@ -9,8 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from store.errors import InvalidInput
 
 
 class Settings(BaseSettings):
@@ -59,5 +61,12 @@ class Settings(BaseSettings):
 
 
 def load_settings(**overrides: object) -> Settings:
-    """Read the environment now (not at import time), with explicit overrides winning."""
-    return Settings(**overrides)  # type: ignore[arg-type]
+    """Read the environment now (not at import time), with explicit overrides winning; a value
+    outside its range is ``InvalidInput`` naming the variable."""
+    try:
+        return Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as error:
+        problems = "; ".join(
+            f"FOLDLOOP_{'_'.join(str(part) for part in issue['loc']).upper()}: {issue['msg']}" for issue in error.errors()
+        )
+        raise InvalidInput(f"invalid setting {problems}") from None

@@ -116,3 +116,22 @@ def test_an_expert_round_from_the_cli(run, db):
     assert result.exit_code == 0 and "(expert)" in result.output
     with db.session() as session:
         assert session.scalar(select(CollectionRound.policy)) is RoundPolicy.expert
+
+
+def test_a_bad_setting_is_one_line_naming_the_variable(run, monkeypatch):
+    monkeypatch.setenv("FOLDLOOP_QUEUE_ORDER", "oldest")
+    result = run("status")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "invalid setting FOLDLOOP_QUEUE_ORDER: Input should be 'newest', 'uncertain' or 'random'" in result.output
+
+
+def test_a_bug_is_not_dressed_up_as_bad_input(run, monkeypatch):
+    """Only the store's error types become one line; a ValueError from a bug keeps its traceback."""
+    run("garments", "add", "ls-1", "--category", "long_sleeve", "--width", "0.7", "--length", "0.8")
+
+    def broken(*args, **kwargs):
+        raise ValueError("an internal inconsistency")
+
+    monkeypatch.setattr("store.rounds.start_round", broken)
+    with pytest.raises(ValueError, match="an internal inconsistency"):
+        run("rounds", "start", "--category", "long_sleeve", "--episodes", "2")
