@@ -36,6 +36,8 @@ COMMANDS: dict[str, str] = {
     "import": "export.cli:import_",
     "annotate-sim": "learner.sim_annotator:annotate_sim",
     "up": "foldloop.up:up",
+    "pretrain": "learner.cli:pretrain",
+    "learner": "learner.cli:learner",
 }
 
 

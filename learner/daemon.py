@@ -34,7 +34,13 @@ from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
 from store import audit
 from store.blobs import BlobStore
-from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint, reject_checkpoint
+from store.checkpoints import (
+    add_checkpoint,
+    current_checkpoint,
+    load_checkpoint_bytes,
+    publish_checkpoint,
+    reject_checkpoint,
+)
 from store.db import Database
 from store.enums import CheckpointStatus, GarmentCategory
 from store.models import Annotation, AuditEvent, Checkpoint, CollectionRound, Episode, Sample

@@ -92,9 +92,12 @@ def make_fabric(config: TrainConfig) -> Fabric:
     """Fabric for this machine: DDP (gloo on CPUs, NCCL on GPUs) whenever more than one device."""
     cuda = torch.cuda.is_available() and config.accelerator in ("auto", "cuda", "gpu")
     precision = config.precision if config.precision != "auto" else ("16-mixed" if cuda else "32-true")
-    several = config.devices not in (1, "1")
+    devices = config.devices
+    if devices == "auto":
+        devices = torch.cuda.device_count() if cuda else 1
+    several = int(devices) > 1
     strategy: Any = DDPStrategy(find_unused_parameters=True) if several else "auto"
-    return Fabric(accelerator=config.accelerator, devices=config.devices, precision=precision, strategy=strategy)
+    return Fabric(accelerator=config.accelerator, devices=devices, precision=precision, strategy=strategy)
 
 
 def _forever(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
@@ -172,14 +175,25 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
             on_step(state["step"], values)
         if state_path is not None and config.save_every and state["step"] % config.save_every == 0:
             state["elapsed"] = time.monotonic() - start
+            _sync_buffers(fabric, model)
             _save(fabric, state, state_path)
     bar.close()
+    _sync_buffers(fabric, model)
     seconds = time.monotonic() - start
     samples = counted * config.batch_size * sum(x is not None for x in (demo_iter, feedback_iter)) * fabric.world_size
     run_seconds = time.monotonic() - run_start
     return TrainResult(steps=state["step"], seconds=seconds, data_seconds=data_seconds,
                        losses={name: value / max(counted, 1) for name, value in sums.items()},
                        samples_per_second=samples / max(run_seconds, 1e-9), resumed_from=resumed)
+
+
+def _sync_buffers(fabric: Fabric, model: UFONet) -> None:
+    """Give every rank rank 0's buffers (batch-norm running statistics). DDP broadcasts them at
+    the start of each forward pass, so after the last step each rank holds its own local update;
+    without this the ranks' models would differ in them."""
+    if fabric.world_size > 1:
+        for buffer in model.buffers():
+            torch.distributed.broadcast(buffer.data, src=0)
 
 
 def _save(fabric: Fabric, state: dict[str, Any], path: Path) -> None:

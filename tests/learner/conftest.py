@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from factories import make_accounts
+
 from store.db import Database
 
 

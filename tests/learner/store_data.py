@@ -5,12 +5,17 @@ worker logs them, on a flat shirt-shaped cloud with a made-up but consistent gro
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
-
 from factories import prediction, tshirt_cloud
+
 from learner.train import TrainConfig
 from policy.checkpoint import checkpoint_bytes
 from policy.config import TINY
@@ -179,3 +184,17 @@ def register_sim_garments(db: Database, per_split: int = 1) -> list[Garment]:
                 session.add(garment)
                 garments.append(garment)
     return garments
+
+
+def run_python(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python ARGS`` from the repository root on one torch thread, in its own process group,
+    which is killed whole on timeout (torchrun's ranks too, not only the launcher)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([".", "tests"])}
+    process = subprocess.Popen([sys.executable, *args], env=env, cwd=Path(__file__).parents[2], text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        out, err = process.communicate()
+    return subprocess.CompletedProcess(process.args, process.returncode, out, err)

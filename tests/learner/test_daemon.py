@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,6 +20,7 @@ from tests.learner.store_data import (
     make_demonstrations,
     make_feedback,
     publish_untrained,
+    run_python,
 )
 
 HARNESS = Path(__file__).with_name("kill_harness.py")
@@ -89,9 +87,7 @@ def test_a_candidate_made_worse_on_purpose_is_rejected_with_its_reason(store, tm
 
 
 def _kill(db, blobs, tmp_path: Path, when: str) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([".", "tests"])}
-    done = subprocess.run([sys.executable, str(HARNESS), db.url, str(blobs.root), str(tmp_path / "state"), when],
-                          env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[2])
+    done = run_python([str(HARNESS), db.url, str(blobs.root), str(tmp_path / "state"), when])
     assert done.returncode == -signal.SIGKILL, done.stderr[-2000:]
 
 

@@ -6,15 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from tests.learner.store_data import (
-    CONFIG,
-    add_garment,
-    annotate,
-    log_expert_episode,
-    log_policy_sample,
-    shirt_nocs,
-    start_episodes,
-)
 from learner.datasets import (
     CANT_TELL,
     HAS_POINTS,
@@ -32,6 +23,15 @@ from policy import keys
 from robot_worker.sim.metrics import REWARD_SCALE
 from store.enums import ActionType, AnnotationAction, ComparisonLabel, GarmentCategory, RoundPolicy, Split
 from store.leasing import amend_annotation
+from tests.learner.store_data import (
+    CONFIG,
+    add_garment,
+    annotate,
+    log_expert_episode,
+    log_policy_sample,
+    shirt_nocs,
+    start_episodes,
+)
 
 CATEGORY = GarmentCategory.long_sleeve
 

@@ -9,7 +9,6 @@ import torch
 
 from learner.datasets import DemonstrationDataset, FeedbackDataset, SplitRule, collate, demo_records, feedback_records
 from learner.hybrid import HybridObjective, HybridWeights, nocs_at, source_losses
-from policy import keys
 from policy.ufonet import UFONet
 from tests.learner.store_data import CATEGORY, CONFIG, make_demonstrations, make_feedback
 

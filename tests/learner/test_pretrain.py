@@ -21,16 +21,16 @@ SIM = SimEvalConfig(episodes=1, max_steps=2, sim_spacing=0.05)
 @pytest.mark.slow
 def test_stage1_on_a_handful_of_expert_episodes_beats_the_untrained_network(db, blobs, tmp_path):
     register_sim_garments(db)
-    config = PretrainConfig(CATEGORY, episodes=3, max_steps=6, sim_spacing=0.05, sim_eval=None,
+    config = PretrainConfig(CATEGORY, episodes=3, max_steps=4, sim_spacing=0.05, sim_eval=None,
                             split=SplitRule(holdout_every=3), state_dir=tmp_path,
-                            train=TrainConfig(max_steps=25, batch_size=4, lr=1e-3, save_every=10, accelerator="cpu"))
+                            train=TrainConfig(max_steps=15, batch_size=4, lr=1e-3, save_every=10, accelerator="cpu"))
     assert collect(db, blobs, config) == 3
     assert collect(db, blobs, config) == 0  # a restarted pretrain collects only what is missing
     result = pretrain(db, blobs, config)
     assert result.version == 1 and current_checkpoint(db, CATEGORY).version == 1
     assert result.scores["demo_loss"] < result.untrained_scores["demo_loss"]
     summary = current_checkpoint(db, CATEGORY).training_summary
-    assert summary["stage"] == 1 and summary["steps"] == 25 and summary["demonstrations"] > 0
+    assert summary["stage"] == 1 and summary["steps"] == 15 and summary["demonstrations"] > 0
     assert summary["held_out"]["demonstrations"] > 0
     with pytest.raises(Conflict, match="already has checkpoints"):
         pretrain(db, blobs, config)

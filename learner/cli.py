@@ -1,0 +1,132 @@
+"""``foldloop pretrain`` (stage 1) and ``foldloop learner`` (the stage-2 daemon).
+
+    foldloop pretrain --category long_sleeve --config tiny --episodes 20
+    foldloop learner --category long_sleeve --min-new 20 --devices auto
+    torchrun --nproc-per-node 2 -m foldloop.cli learner --category long_sleeve --devices 2
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import click
+
+from store.enums import GarmentCategory
+
+CATEGORIES = click.Choice([c.value for c in GarmentCategory])
+
+
+def _devices(value: str) -> int | str:
+    if value == "auto":
+        return value
+    try:
+        count = int(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not 'auto' or a number of devices") from None
+    if count < 1:
+        raise click.BadParameter(f"need at least one device, got {count}")
+    return count
+
+
+@click.command()
+@click.option("--category", type=CATEGORIES, required=True, help="The garment category to pretrain.")
+@click.option("--config", "config_name", type=click.Choice(["tiny", "paper"]), default="tiny", show_default=True,
+              help="The UFONet preset.")
+@click.option("--episodes", type=click.IntRange(1, 10_000), default=20, show_default=True,
+              help="Expert episodes on the training garments (in all, over restarts).")
+@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="In-process simulator workers collecting them.")
+@click.option("--steps", type=click.IntRange(1), default=300, show_default=True, help="Training steps at most.")
+@click.option("--minutes", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+              help="Training minutes at most.")
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0.0, min_open=True), default=1e-3, show_default=True)
+@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
+              help="Episodes on the held-out garments after training (0: skip).")
+@click.option("--baselines", is_flag=True, help="Also evaluate the scripted expert and the untrained network.")
+@click.option("--sim-spacing", type=click.FloatRange(0.01, 0.1), default=0.04, show_default=True,
+              help="Simulated cloth grid step in metres for collection and evaluation.")
+@click.option("--devices", default="1", show_default=True, help="'auto' or how many devices to train on.")
+@click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
+              show_default=True, help="Where the resumable training state lives.")
+def pretrain(category: str, config_name: str, episodes: int, workers: int, steps: int, minutes: float,
+             batch_size: int, lr: float, eval_episodes: int, baselines: bool, sim_spacing: float, devices: str,
+             state_dir: Path) -> None:
+    """Stage 1: collect expert episodes, train on them, evaluate on the test garments and
+    publish version 1. Run it again after an interruption: it goes on where it stopped."""
+    from learner.pretrain import STAGE1_TRAIN, PretrainConfig, expert_baseline
+    from learner.pretrain import pretrain as run_pretrain
+    from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
+    from policy.config import get_config
+    from policy.policy import Policy
+    from policy.ufonet import UFONet
+    from store.blobs import open_blob_store
+    from store.db import open_database
+
+    sim = SimEvalConfig(episodes=eval_episodes, sim_spacing=sim_spacing) if eval_episodes else None
+    config = PretrainConfig(
+        GarmentCategory(category), config_name=config_name, episodes=episodes, workers=workers,
+        train=dataclasses.replace(STAGE1_TRAIN, max_steps=steps, max_seconds=minutes * 60, batch_size=batch_size,
+                                  lr=lr, devices=_devices(devices)),
+        sim_eval=sim, sim_spacing=sim_spacing, state_dir=state_dir.resolve())
+    db, blobs = open_database(), open_blob_store()
+    result = run_pretrain(db, blobs, config)
+    if result is None:
+        click.echo("a stopped pretrain had stored version 1; it is published now")
+        return
+    click.echo(f"published v{result.version}: {result.train.steps} steps in {result.train.seconds:.0f} s; "
+               f"held-out demonstration loss {result.scores['demo_loss']:.4g} "
+               f"(untrained {result.untrained_scores['demo_loss']:.4g})")
+    if result.sim is not None:
+        click.echo("held-out garments: " + _sim_line(result.sim))
+        if baselines:
+            garments = held_out_garments(db, config.category)
+            untrained = evaluate(model_decider(Policy(UFONet(get_config(config_name))), None), garments, sim)
+            click.echo("untrained network: " + _sim_line(untrained))
+            click.echo("scripted expert:   " + _sim_line(expert_baseline(db, config.category, sim)))
+
+
+def _sim_line(scores: dict) -> str:
+    return (f"coverage after unfolding {scores['coverage_after_unfolding']:.3f}, IoU {scores['iou_after_unfolding']:.3f}, "
+            f"success {scores['success_rate']:.2f} over {scores['episodes']} episodes")
+
+
+@click.command()
+@click.option("--category", type=CATEGORIES, required=True, help="The garment category to fine-tune.")
+@click.option("--min-new", type=click.IntRange(1), default=20, show_default=True,
+              help="New annotations since the current checkpoint that start a training.")
+@click.option("--steps", type=click.IntRange(1), default=60, show_default=True, help="Steps per training at most.")
+@click.option("--max-seconds", type=click.FloatRange(min=1.0), default=300.0, show_default=True,
+              help="Seconds per training at most.")
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
+@click.option("--demo-weight", type=click.FloatRange(min=0.0), default=0.1, show_default=True,
+              help="Weight of the demonstration loss beside the feedback loss (1).")
+@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
+              help="Simulation episodes per checkpoint evaluation between trainings (0: none).")
+@click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=10.0, show_default=True)
+@click.option("--devices", default="1", show_default=True, help="'auto' or how many devices to train on.")
+@click.option("--loader-workers", type=click.IntRange(0, 64), default=0, show_default=True,
+              help="Processes reading blobs for each data loader.")
+@click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
+              show_default=True, help="Where the resumable training state lives.")
+@click.option("--once", is_flag=True, help="Look once (train if due, else evaluate), then exit.")
+def learner(category: str, min_new: int, steps: int, max_seconds: float, batch_size: int, demo_weight: float,
+            eval_episodes: int, poll_seconds: float, devices: str, loader_workers: int, state_dir: Path,
+            once: bool) -> None:
+    """Stage 2: fine-tune the current checkpoint on the hybrid loss whenever enough new
+    annotations arrived (or "train now" was pressed), publish or reject it by the validation
+    gate, and between trainings evaluate it in simulation and roll back a worse one."""
+    from learner.daemon import STAGE2_TRAIN, LearnerConfig, run
+    from learner.sim_eval import SimEvalConfig, check_current
+    from store.blobs import open_blob_store
+    from store.db import open_database
+
+    config = LearnerConfig(
+        GarmentCategory(category), min_new=min_new, poll_seconds=poll_seconds, state_dir=state_dir.resolve(),
+        train=dataclasses.replace(STAGE2_TRAIN, max_steps=steps, max_seconds=max_seconds, batch_size=batch_size,
+                                  demo_weight=demo_weight, devices=_devices(devices), num_workers=loader_workers))
+    db, blobs = open_database(), open_blob_store()
+    sim = SimEvalConfig(episodes=eval_episodes) if eval_episodes else None
+    evaluate = None if sim is None else (lambda: check_current(db, blobs, config.category, sim))
+    run(db, blobs, config, once=once, evaluate=evaluate)
