@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
-import hashlib
 import re
 import secrets
 
@@ -15,6 +14,7 @@ from sqlalchemy.orm import Session
 from werkzeug.security import check_password_hash, generate_password_hash
 
 from store import audit
+from store.blobs import sha256_hex
 from store.config import load_settings
 from store.db import Database
 from store.enums import Role
@@ -118,8 +118,9 @@ def set_active(db: Database, username: str, active: bool, *, actor: str = "cli")
         audit.record(session, actor, "user.enable" if active else "user.disable", "user", user.id)
 
 
-def _token_hash(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
+def hash_token(token: str) -> str:
+    """What the store keeps of a secret token (API tokens, lease tokens): its sha256."""
+    return sha256_hex(token.encode())
 
 
 def create_token(db: Database, username: str, name: str, *, actor: str = "cli") -> tuple[ApiToken, str]:
@@ -131,7 +132,7 @@ def create_token(db: Database, username: str, name: str, *, actor: str = "cli") 
         user = session.scalar(select(User).where(User.username == username))
         if user is None:
             raise NotFound(f"no user {username!r}")
-        token = ApiToken(user_id=user.id, name=name, prefix=plaintext[:10], token_hash=_token_hash(plaintext))
+        token = ApiToken(user_id=user.id, name=name, prefix=plaintext[:10], token_hash=hash_token(plaintext))
         session.add(token)
         session.flush()
         audit.record(session, actor, "token.create", "api_token", token.id, user=username, name=name)
@@ -159,7 +160,7 @@ def user_for_token(db: Database, plaintext: str) -> User | None:
     """The active user a bearer token belongs to, or None for an unknown or revoked token.
     ``last_used_at`` is refreshed at most once a minute, so API reads stay reads."""
     with db.session() as session:
-        token = session.scalar(select(ApiToken).where(ApiToken.token_hash == _token_hash(plaintext)))
+        token = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(plaintext)))
     if token is None or token.revoked_at is not None or not token.user.active:
         return None
     now = utcnow()

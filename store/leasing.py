@@ -14,7 +14,6 @@ serialises writers, so the same statement is atomic there too.
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import logging
 import random
 import secrets
@@ -27,6 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from store import questions
+from store.accounts import hash_token
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import LeaseStatus
@@ -50,10 +50,6 @@ class LeaseGrant:
     lease_id: int
     sample_id: int
     expires_at: dt.datetime
-
-
-def hash_token(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
 
 
 def _order_by(order: QueueOrder) -> tuple:
