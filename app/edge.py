@@ -1,21 +1,23 @@
 """The request's edge: what every request must look like before any view or the store sees it.
 
-One place refuses malformed input with a 4xx JSON error (``app.errors``: 400 for a body that does not parse, 422 for a
-value out of bounds, as the store's InvalidInput), so no view has to
-repeat the checks and no malformed value reaches the database, where it used to become a 500:
+One place refuses malformed input with a 4xx JSON error (``app.errors``): 400 for a body that
+does not parse, 422 for a value out of bounds (as the store's InvalidInput). So no view has to
+repeat these checks, and no malformed value reaches the database, where it used to be a 500:
 
 - ids in paths are ``<int:...>`` with a 32-bit upper bound (the database's INTEGER): a larger
   id matches no route, so it is a 404 like any other unknown id;
-- integers in JSON bodies, forms and query strings must fit in 32 bits as well (PostgreSQL
-  overflows on larger ones);
-- JSON bodies nest at most ``MAX_JSON_DEPTH`` deep (Python's parser recurses and raised
-  RecursionError at about 1,000), hold only finite numbers, and a few fields the store bounds
-  (``FIELD_MAX_LENGTH``) are checked for length;
-- no text anywhere (path, query, form, JSON) may contain a NUL character, which PostgreSQL
-  cannot store;
+- numbers must fit in 32 bits wherever they come from: JSON integers, and digit strings in
+  forms, query strings and JSON (forms send numbers as text, and the views parse "123" the
+  same as 123), except in the free-text fields (``FREE_TEXT_FIELDS``: passwords, tokens, keys);
+- a JSON body is an object (every endpoint takes its fields as keys; Flask-WTF raised
+  TypeError on a bare ``true``), nests at most ``MAX_JSON_DEPTH`` deep (Python's parser
+  recurses and raised RecursionError at about 1,000), holds only finite numbers, and the
+  fields the store bounds (``FIELD_MAX_LENGTH``) are checked for length;
+- no text anywhere (path, query, form, JSON keys and values) may contain a NUL character,
+  which PostgreSQL cannot store;
 - the body size is bounded by Flask's ``MAX_CONTENT_LENGTH`` (413).
 
-The JSON body is parsed here once more with the strict rules; views then read it with
+The JSON body is parsed here once more under these rules; views then read it with
 ``request.get_json`` as usual, so the edge and the views agree on what was sent.
 """
 
@@ -35,8 +37,9 @@ INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 MAX_JSON_DEPTH = 32
 # string fields whose length the store bounds (its columns or its own checks)
 FIELD_MAX_LENGTH = {"idempotency_key": 128, "token": 128, "view": 64}
-# form fields that are secrets, never numbers: a password made of digits is still a password
-SECRET_FIELDS = frozenset({"password", "csrf_token"})
+# fields whose text is never a number, however it looks: a password made of digits is still a password
+FREE_TEXT_FIELDS = frozenset({"password", "csrf_token", "username", "token", "idempotency_key", "invalid_reason",
+                              "name", "view", "label"})
 _DIGITS = re.compile(r"^\s*[-+]?\d+\s*$")
 # a JSON string literal, or a bracket outside one
 _JSON_TOKENS = re.compile(r'"(?:[^"\\]|\\.)*"|[\[\]{}]', re.DOTALL)
@@ -91,17 +94,18 @@ def json_depth(text: str) -> int:
     return deepest
 
 
-def _strings(value: Any) -> Iterable[str]:
-    """Every key and string value in a parsed JSON document (its depth is already bounded)."""
+def _texts(value: Any, key: str | None = None) -> Iterable[tuple[str | None, str]]:
+    """(the key it is under, text) for every key and string in a parsed JSON document; list
+    items are under their list's key. The document's depth is already bounded."""
     if isinstance(value, str):
-        yield value
+        yield key, value
     elif isinstance(value, dict):
-        for key, item in value.items():
-            yield key
-            yield from _strings(item)
+        for name, item in value.items():
+            yield None, name
+            yield from _texts(item, name)
     elif isinstance(value, list):
         for item in value:
-            yield from _strings(item)
+            yield from _texts(item, key)
 
 
 def _check_text(values: Iterable[str], where: str) -> None:
@@ -117,20 +121,22 @@ def parse_strict_json(text: str) -> Any:
         body = json.loads(text, parse_int=_checked_int, parse_float=_checked_float, parse_constant=_no_constant)
     except ValueError as error:
         raise Malformed(f"the body is not valid JSON: {error}") from None
-    _check_text(_strings(body), "JSON body")
-    if isinstance(body, dict):
-        for field, limit in FIELD_MAX_LENGTH.items():
-            value = body.get(field)
-            if isinstance(value, str) and len(value) > limit:
-                raise Refused(f"{field!r} is longer than {limit} characters")
+    if not isinstance(body, dict):
+        raise Refused("send a JSON object, with the fields as its keys")
+    _check_fields(_texts(body), "JSON body")
+    for field, limit in FIELD_MAX_LENGTH.items():
+        value = body.get(field)
+        if isinstance(value, str) and len(value) > limit:
+            raise Refused(f"{field!r} is longer than {limit} characters")
     return body
 
 
-def _check_fields(fields: Iterable[tuple[str, str]], where: str) -> None:
-    """Form fields and query parameters: no NUL, and numbers within 32 bits."""
+def _check_fields(fields: Iterable[tuple[str | None, str]], where: str) -> None:
+    """(field name, text) pairs: no NUL, and a digit string outside the free-text fields is
+    a number that fits in 32 bits."""
     for name, value in fields:
-        _check_text((name, value), where)
-        if name not in SECRET_FIELDS and _DIGITS.match(value):
+        _check_text((name or "", value), where)
+        if name not in FREE_TEXT_FIELDS and _DIGITS.match(value):
             _checked_int(value.strip())
 
 

@@ -124,6 +124,8 @@ def test_ids_beyond_int32_in_paths_are_not_found(any_app, admin_headers, method,
         ("/operate/rounds", {"name": "r", "category": "long_sleeve", "garment_ids": [1], "episodes": 10**40}),
         ("/exam/gold", {"sample_id": HUGE, "annotation_id": 1}),
         ("/exam/gold", {"sample_id": -HUGE - 1, "annotation_id": 1}),
+        ("/operate/rounds", {"name": "r", "category": "long_sleeve", "garment_ids": [str(HUGE)], "episodes": 1}),
+        ("/exam/gold", {"sample_id": "99999999999", "annotation_id": 1}),
     ],
 )
 def test_integers_beyond_int32_in_json_are_refused(any_app, admin_headers, path, body):
@@ -482,3 +484,11 @@ def test_logout_gives_the_users_leases_back(app, db, accounts, blobs):
     assert _user_live_leases(db, accounts.annotators[0].id) == 0
     with db.session() as session:
         assert session.scalar(select(func.sum(Sample.leases_live))) == 0
+
+
+def test_a_json_body_that_is_not_an_object_is_refused(any_app, any_db):
+    """Found by the fuzz: a bare ``true`` posted to the login form raised TypeError in Flask-WTF."""
+    response = any_app.test_client().post("/auth/login", data="true", content_type="application/json",
+                                          headers={"Accept": "application/json"})
+    assert response.status_code == 422
+    assert "JSON object" in response.get_json()["error"]

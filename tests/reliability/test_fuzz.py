@@ -1,0 +1,200 @@
+"""Property-based fuzz (hypothesis, with its shrinking) of every JSON endpoint and form:
+wrong types, unknown and missing fields, huge and deep bodies, out-of-range indices and ids,
+NaN / inf coordinates, NUL bytes, own, foreign, expired and made-up lease tokens, missing CSRF.
+
+Two properties per request: the answer is never a 5xx, and a refused request (4xx) leaves the
+database as it was: every row of every table compared before and after (api_tokens.last_used_at,
+which any authenticated call may refresh, and login_failures, which a refused login is meant
+to write, aside). Runs on SQLite and on PostgreSQL, where out-of-range integers and NUL bytes
+used to turn into 500s. ``FOLDLOOP_RELIABILITY_SCALE`` multiplies the number of requests.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from collections import Counter
+from typing import Any
+
+import pytest
+from reliability.world import World, scaled
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from sqlalchemy import select, update
+
+from store.models import Base, Lease, utcnow
+
+EXAMPLES_PER_GROUP = 60  # requests per endpoint group and database at scale 1
+IGNORED_COLUMNS = {("api_tokens", "last_used_at")}
+IGNORED_TABLES = {"login_failures"}
+TALLY: Counter[str] = Counter()
+
+# --- values --------------------------------------------------------------------------------
+
+nasty_text = st.sampled_from(["", " ", "\x00", "a\x00b", "😀" * 10, "x" * 5000, "<script>", "' OR 1=1 --",
+                              "2147483648", "-2147483649", "99999999999999999999", "1e309", "NaN", "null"])
+numbers = st.one_of(st.integers(-(2**70), 2**70), st.sampled_from([0, -1, 2**31 - 1, 2**31, -(2**31) - 1, 2**63]),
+                    st.floats(allow_nan=True, allow_infinity=True))
+leaf = st.one_of(st.none(), st.booleans(), numbers, st.text(max_size=30), nasty_text)
+json_value = st.recursive(leaf, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner,
+                                                                                               max_size=4), max_leaves=10)
+point = st.lists(numbers | st.sampled_from([0.0, 0.1, -0.1]), min_size=0, max_size=4)
+pair = st.fixed_dictionaries({}, optional={"xyz": st.lists(point, max_size=3) | json_value,
+                                           "candidates": st.lists(numbers, max_size=3) | json_value})
+comparison = st.fixed_dictionaries({}, optional={
+    "first": pair | json_value, "second": pair | json_value,
+    "label": st.sampled_from(["first", "second", "equal", "cant_tell", "bogus"]) | json_value,
+    "shown_first": st.sampled_from(["first", "second", "third"]), "source": st.sampled_from(["ranking", "best_vs_all", "x"]),
+})
+annotation = st.fixed_dictionaries({}, optional={
+    "action": st.sampled_from(["fling", "drag", "pick_and_place", "fold1", "fold2", "invalid", "done", "nope"]) | json_value,
+    "action_points": st.lists(point, max_size=5) | json_value,
+    "invalid_reason": st.text(max_size=50) | nasty_text | json_value,
+    "comparisons": st.lists(comparison, max_size=3) | json_value,
+    "best_vs_all": st.booleans() | json_value,
+    "seconds_spent": numbers | json_value,
+})
+
+
+def body_of(fields: dict[str, st.SearchStrategy]) -> st.SearchStrategy[Any]:
+    """An endpoint's JSON body: its own fields (any of them missing), plus unknown ones; or
+    any JSON value at all."""
+    known = st.fixed_dictionaries({}, optional=fields)
+    extra = st.dictionaries(st.text(max_size=10), json_value, max_size=2)
+    return st.one_of(st.builds(lambda a, b: {**b, **a}, known, extra), json_value)
+
+
+def form_of(fields: list[str]) -> st.SearchStrategy[dict[str, str]]:
+    value = st.text(max_size=30) | nasty_text | numbers.map(str)
+    return st.dictionaries(st.sampled_from(fields), value, max_size=len(fields))
+
+
+# --- tokens --------------------------------------------------------------------------------
+
+TOKEN_KINDS = ["own", "foreign", "expired", "made up", "none"]
+
+
+def lease_token(world: World, kind: str) -> str | None:
+    """A lease token of the given kind, taken just before the request (a live lease of the
+    caller, someone else's, one past its expiry) or a made-up one."""
+    client = world.identities["annotator token"]
+    if kind == "made up":
+        return "made-up-token"
+    if kind == "none":
+        return None
+    who = world.identities["admin token"] if kind == "foreign" else client
+    reply = who.open("POST", "/api/lease", json={}).get_json() or {}
+    grant = reply.get("lease")
+    if grant is None:
+        return "queue-empty"
+    if kind == "expired":
+        with world.db.transaction() as session:
+            session.execute(update(Lease).where(Lease.id == grant["lease_id"])
+                            .values(expires_at=utcnow() - dt.timedelta(seconds=1)))
+    return grant["token"]
+
+
+# --- the properties ---------------------------------------------------------------------------
+
+
+def snapshot(world: World) -> dict[str, list[tuple]]:
+    """Every row of every table, ordered by primary key."""
+    rows = {}
+    with world.db.session() as session:
+        for table in Base.metadata.sorted_tables:
+            if table.name in IGNORED_TABLES:
+                continue
+            columns = [c for c in table.columns if (table.name, c.name) not in IGNORED_COLUMNS]
+            rows[table.name] = [tuple(row) for row in session.execute(select(*columns).order_by(*table.primary_key))]
+    return rows
+
+
+def check(world: World, method: str, path: str, identity: str, **kwargs: Any) -> int:
+    """Send one request; assert no 5xx and, for a refusal, no write."""
+    before = snapshot(world)
+    response = world.identities[identity].open(method, path, **kwargs)
+    status = response.status_code
+    TALLY["requests"] += 1
+    TALLY[f"{status // 100}xx"] += 1
+    assert status < 500, f"{method} {path} -> {status}: {response.get_data(as_text=True)[:300]}"
+    if status >= 400:
+        after = snapshot(world)
+        changed = {table for table in before if before[table] != after[table]}
+        assert not changed, f"{method} {path} -> {status} but wrote to {sorted(changed)}"
+    return status
+
+
+FUZZ = settings(max_examples=scaled(EXAMPLES_PER_GROUP), deadline=None, database=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
+                                       HealthCheck.data_too_large])
+
+
+@FUZZ
+@given(data=st.data())
+def test_annotation_api(any_world, data):
+    world = any_world
+    endpoint = data.draw(st.sampled_from(["lease", "heartbeat", "skip", "submit", "sample", "view"]))
+    kind = data.draw(st.sampled_from(TOKEN_KINDS))
+    token = lease_token(world, kind)
+    identity = data.draw(st.sampled_from(["annotator token", "annotator token", "annotator cookie", "operator token"]))
+    token_value = st.just(token) if token is not None else json_value
+    if endpoint == "sample":
+        arrays = data.draw(st.sampled_from(["xyz,rgb", "", "xyz", "nope", "xyz,\x00"]) | st.text(max_size=20))
+        headers = {"X-Lease-Token": token} if token is not None else {}
+        check(world, "GET", "/api/sample", identity, query_string={"arrays": arrays}, headers=headers)
+        return
+    fields = {
+        "lease": {"view": json_value | nasty_text, "idempotency_key": json_value | nasty_text},
+        "heartbeat": {"token": token_value},
+        "skip": {"token": token_value},
+        "submit": {"token": token_value, "idempotency_key": json_value | nasty_text | st.text(min_size=1, max_size=8),
+                   "annotation": annotation | json_value},
+        "view": {"token": token_value, "overlay": json_value},
+    }[endpoint]
+    path = "/api/view/" + data.draw(st.sampled_from(["x", "a" * 300])) if endpoint == "view" else f"/api/{endpoint}"
+    body = data.draw(body_of(fields))
+    check(world, "POST", path, identity, data=json.dumps(body), content_type="application/json")
+
+
+@FUZZ
+@given(data=st.data())
+def test_console_forms_and_json(any_world, data):
+    world = any_world
+    target = data.draw(st.sampled_from(["start", "change", "checkpoint", "mark", "unmark", "overlap", "login"]))
+    as_json = data.draw(st.booleans())
+    identity = data.draw(st.sampled_from(["admin token", "admin cookie", "operator cookie", "anonymous"]))
+    number = data.draw(numbers.filter(lambda n: isinstance(n, int)).map(abs) | st.sampled_from([1, 2]))
+    path, fields = {
+        "start": ("/operate/rounds", ["name", "category", "garment_ids", "episodes", "checkpoint", "exploration_rate",
+                                      "backend", "policy"]),
+        "change": (f"/operate/rounds/{number}/" + data.draw(st.sampled_from(["pause", "resume", "abort"])), []),
+        "checkpoint": (f"/checkpoints/{number}/" + data.draw(st.sampled_from(["publish", "make-current", "retire",
+                                                                               "reject"])), []),
+        "mark": ("/exam/gold", ["sample_id", "annotation_id"]),
+        "unmark": (f"/exam/gold/{number}/unmark", []),
+        "overlap": ("/exam/overlap", ["fraction", "annotators", "seed"]),
+        "login": ("/auth/login", ["username", "password", "csrf_token"]),
+    }[target]
+    if as_json:
+        body = data.draw(body_of({name: json_value | nasty_text for name in fields}))
+        check(world, "POST", path, identity, data=json.dumps(body), content_type="application/json")
+    else:
+        check(world, "POST", path, identity, data=data.draw(form_of(fields or ["x"])))
+
+
+@FUZZ
+@given(raw=st.one_of(
+    st.integers(1, 100_000).map(lambda depth: "[" * depth + "]" * depth),
+    st.integers(1, 50_000).map(lambda depth: '{"a":' * depth + "1" + "}" * depth),
+    st.binary(max_size=200).map(lambda b: b.decode("latin-1")),
+    st.sampled_from(['{"token": "x', "NaN", "[1e999]", '{"token": "\\u0000"}', '"\\ud800"', "\ufeff{}"]),
+    st.integers(2, 3).map(lambda mb: '{"token": "' + "x" * (mb * 1024 * 1024) + '"}'),
+), path=st.sampled_from(["/api/lease", "/api/submit", "/api/heartbeat", "/operate/rounds", "/exam/gold"]))
+def test_raw_bodies(any_world, raw, path):
+    check(any_world, "POST", path, "admin token", data=raw.encode("utf-8", "surrogatepass"),
+          content_type="application/json")
+
+
+def test_zz_tally():
+    """Print what the fuzz sent and got (run with -s to see it)."""
+    print(f"\nfuzz tally: {dict(TALLY)}")
