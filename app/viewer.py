@@ -52,6 +52,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable
 
     import viser
+    from websockets.http11 import Request
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +177,20 @@ class View:
         }
 
 
+def handshake_request(server: viser.ViserServer, client_id: int) -> Request | None:
+    """The websocket handshake (its ``path`` and ``headers``) of a connected viser client, or
+    None once it has gone. viser has no public API for it, so this is the one place that reads
+    viser's private state, as viser 1.1.1 keeps it (pinned in pyproject.toml; the contract test
+    in tests/app/test_annotate.py fails on a viser that keeps it elsewhere)."""
+    try:
+        connections = server._websock_server._live_connections
+    except AttributeError:
+        raise RuntimeError("this viser version keeps no websocket handshakes where FoldLoop reads them; "
+                           "the 3D view cannot bind clients (install the pinned viser)") from None
+    connection = connections.get(client_id)
+    return None if connection is None else connection.request
+
+
 class Viewer:
     """The views of one web process and the viser server that draws them."""
 
@@ -183,8 +198,7 @@ class Viewer:
                  session_user: Callable[[str], int | None] | None = None) -> None:
         """``session_user`` maps a handshake's Cookie header to the user of its current login
         session (``app.security.cookie_session_user``); None skips that check."""
-        if not hasattr(server, "_websock_server") or not hasattr(server._websock_server, "_live_connections"):
-            raise RuntimeError("this viser version does not expose websocket handshakes; the 3D view cannot bind clients")
+        handshake_request(server, -1)  # fail now, not at the first client, on a viser that hides it
         self.server = server
         self._serializer = URLSafeTimedSerializer(secret_key, salt=BIND_SALT)
         self._bind_seconds = bind_seconds
@@ -233,17 +247,17 @@ class Viewer:
         return view
 
     def _handshake_token(self, client: viser.ClientHandle) -> str:
-        connection = self.server._websock_server._live_connections.get(client.client_id)
-        if connection is None:
+        request = handshake_request(self.server, client.client_id)
+        if request is None:
             return ""
-        return parse_qs(urlsplit(connection.request.path).query).get("bind", [""])[0]
+        return parse_qs(urlsplit(request.path).query).get("bind", [""])[0]
 
     def _check_session(self, client: viser.ClientHandle, view: View) -> None:
         """Refuse a handshake that does not carry the view's user's current login session."""
         if self._session_user is None:
             return
-        connection = self.server._websock_server._live_connections.get(client.client_id)
-        cookie = connection.request.headers.get("Cookie", "") if connection is not None else ""
+        request = handshake_request(self.server, client.client_id)
+        cookie = request.headers.get("Cookie", "") if request is not None else ""
         if self._session_user(cookie) != view.user_id:
             raise Forbidden("this 3D view belongs to another login session; log in and reload the page")
 

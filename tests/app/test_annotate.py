@@ -10,7 +10,7 @@ from factories import PASSWORD, make_samples
 
 from app import create_app
 from app.annotate import ACTION_KEYS
-from app.viewer import Overlay, View, Viewer, nearest_point
+from app.viewer import Overlay, View, Viewer, handshake_request, nearest_point
 from store.enums import AnnotationAction
 from store.errors import Forbidden
 from store.payloads import POINT_COUNTS
@@ -28,6 +28,37 @@ def viser_server():
 def page_config(html: bytes) -> dict:
     match = re.search(rb'<script type="application/json" id="annotate-config">(.*?)</script>', html, re.S)
     return json.loads(match.group(1))
+
+
+def test_viser_keeps_each_clients_handshake_where_the_viewer_reads_it(viser_server):
+    """The contract with viser's private state (app.viewer.handshake_request): a client's
+    websocket path and headers, by client id, while it is connected; None once it has gone."""
+    import msgspec
+    import viser
+    from viser._messages import ViewerCameraMessage
+    from websockets.sync.client import connect
+
+    seen = []
+
+    @viser_server.on_client_connect
+    def _record(client):
+        request = handshake_request(viser_server, client.client_id)
+        seen.append((client.client_id, request.path, request.headers.get("Cookie")))
+
+    # viser counts a client as connected at its first camera message, as the browser sends it
+    camera = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 1.0), fov=1.3, near=0.01, far=100.0,
+                                 image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
+    with connect(f"ws://127.0.0.1:{viser_server.get_port()}/?bind=abc", additional_headers={"Cookie": "session=s1"},
+                 subprotocols=[f"viser-v{viser.__version__}"]) as websocket:
+        websocket.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert [(path, cookie) for _, path, cookie in seen] == [("/?bind=abc", "session=s1")]
+    deadline = time.monotonic() + 10
+    while handshake_request(viser_server, seen[0][0]) is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert handshake_request(viser_server, seen[0][0]) is None
 
 
 def test_annotators_get_the_page_and_operators_do_not(client, auth, accounts):
