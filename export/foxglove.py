@@ -27,6 +27,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from google.protobuf.timestamp_pb2 import Timestamp
+from viser.transforms import SO3
 
 from export.schemas import CAMERA_FRAME, WORLD_FRAME
 
@@ -205,24 +206,11 @@ def calibration(intrinsics: np.ndarray, width: int, height: int, stamp_ns: int) 
 
 
 def quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a 3x3 rotation matrix (Shepperd's method, stable for every angle)."""
+    """(x, y, z, w), Foxglove's order, of a 3x3 rotation matrix (viser's SO3; it stores wxyz)."""
     if rotation.shape != (3, 3):
         raise ValueError(f"a rotation is 3x3, got {rotation.shape}")
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
-    return tuple(float(v) for v in q)  # type: ignore[return-value]
+    w, x, y, z = (float(v) for v in SO3.from_matrix(rotation).wxyz)
+    return x, y, z, w
 
 
 def camera_transform(extrinsics: np.ndarray, stamp_ns: int) -> FrameTransform:
