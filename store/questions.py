@@ -213,7 +213,7 @@ def _check_on_cloud(answer: AnnotationPayload, cloud: np.ndarray | None) -> None
             raise InvalidInput(f"action point {list(point)} is {distance:.2f} m from the garment's cloud")
 
 
-def _check_ranking(answer: AnnotationPayload, choices: FlingChoices | None) -> None:
+def _check_comparisons(answer: AnnotationPayload, choices: FlingChoices | None) -> None:
     """Ranking comparisons belong to fling answers and name the model's candidates, with those
     candidates' coordinates; best-vs-all comparisons are the store's to derive."""
     if any(comparison.source == "best_vs_all" for comparison in answer.comparisons):
@@ -240,7 +240,7 @@ def checked_answer(
     expanded into comparisons. InvalidInput says which rule failed."""
     _check_on_cloud(answer, cloud)
     choices = FlingChoices.of(prediction)
-    _check_ranking(answer, choices)
+    _check_comparisons(answer, choices)
     if not answer.best_vs_all:
         return answer
     extra = _wins(_present(choices), answer.action_points)
