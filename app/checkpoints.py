@@ -17,6 +17,7 @@ from app.errors import wants_json
 from app.replies import actor, done, posted, refused
 from store import checkpoints as store_checkpoints
 from store.db import Database
+from store.enums import GarmentCategory
 from store.errors import FoldLoopError, InvalidInput
 from store.models import AuditEvent, Checkpoint, CurrentCheckpoint
 
@@ -96,6 +97,18 @@ def _reject(version: int) -> str:
         raise InvalidInput("say why the checkpoint is rejected")
     store_checkpoints.reject_checkpoint(database(), version, reason=reason[:500], **actor())
     return f"Checkpoint v{version} rejected."
+
+
+@bp.post(f"/train-now/<any({', '.join(c.value for c in GarmentCategory)}):category>")
+@role_required("operator", "admin")
+def train_now(category: str):
+    """Ask the learner to fine-tune the category's current checkpoint at its next look."""
+    back = url_for("checkpoints.index")
+    try:
+        store_checkpoints.request_training(database(), GarmentCategory(category), **actor())
+    except FoldLoopError as error:
+        return refused(error, back)
+    return done(f"The learner will train {category} at its next look.", back, category=category)
 
 
 _ACTIONS = {"publish": _publish, "make-current": _make_current, "retire": _retire, "reject": _reject}

@@ -17,7 +17,7 @@ from typing import Any, Literal
 from flask import Blueprint, Response, abort, jsonify, render_template
 from sqlalchemy import Float, case, func, select
 
-from app import database, plots
+from app import database, learning, plots
 from app.auth import role_required
 from app.errors import wants_json
 from app.stats import median_seconds
@@ -134,6 +134,8 @@ def _throughput_plot(db: Database) -> str:
 PLOTS = {
     "rounds": _rounds_plot,
     "checkpoints": _checkpoints_plot,
+    "learning-losses": learning.loss_plot,
+    "learning-scores": learning.score_plot,
     "annotations": _annotations_plot,
     "throughput": _throughput_plot,
 }
@@ -146,6 +148,7 @@ def dashboard_data(db: Database) -> dict[str, Any]:
         "checkpoints": [asdict(row) for row in outcomes(db, "checkpoint")],
         "annotations_per_hour": [{"hour": start.isoformat(), "annotations": count} for start, count in zip(starts, counts)],
         "throughput": [asdict(row) for row in throughput(db)],
+        "learning": [asdict(point) for point in learning.learning_curve(db)],
     }
 
 

@@ -108,3 +108,42 @@ def hourly_counts(title: str, hours: Sequence[dt.datetime], counts: Sequence[int
         axes.set_xlabel("hour (UTC)")
 
     return _draw(draw, title)
+
+
+def lines(
+    title: str,
+    xs: Sequence[float],
+    series: Mapping[str, Sequence[float | None]],
+    *,
+    xlabel: str,
+    ylabel: str,
+    point_labels: Sequence[str] | None = None,
+    log_y: bool = False,
+    ylim: tuple[float, float] | None = None,
+    empty_message: str = "no data yet",
+) -> str:
+    """One line with markers per series over ``xs`` (joining the points that have a value);
+    ``point_labels`` (e.g. checkpoint versions) are written above the x axis at each x."""
+    if not xs or not any(v is not None for values in series.values() for v in values):
+        return no_data(title, empty_message)
+    for name, values in series.items():
+        if len(values) != len(xs):
+            raise ValueError(f"series {name!r} has {len(values)} values for {len(xs)} x values")
+    colours = [*COLOURS, "#d64545", "#1b998b", "#5c5c5c", "#e377c2"]
+
+    def draw(axes) -> None:
+        for (name, values), colour in zip(series.items(), colours):
+            kept = [(x, v) for x, v in zip(xs, values) if v is not None]
+            axes.plot([x for x, _ in kept], [v for _, v in kept], marker="o", color=colour, label=name)
+        if log_y:
+            axes.set_yscale("log")
+        if ylim:
+            axes.set_ylim(*ylim)
+        for x, label in zip(xs, point_labels or ()):
+            axes.annotate(label, (x, 0), xycoords=("data", "axes fraction"), xytext=(0, 3),
+                          textcoords="offset points", ha="center", fontsize=7, color="#667085")
+        axes.set_xlabel(xlabel)
+        axes.set_ylabel(ylabel)
+        axes.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+
+    return _draw(draw, title)

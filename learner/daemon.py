@@ -32,9 +32,9 @@ from learner.datasets import (
 from learner.evaluation import GateTolerance, gate, summary, validation_scores
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
-from store import audit
 from store.blobs import BlobStore
 from store.checkpoints import (
+    TRAIN_NOW,
     add_checkpoint,
     current_checkpoint,
     load_checkpoint_bytes,
@@ -48,8 +48,6 @@ from store.models import Annotation, AuditEvent, Checkpoint, CollectionRound, Ep
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# the audit action an operator's "train now" records (object_type "category", object_id its value)
-TRAIN_NOW = "learner.train_now"
 # the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt
 STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=300.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4)
 
@@ -114,16 +112,12 @@ def _annotations(category: GarmentCategory, after: int, column: Any) -> Any:
             .where(CollectionRound.category == category, Annotation.id > after))
 
 
-def request_training(db: Database, category: GarmentCategory, *, actor: str, user_id: int | None = None) -> None:
-    """An operator's "train now": the learner trains at its next look, whatever the count."""
-    with db.transaction() as session:
-        audit.record(session, actor, TRAIN_NOW, "category", category.value, user_id=user_id)
-
-
 def _train_requested(db: Database, category: GarmentCategory, since: Any) -> bool:
+    """Whether an operator pressed "train now" for ``category`` after ``since``."""
     with db.session() as session:
-        return session.scalar(select(func.count(AuditEvent.id)).where(
-            AuditEvent.action == TRAIN_NOW, AuditEvent.object_id == category.value, AuditEvent.at > since)) > 0
+        events = session.scalars(select(AuditEvent.details).where(AuditEvent.action == TRAIN_NOW,
+                                                                  AuditEvent.at > since))
+        return any(details.get("category") == category.value for details in events)
 
 
 def watermark_of(checkpoint: Checkpoint) -> int:

@@ -139,6 +139,21 @@ def current_checkpoint(db: Database, category: GarmentCategory) -> Checkpoint | 
         return None if pointer is None else pointer.checkpoint
 
 
+# an operator's "train now": the learner trains at its next look, however few annotations are new
+TRAIN_NOW = "checkpoint.train_now"
+
+
+def request_training(db: Database, category: GarmentCategory, *, actor: str, user_id: int | None = None) -> None:
+    """Ask the learner for a training of ``category`` now (an audit event it looks for, named
+    after the current version it would fine-tune)."""
+    with db.transaction() as session:
+        pointer = session.get(CurrentCheckpoint, category)
+        if pointer is None:
+            raise Conflict(f"no {category.value} checkpoint is current: run `foldloop pretrain` first")
+        audit.record(session, actor, TRAIN_NOW, "checkpoint", pointer.checkpoint.version, user_id=user_id,
+                     category=category.value)
+
+
 def load_checkpoint_bytes(db: Database, blobs: BlobStore, version: int) -> bytes:
     with db.session() as session:
         checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version))

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from learner.daemon import LearnerConfig, due, finish_pending, request_training, run, train_once, watermark_of
+from learner.daemon import LearnerConfig, due, finish_pending, run, train_once, watermark_of
 from learner.evaluation import GateTolerance, gate
-from store.checkpoints import current_checkpoint
+from store.checkpoints import current_checkpoint, request_training
 from store.enums import CheckpointStatus
 from store.models import AuditEvent, Checkpoint
 from tests.learner.store_data import (
