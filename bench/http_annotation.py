@@ -1,0 +1,296 @@
+"""Throughput of the annotation path over real HTTP: 1, 8 and 32 annotator clients against the
+served app (waitress, real sockets) on SQLite and PostgreSQL.
+
+Each client does what the annotation page does for a fling sample: lease (with an idempotency
+key), fetch the sample, one 3D-view update per judgement (the page shows each comparison's
+pairs), submit (retried with the same idempotency key if the connection drops). Printed per
+database and client count: cycles/s, p50/p99 per endpoint; against two baselines from the same
+run: ``GET /api/whoami`` (the HTTP overhead) and the store's own lease+submit cycles/s with as
+many threads (``bench.store_throughput``'s cycle, without HTTP).
+
+    .venv/bin/python -m bench.http_annotation [--cycles 6] [--clients 1,8,32] [--databases sqlite,postgresql]
+
+The load test of tests/reliability drives the same clients (``annotate``) and checks the
+store afterwards with ``audit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import logging
+import os
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select
+from waitress.server import create_server
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.append(str(ROOT / "tests"))  # after the root, so tests/app never shadows app
+
+from store.db import Database  # noqa: E402
+from store.enums import LeaseStatus  # noqa: E402
+from store.models import Annotation, Lease, Sample  # noqa: E402
+
+RETRIES = 5
+
+
+@dataclass
+class Tally:
+    """What the clients saw: latency per endpoint, acknowledged annotations, errors by kind."""
+
+    seconds: dict[str, list[float]] = field(default_factory=dict)
+    acknowledged: list[tuple[int, int]] = field(default_factory=list)  # (annotation id, sample id)
+    errors: Counter[str] = field(default_factory=Counter)
+    cycles: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, endpoint: str, seconds: float) -> None:
+        with self.lock:
+            self.seconds.setdefault(endpoint, []).append(seconds)
+
+    def merge_errors(self, kind: str) -> None:
+        with self.lock:
+            self.errors[kind] += 1
+
+
+class AnnotatorClient:
+    """One annotator's keep-alive HTTP connection with their API token. A dropped connection
+    is reopened and the request sent again (requests that change state carry idempotency keys)."""
+
+    def __init__(self, port: int, token: str, tally: Tally) -> None:
+        self.port, self.tally = port, tally
+        self.headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+        self.connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+
+    def call(self, method: str, path: str, body: dict | None = None, endpoint: str | None = None,
+             **headers: str) -> tuple[int, Any]:
+        payload = None if body is None else json.dumps(body)
+        for attempt in range(RETRIES):
+            start = time.perf_counter()
+            try:
+                self.connection.request(method, path, body=payload, headers={**self.headers, **headers})
+                response = self.connection.getresponse()
+                data = response.read()
+            except (ConnectionError, http.client.HTTPException, TimeoutError, OSError):
+                self.tally.merge_errors("connection")
+                self.connection.close()
+                self.connection = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60)
+                time.sleep(0.05 * (attempt + 1))
+                continue
+            self.tally.add(endpoint or path.split("?")[0], time.perf_counter() - start)
+            if response.status >= 500:
+                self.tally.merge_errors(f"{response.status}")
+            return response.status, json.loads(data) if data else None
+        raise ConnectionError(f"{method} {path}: no answer after {RETRIES} tries")
+
+
+def annotate(client: AnnotatorClient, cycles: int, *, view: str | None = None, patience_s: float = 20.0) -> None:
+    """``cycles`` lease -> sample -> judgements -> submit cycles, as the annotation page runs them."""
+    done, waited_since = 0, None
+    while done < cycles:
+        key = uuid.uuid4().hex
+        status, reply = client.call("POST", "/api/lease", {"idempotency_key": key, **({"view": view} if view else {})})
+        grant = (reply or {}).get("lease") if status == 200 else None
+        if grant is None:  # the queue is empty for now: the worker is still logging samples
+            waited_since = waited_since or time.monotonic()
+            if time.monotonic() - waited_since > patience_s:
+                return
+            time.sleep(0.05)
+            continue
+        waited_since = None
+        status, sample = client.call("GET", "/api/sample?arrays=xyz,rgb", **{"X-Lease-Token": grant["token"]})
+        if status != 200:
+            client.tally.merge_errors(f"sample {status}")
+            continue
+        comparisons = []
+        for question in sample["comparisons"]:
+            if view:
+                overlay = {"pairs": [{"name": "A", "xyz": question["first"]["xyz"]},
+                                     {"name": "B", "xyz": question["second"]["xyz"]}]}
+                client.call("POST", f"/api/view/{view}", {"token": grant["token"], "overlay": overlay},
+                            endpoint="/api/view (judgement)")
+            comparisons.append({"first": question["first"], "second": question["second"], "label": "first_better",
+                                "shown_first": question["shown_first"], "source": "ranking"})
+        answer = {"action": "fling", "action_points": sample["suggested_points"]["fling"],
+                  "comparisons": comparisons, "best_vs_all": True, "seconds_spent": 3.0}
+        body = {"token": grant["token"], "idempotency_key": key, "annotation": answer}
+        status, reply = client.call("POST", "/api/submit", body)
+        if status == 200:
+            with client.tally.lock:
+                client.tally.acknowledged.append((reply["annotation_id"], reply["sample_id"]))
+                client.tally.cycles += 1
+            done += 1
+        else:
+            client.tally.merge_errors(f"submit {status}: {(reply or {}).get('error', '')[:60]}")
+
+
+def run_clients(port: int, tokens: list[str], cycles: int, tally: Tally, views: list[str] | None = None) -> float:
+    """Each token's client runs ``cycles`` cycles in its own thread; the wall seconds taken."""
+    clients = [AnnotatorClient(port, token, tally) for token in tokens]
+    threads = [threading.Thread(target=annotate, args=(client, cycles), kwargs={"view": views[i] if views else None})
+               for i, client in enumerate(clients)]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return time.perf_counter() - start
+
+
+def serve(app: Any, threads: int = 8) -> Any:
+    """The app served by waitress on a free loopback port, in a daemon thread."""
+    logging.getLogger("waitress.queue").setLevel(logging.ERROR)  # "task queue depth" is expected under load
+    server = create_server(app, host="127.0.0.1", port=0, threads=threads)
+    threading.Thread(target=server.run, daemon=True).start()
+    return server
+
+
+@dataclass(frozen=True)
+class Audit:
+    """The store's state after a run, counted from the database."""
+
+    samples_with_two_live_leases: int
+    room_mismatches: int  # samples whose leases_live differs from their live lease rows
+    lost: int  # acknowledged annotations missing from the database
+    duplicated: int  # annotations beyond one per (annotator, sample) or per idempotency key
+    annotations: int
+    acknowledged: int
+
+
+def audit(db: Database, tally: Tally) -> Audit:
+    with db.session() as session:
+        live = dict(session.execute(select(Lease.sample_id, func.count(Lease.id))
+                                    .where(Lease.status == LeaseStatus.live).group_by(Lease.sample_id)).all())
+        room = dict(session.execute(select(Sample.id, Sample.leases_live)).all())
+        rows = session.execute(select(Annotation.id, Annotation.sample_id, Annotation.user_id,
+                                      Annotation.idempotency_key)).all()
+    by_id = {row.id: row.sample_id for row in rows}
+    pairs = Counter((row.user_id, row.sample_id) for row in rows)
+    keys = Counter((row.user_id, row.idempotency_key) for row in rows)
+    acknowledged = set(tally.acknowledged)
+    return Audit(
+        samples_with_two_live_leases=sum(1 for count in live.values() if count > 1),
+        room_mismatches=sum(1 for sample_id, count in room.items() if count != live.get(sample_id, 0)),
+        lost=sum(1 for annotation_id, sample_id in acknowledged if by_id.get(annotation_id) != sample_id),
+        duplicated=sum(count - 1 for count in pairs.values() if count > 1) + sum(c - 1 for c in keys.values() if c > 1),
+        annotations=len(rows),
+        acknowledged=len(acknowledged),
+    )
+
+
+def percentiles(tally: Tally) -> dict[str, tuple[float, float, int]]:
+    """Per endpoint: (p50 ms, p99 ms, calls)."""
+    return {endpoint: (float(np.percentile(values, 50) * 1000), float(np.percentile(values, 99) * 1000), len(values))
+            for endpoint, values in sorted(tally.seconds.items())}
+
+
+# --- the benchmark ----------------------------------------------------------------------------
+
+
+def _store_cycles_per_s(db: Database, user_ids: list[int], cycles: int, blobs: Any) -> float:
+    """The store's own lease+submit cycle (as bench.store_throughput), one thread per annotator."""
+    from store.leasing import lease_next_sample, submit_annotation
+
+    def loop(user_id: int) -> None:
+        for n in range(cycles):
+            grant = lease_next_sample(db, user_id, max_live=1)
+            if grant is None:
+                return
+            submit_annotation(db, blobs, grant.token, user_id, {"action": "drag", "action_points": [[0, 0, 0], [0.1, 0, 0]]},
+                              f"store-{user_id}-{n}-{uuid.uuid4().hex[:6]}")
+
+    threads = [threading.Thread(target=loop, args=(user_id,)) for user_id in user_ids]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return len(user_ids) * cycles / (time.perf_counter() - start)
+
+
+def _database(kind: str, folder: Path) -> str:
+    from sqlalchemy import create_engine, text
+
+    from store.migrate import upgrade
+
+    if kind == "sqlite":
+        url = f"sqlite:///{folder / 'foldloop.db'}"
+    else:
+        admin_url = os.environ.get("FOLDLOOP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+        name = f"foldloop_bench_{uuid.uuid4().hex[:8]}"
+        admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+        with admin.connect() as connection:
+            connection.execute(text(f'CREATE DATABASE "{name}"'))
+        admin.dispose()
+        url = admin_url.rsplit("/", 1)[0] + "/" + name
+    upgrade(url)
+    return url
+
+
+def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
+    from factories import make_accounts, make_samples
+
+    from app import create_app
+    from app.viewer import start_viewer
+    from store.accounts import create_token
+
+    folder = Path(tempfile.mkdtemp(prefix="foldloop-bench-http-"))
+    url = _database(kind, folder)
+    db = Database(url)
+    app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "bench", "GOLD_RATE": 0.0})
+    blobs = app.extensions["foldloop.store"][1]
+    accounts = make_accounts(db, annotators=clients)
+    make_samples(db, blobs, 2 * clients * cycles, points=points)
+    tokens = [create_token(db, user.username, "bench")[1] for user in accounts.annotators]
+    viewer = start_viewer(app, "127.0.0.1", 0)
+    server = serve(app, threads=8)
+    port = server.effective_port
+    whoami = Tally()
+    probe = AnnotatorClient(port, tokens[0], whoami)
+    for _ in range(100):
+        probe.call("GET", "/api/whoami")
+    views = [viewer.open_view(user.id)[0] for user in accounts.annotators]
+    tally = Tally()
+    seconds = run_clients(port, tokens, cycles, tally, views)
+    store_rate = _store_cycles_per_s(db, [user.id for user in accounts.annotators], cycles, blobs)
+    http_rate = tally.cycles / seconds
+    print(f"\n{kind}, {clients} clients, {tally.cycles} cycles: {http_rate:.1f} cycles/s over HTTP; "
+          f"store alone {store_rate:.1f} cycles/s (HTTP = {http_rate / store_rate:.2f} x store); "
+          f"GET /api/whoami p50 {np.median(whoami.seconds['/api/whoami']) * 1000:.2f} ms; errors {dict(tally.errors) or 0}")
+    for endpoint, (p50, p99, calls) in percentiles(tally).items():
+        print(f"  {endpoint:<24} p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  ({calls} calls)")
+    print(f"  store afterwards: {audit(db, tally)}")
+    server.close()
+    viewer.server.stop()
+    db.dispose()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=6, help="cycles per client")
+    parser.add_argument("--clients", default="1,8,32")
+    parser.add_argument("--databases", default="sqlite,postgresql")
+    parser.add_argument("--points", type=int, default=20_000, help="points per sample cloud")
+    args = parser.parse_args()
+    os.environ.setdefault("FOLDLOOP_PASSWORD_HASH_METHOD", "pbkdf2:sha256:1000")
+    print(f"load: {os.getloadavg()}")
+    for kind in args.databases.split(","):
+        for clients in (int(n) for n in args.clients.split(",")):
+            bench_one(kind, clients, args.cycles, args.points)
+    print(f"load: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
