@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ from store.checkpoints import (
 )
 from store.db import Database
 from store.enums import CheckpointStatus, GarmentCategory
+from store.errors import FoldLoopError
 from store.models import Annotation, AuditEvent, Checkpoint, CollectionRound, Episode, Sample
 
 log = logging.getLogger(__name__)
@@ -237,21 +239,29 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
 
 
 def run(db: Database, blobs: BlobStore, config: LearnerConfig, *, once: bool = False,
-        evaluate: Any = None) -> None:
+        evaluate: Callable[[], Any] | None = None) -> None:
     """The daemon loop: finish what a killed learner left, then train whenever ``due``; between
-    trainings call ``evaluate()`` (the simulation evaluation and rollback), if given."""
+    trainings call ``evaluate()`` (the simulation evaluation and rollback), if given. A training
+    or evaluation the data cannot support (no demonstrations nor training feedback, no test
+    garments) is logged and tried again at the next look, not fatal."""
     fabric = make_fabric(config.train)
     if fabric.world_size > 1:
         fabric.launch()
-    for version in finish_pending(db, config.category) if fabric.is_global_zero else []:
-        log.info("finished the gate decision of checkpoint v%d left by a stopped learner", version)
+    if fabric.is_global_zero:
+        for version in finish_pending(db, config.category):
+            log.info("finished the gate decision of checkpoint v%d left by a stopped learner", version)
+        if current_checkpoint(db, config.category) is None:
+            log.info("waiting for a published %s checkpoint (`foldloop pretrain`)", config.category.value)
     while True:
         reason = fabric.broadcast(due(db, config) if fabric.is_global_zero else None)
-        if reason is not None:
-            log.info("training %s: %s", config.category.value, reason)
-            train_once(db, blobs, config, fabric)
-        elif evaluate is not None and fabric.is_global_zero:
-            evaluate()
+        try:
+            if reason is not None:
+                log.info("training %s: %s", config.category.value, reason)
+                train_once(db, blobs, config, fabric)
+            elif evaluate is not None and fabric.is_global_zero:
+                evaluate()
+        except (FoldLoopError, ValueError) as error:
+            log.error("learner for %s: %s; trying again in %g s", config.category.value, error, config.poll_seconds)
         if once:
             return
         time.sleep(config.poll_seconds)

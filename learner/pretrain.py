@@ -190,6 +190,7 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
         raise InvalidInput(f"no {config.category.value} demonstrations to train on")
     model_config = get_config(config.config_name)
     train_set = DemonstrationDataset(demos["train"], blobs, model_config)
+    # fewer than SplitRule.holdout_every episodes hold none out: then the loss is on training data, and says so
     validation = DemonstrationDataset(demos["validation"] or demos["train"], blobs, model_config, seed=0)
     log.info("stage 1 on %d demonstrations (%d held out, %d episodes collected now)", len(demos["train"]),
              len(demos["validation"]), collected)
@@ -205,7 +206,9 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
         sim = evaluate(model_decider(Policy(model), None), held_out_garments(db, config.category), config.sim_eval)
         sim["config"] = config.sim_eval.to_dict()
     summary = {"stage": 1, "annotation_watermark": 0, "demonstrations": len(demos["train"]),
-               "held_out": {"demonstrations": len(demos["validation"])}, "steps": result.steps,
+               "held_out": {"demonstrations": len(demos["validation"])},
+               "validation_on": "held-out episodes" if demos["validation"] else "training demonstrations",
+               "steps": result.steps,
                "seconds": round(result.seconds, 2), "resumed_from": result.resumed_from, "losses": result.losses,
                "samples_per_second": result.samples_per_second, "train_config": config.train.to_dict(),
                "split": config.split.to_dict()}

@@ -10,6 +10,7 @@ import pytest
 from sqlalchemy import select
 
 from learner.daemon import LearnerConfig, due, finish_pending, run, train_once, watermark_of
+from learner.datasets import SplitRule
 from learner.evaluation import GateTolerance, gate
 from store.checkpoints import current_checkpoint, request_training
 from store.enums import CheckpointStatus
@@ -115,3 +116,12 @@ def test_sigkill_during_publish_leaves_the_old_current_and_the_restart_finishes(
     assert finish_pending(db, CATEGORY) == [2]
     assert current_checkpoint(db, CATEGORY).version == 2
     assert finish_pending(db, CATEGORY) == []
+
+
+def test_a_training_the_data_cannot_support_is_logged_not_fatal(db, blobs, annotators, tmp_path, caplog):
+    publish_untrained(db, blobs)
+    make_feedback(db, blobs, annotators[0], samples=2)  # episode 1: held out by 1 in 2, no demonstrations
+    cfg = config(tmp_path, min_new=1, split=SplitRule(holdout_every=2))
+    run(db, blobs, cfg, once=True)
+    assert "nothing to train on" in caplog.text
+    assert current_checkpoint(db, CATEGORY).version == 1
