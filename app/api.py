@@ -27,6 +27,7 @@ import numpy as np
 from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
 from sqlalchemy import func, select
+from sqlalchemy.orm import joinedload
 
 from app import database, store_of
 from app.auth import role_required
@@ -63,6 +64,16 @@ def _text(body: dict[str, Any], key: str) -> str:
 def live_lease(token: str, user_id: int) -> Lease:
     """The caller's live lease for ``token``, or a LeaseError that says what is wrong with it."""
     return leasing.live_lease(database(), token, user_id)
+
+
+def leased_sample(token: str) -> tuple[Lease, Sample]:
+    """The caller's live lease for ``token`` and its sample, episode and garment loaded (the one
+    "load it or refuse" of the views that show a leased sample); LeaseError when not theirs."""
+    lease = live_lease(token, current_user.id)
+    with database().session() as session:
+        row = session.get(Sample, lease.sample_id, options=[joinedload(Sample.episode)])
+    assert row is not None  # the lease's foreign key guarantees it
+    return lease, row
 
 
 def progress(user_id: int) -> dict[str, int]:
@@ -188,19 +199,14 @@ def sample():
     """The leased sample: its cloud, the executed action, the model's prediction, the
     comparisons to judge (same for every call with this lease) and the suggested points."""
     wanted = _wanted_arrays()
-    lease = live_lease(request.headers.get("X-Lease-Token", ""), current_user.id)
-    database, blobs = store_of(current_app)
-    with database.session() as session:
-        row = session.get(Sample, lease.sample_id)
-        assert row is not None  # the lease's foreign key guarantees it
-        category = row.episode.garment.category.value
-    arrays = load_arrays(blobs, row, wanted) if wanted else {}
+    lease, row = leased_sample(request.headers.get("X-Lease-Token", ""))
+    arrays = load_arrays(store_of(current_app)[1], row, wanted) if wanted else {}
     return jsonify(
         sample_id=row.id,
         lease_id=lease.id,
         episode_id=row.episode_id,
         step=row.step,
-        category=category,
+        category=row.episode.garment.category.value,
         arrays={name: _wire(arrays[name], WIRE_ARRAYS[name]) for name in wanted},
         executed={
             "action_type": row.action_type.value if row.action_type is not None else None,
@@ -246,14 +252,10 @@ def _show_in_view(view_id: str, token: str) -> None:
     """Put the lease's sample in the caller's 3D view (only theirs: the view checks its owner)."""
     viewer = _viewer()
     viewer.check_owner(view_id, current_user.id)
-    lease = live_lease(token, current_user.id)
+    lease, row = leased_sample(token)
     if viewer.sample_of(view_id) == lease.sample_id:
         return
-    database, blobs = store_of(current_app)
-    with database.session() as session:
-        row = session.get(Sample, lease.sample_id)
-    assert row is not None
-    arrays = load_arrays(blobs, row, ["xyz", "rgb"])
+    arrays = load_arrays(store_of(current_app)[1], row, ["xyz", "rgb"])
     prediction = prediction_of(row)
     candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
     viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
