@@ -13,8 +13,9 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
   result, cached per pair within a sample) or from the keypoint proxy (``keypoints``: closeness
   of both grasps to the shoulders, ``fling_pair_score``). Within a margin the pairs are "equal".
-- "My pair beats every predicted pair" (best-vs-all, fling answers only): the expert's own pair
-  against the pairs it was shown, by the same oracle.
+- "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
+  expert's own pair beats, by the same oracle, each pair that a "yes" stands for
+  (``store.questions.best_vs_all``).
 - Like a person, it is sometimes wrong (``noise``: a definite label replaced by another) and
   sometimes unsure (``cant_tell``).
 
@@ -157,22 +158,36 @@ def decode_npy(text: str) -> np.ndarray:
     return np.load(io.BytesIO(base64.b64decode(text)), allow_pickle=False)
 
 
+class Unanswerable(FoldLoopError):
+    """The sample cannot be rebuilt in this simulator; it is skipped, as a person skips."""
+
+
 def rebuild(truth: dict[str, Any]) -> SimSample:
-    """The simulator at the sample's step, from ``GET /api/sim/sample``'s reply."""
+    """The simulator at the sample's step, from ``GET /api/sim/sample``'s reply: the garment
+    rebuilt from its template, seen by the camera that took the frame, the cloth restored."""
     from robot_worker.rig import Frame
+    from robot_worker.sim.camera import Camera
     from robot_worker.sim.garment import GarmentTemplate
     from robot_worker.sim.rig import SimRig
 
     arrays = {name: decode_npy(text) for name, text in truth["arrays"].items()}
-    camera = truth["camera"] or {}
-    rig = SimRig(GarmentTemplate.from_params(truth["garment"]["template_params"]), int(truth["episode"]["seed"]))
-    rig.cloth.set_state(arrays["sim_state"])
-    frame = Frame(
-        rgb=arrays["image"], depth=arrays["depth"], mask=arrays["mask"], points_xyz=arrays["xyz"],
-        points_rgb=arrays["rgb"], points_nocs=arrays["nocs"], points_vertex=arrays["vertex"],
-        intrinsics=np.asarray(camera.get("intrinsics", np.eye(3))), extrinsics=np.asarray(camera.get("extrinsics", np.eye(4))),
-    )
-    return SimSample(int(truth["sample_id"]), rig, arrays["sim_state"], frame)
+    fields = truth["camera"] or {}
+    intrinsics, extrinsics = np.asarray(fields["intrinsics"]), np.asarray(fields["extrinsics"])
+    # a simulated camera is fixed by its image size, focal length and height above the table
+    camera = Camera(width=int(fields["width"]), height_px=int(fields["height"]), focal=float(intrinsics[0, 0]),
+                    height=float(extrinsics[2, 3]))
+    rig = SimRig(GarmentTemplate.from_params(truth["garment"]["template_params"]), int(truth["episode"]["seed"]),
+                 camera=camera)
+    state = arrays["sim_state"]
+    if state.shape != rig.positions.shape:
+        raise Unanswerable(f"sample {truth['sample_id']}: its cloth state has {len(state)} vertices but garment "
+                           f"{truth['garment']['name']}'s template builds {len(rig.positions)} (a worker that "
+                           f"overrides the cloth's grid step does not record it)")
+    rig.cloth.set_state(state)
+    frame = Frame(rgb=arrays["image"], depth=arrays["depth"], mask=arrays["mask"], points_xyz=arrays["xyz"],
+                  points_rgb=arrays["rgb"], points_nocs=arrays["nocs"], points_vertex=arrays["vertex"],
+                  intrinsics=intrinsics, extrinsics=extrinsics)
+    return SimSample(int(truth["sample_id"]), rig, state, frame)
 
 
 # ---- oracles -------------------------------------------------------------------------------
@@ -287,10 +302,11 @@ def _pair(side: dict[str, Any]) -> np.ndarray:
     return np.asarray(side["xyz"], dtype=float)  # (2, 3)
 
 
-def answer(sample: SimSample, questions: list[dict[str, Any]], oracle: PairOracle, person: Person) -> Answer:
+def answer(sample: SimSample, shown: dict[str, Any], oracle: PairOracle, person: Person) -> Answer:
     """The expert's action for the sample's state, and for a fling the comparisons the page
-    asked (``questions`` from ``GET /api/sample``) and the best-vs-all reply."""
+    asked and the best-vs-all reply (``shown``: ``GET /api/sample``'s reply)."""
     from robot_worker.sim.expert import expert_action
+    from store.questions import best_vs_all
 
     metrics = sample.rig.metrics()
     folds_done = 2 if metrics.fold2 else 1 if metrics.fold1 else 0
@@ -299,6 +315,7 @@ def answer(sample: SimSample, questions: list[dict[str, Any]], oracle: PairOracl
         "action": expert.action_type.value,
         "action_points": [[float(value) for value in point] for point in expert.points],
     }
+    questions = shown["comparisons"]
     if expert.action_type is not ActionType.fling or not questions:
         return Answer(annotation, [])
     truths = [judge(oracle, _pair(q["first"]), _pair(q["second"])) for q in questions]
@@ -307,10 +324,11 @@ def answer(sample: SimSample, questions: list[dict[str, Any]], oracle: PairOracl
          "shown_first": q["shown_first"], "source": "ranking"}
         for q, truth in zip(questions, truths)
     ]
+    # "yes" stands for "my pair beats each of these" (best first, so a "no" is found early)
     own = np.asarray(expert.points, dtype=float)
-    shown = {tuple(map(tuple, q[side]["xyz"])) for q in questions for side in ("first", "second")}
-    annotation["best_vs_all"] = all(judge(oracle, own, np.asarray(pair)) is ComparisonLabel.first_better
-                                    for pair in shown)
+    claimed = best_vs_all(shown["prediction"], annotation["action_points"], True)
+    annotation["best_vs_all"] = all(judge(oracle, own, np.asarray(c.second.xyz)) is ComparisonLabel.first_better
+                                    for c in claimed)
     return Answer(annotation, truths)
 
 
@@ -422,25 +440,28 @@ class SimAnnotator:
                 headers = {"X-Lease-Token": token}
                 shown = self.client.get("/api/sample?arrays=", headers)
                 sample = rebuild(self.client.get(f"/api/sim/sample?arrays={SIM_ARRAYS}", headers))
-                reply = self._answer_and_submit(token, sample, shown["comparisons"], started)
-        except ApiError as error:
-            if error.status not in (409, 422):
+                reply = self._answer_and_submit(token, sample, shown, started)
+        except (ApiError, Unanswerable) as error:
+            if isinstance(error, ApiError) and error.status not in (409, 422):
                 raise
             log.warning("sample %d skipped: %s", sample_id, error)
             self._unanswerable.add(sample_id)
             self.summary.skipped += 1
             self._release(token)
             return True
+        except KeyboardInterrupt:  # stopped mid-answer: give the sample back for someone else
+            self._release(token)
+            raise
         log.info("sample %d answered: annotation %d, %d comparisons%s", sample_id, reply["annotation_id"],
                  reply["comparisons"], " (repeat)" if reply["repeated"] else "")
         return True
 
-    def _answer_and_submit(self, token: str, sample: SimSample, questions: list[dict[str, Any]],
+    def _answer_and_submit(self, token: str, sample: SimSample, shown: dict[str, Any],
                            started: float) -> dict[str, Any]:
         oracle = make_oracle(self.config.oracle, sample)
-        result = answer(sample, questions, oracle, self.person)
+        result = answer(sample, shown, oracle, self.person)
         result.annotation["seconds_spent"] = time.monotonic() - started
-        self._audit(sample, oracle, questions, result)
+        self._audit(sample, oracle, shown["comparisons"], result)
         body = {"token": token, "idempotency_key": uuid.uuid4().hex, "annotation": result.annotation}
         reply = self.client.post("/api/submit", body)  # the client retries with this same key
         self.summary.annotated += 1
@@ -484,13 +505,15 @@ class SimAnnotator:
 @click.option("--stop-when-empty", is_flag=True, help="Stop when the queue is empty instead of waiting.")
 @click.option("--audit-every", type=click.IntRange(0), default=5, show_default=True,
               help="With --oracle keypoints, roll out every N-th sample too, to measure agreement (0: never).")
+@click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=5.0, show_default=True,
+              help="Seconds between looks at an empty queue.")
 @click.option("--seed", type=int, default=None, help="Seed of the noise and can't-tell draws.")
 def annotate_sim(url: str, token: str, oracle: OracleKind, noise: float, cant_tell: float, max_samples: int | None,
-                 stop_when_empty: bool, audit_every: int, seed: int | None) -> None:
+                 stop_when_empty: bool, audit_every: int, poll_seconds: float, seed: int | None) -> None:
     """Annotate samples over the web app's JSON API as a person would, from simulator ground truth."""
     annotator = SimAnnotator(AnnotatorConfig(url=url, token=token, oracle=oracle, noise=noise, cant_tell=cant_tell,
                                              max_samples=max_samples, stop_when_empty=stop_when_empty,
-                                             audit_every=audit_every, seed=seed))
+                                             audit_every=audit_every, poll_seconds=poll_seconds, seed=seed))
     try:
         annotator.run()
     except KeyboardInterrupt:

@@ -139,7 +139,11 @@ def test_children_are_stopped_even_when_the_output_is_gone() -> None:
         time.sleep(0.05)
     process = supervisor.running[0].process
     assert process is not None
-    out.close()  # as when the terminal or the pipe reading ``foldloop up`` goes away
-    supervisor.stop()
-    runner.join(timeout=30)
-    assert not runner.is_alive() and process.poll() is not None
+    try:
+        out.close()  # as when the terminal or the pipe reading ``foldloop up`` goes away
+        supervisor.stop()
+        runner.join(timeout=30)
+        assert not runner.is_alive() and process.poll() is not None
+    finally:
+        if process.poll() is None:  # a failing run leaves nothing behind either
+            process.kill()

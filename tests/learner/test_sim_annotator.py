@@ -1,4 +1,4 @@
-"""The simulated annotator against a served web app (waitress on a free port, real HTTP), on
+"""The simulated annotator against a served web app (real HTTP on a free port), on
 samples logged from real SimRig frames as the worker logs them (TEAM.md contract 3)."""
 
 from __future__ import annotations
@@ -16,11 +16,12 @@ from click.testing import CliRunner
 from factories import make_accounts, make_samples, prediction
 from flask import Flask
 from sqlalchemy import select
-from waitress.server import create_server
+from werkzeug.serving import make_server
 
 from app import create_app
 from foldloop.cli import main
 from learner.sim_annotator import AnnotatorConfig, ApiClient, ApiError, Person, SimAnnotator
+from robot_worker.rig import camera_fields, frame_arrays
 from robot_worker.sim.expert import expert_action, fling_pair_score
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.metrics import rewards
@@ -30,6 +31,7 @@ from store.blobs import LocalBlobStore
 from store.db import Database
 from store.enums import ActionType, Backend, ComparisonLabel, GarmentCategory, InitRecipe, Split
 from store.models import Annotation, Garment, Sample
+from store.questions import ranked_pairs
 from store.rounds import RoundSpec, claim_next_episode, start_round
 from store.samples import SampleFields, log_sample
 
@@ -52,15 +54,16 @@ def _free_port() -> int:
 
 @contextmanager
 def serving(application: Flask, port: int) -> Iterator[str]:
-    """The app served by waitress on 127.0.0.1:``port`` in a thread, stopped on exit."""
-    server = create_server(application, host="127.0.0.1", port=port, threads=4)
-    thread = threading.Thread(target=server.run, daemon=True)
+    """The app served over real HTTP on 127.0.0.1:``port`` by werkzeug's threaded server in a
+    thread (it shuts down cleanly from another thread), stopped on exit."""
+    server = make_server("127.0.0.1", port, application, threaded=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
         yield f"http://127.0.0.1:{port}"
     finally:
-        server.close()
-        server.task_dispatcher.shutdown()
+        server.shutdown()
+        server.server_close()
         thread.join(timeout=10)
 
 
@@ -101,12 +104,9 @@ def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED) -> Log
     rig.reset(InitRecipe(episode.init_recipe["kind"]))
     frame = rig.observe()
     predicted = prediction(frame.points_xyz, np.random.default_rng(seed))
-    arrays = {"xyz": frame.points_xyz, "rgb": frame.points_rgb, "image": frame.rgb, "depth": frame.depth,
-              "mask": frame.mask, "nocs": frame.points_nocs, "vertex": frame.points_vertex,
-              "sim_state": rig.positions.astype(np.float32)}
-    camera = {"intrinsics": frame.intrinsics.tolist(), "extrinsics": frame.extrinsics.tolist()}
+    arrays = {**frame_arrays(frame), "sim_state": rig.positions.astype(np.float32)}
     sample = log_sample(db, blobs, episode.id, 0, arrays,
-                        SampleFields(camera=camera, prediction=predicted, action_type=ActionType.fling,
+                        SampleFields(camera=camera_fields(frame), prediction=predicted, action_type=ActionType.fling,
                                      action_points=[predicted["candidates_xyz"][i] for i in predicted["best_pair"]],
                                      metrics_before=rig.metrics().as_dict()))
     rig.cloth.set_state(rig.positions.astype(np.float32))  # the state exactly as logged
@@ -169,12 +169,18 @@ def test_keypoints_labels_follow_the_shoulder_proxy_and_a_person_says_cant_tell(
         nearest = [int(np.argmin(np.linalg.norm(frame.points_xyz - np.asarray(p), axis=1))) for p in pair]
         return fling_pair_score(mesh, frame.points_nocs[nearest[0]], frame.points_nocs[nearest[1]])
 
-    ranking = _ranking(_annotation(served.db, logged.sample.id))
+    annotation = _annotation(served.db, logged.sample.id)
+    ranking = _ranking(annotation)
     assert len(ranking) == summary.comparisons > 0
     for comparison in ranking:
         a, b = proxy(comparison["first"]["xyz"]), proxy(comparison["second"]["xyz"])
         label = "equal" if abs(a - b) < 0.03 else "first_better" if a > b else "second_better"
         assert comparison["label"] == label
+    # best-vs-all: yes exactly when the expert's pair beats every pair the robot could fling
+    candidates = np.asarray(logged.sample.prediction["candidates_xyz"])
+    beaten = [proxy(annotation.action_points) - proxy(candidates[list(pair)]) >= 0.03
+              for pair in ranked_pairs(logged.sample.prediction)]
+    assert annotation.best_vs_all is all(beaten)
 
 
 def test_a_person_errs_and_hesitates_at_the_configured_rates() -> None:
