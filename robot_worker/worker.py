@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import select
 
+from policy.policy import Policy
 from robot_worker.decide import Decider, ExpertDecider, ModelDecider
 from robot_worker.episode import EpisodeConfig, EpisodeResult, Step, run_episode
 from robot_worker.rig import Rig, camera_fields, frame_arrays
@@ -96,12 +97,10 @@ class CheckpointCache:
 
     def __init__(self, db: Database, blobs: BlobStore) -> None:
         self.db, self.blobs = db, blobs
-        self.loaded: dict[GarmentCategory, tuple[int, object]] = {}
+        self.loaded: dict[GarmentCategory, tuple[int, Policy]] = {}
         self.problem = ""
 
-    def policy_for(self, category: GarmentCategory, pinned: int | None) -> tuple[object, int]:
-        from policy.policy import Policy
-
+    def policy_for(self, category: GarmentCategory, pinned: int | None) -> tuple[Policy, int]:
         version = pinned if pinned is not None else _current_version(self.db, category)
         previous = self.loaded.get(category)
         if version is None:
