@@ -375,7 +375,7 @@ def submit_annotation(
     _check_key(idempotency_key)
     now = now or utcnow()
     with db.session() as session:  # read and check outside the write transaction: blobs are slow
-        earlier = _by_key(session, user_id, idempotency_key)
+        earlier = _retry_of(session, user_id, idempotency_key, token)
         if earlier is not None:
             return earlier
         lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
@@ -386,12 +386,12 @@ def submit_annotation(
         assert sample is not None  # the lease's foreign key guarantees it
     answer = _checked(blobs, answer, sample)
     with db.transaction() as session:
-        earlier = _by_key(session, user_id, idempotency_key)
+        earlier = _retry_of(session, user_id, idempotency_key, token)
         if earlier is not None:
             return earlier
         closed = _close_live_lease(session, token, user_id, LeaseStatus.submitted, now)
         if closed is None:
-            earlier = _by_key(session, user_id, idempotency_key)  # a concurrent retry won
+            earlier = _retry_of(session, user_id, idempotency_key, token)  # a concurrent retry won
             if earlier is not None:
                 return earlier
             raise _lease_problem(session, token, user_id, now)
@@ -466,6 +466,20 @@ def _checked(blobs: BlobStore, answer: AnnotationPayload, sample: Sample) -> Ann
     if answer.action_points and "xyz" in sample.blobs:
         cloud = load_arrays(blobs, sample, ["xyz"])["xyz"]
     return questions.checked_answer(answer, sample.prediction, cloud)
+
+
+def _retry_of(session: Session, user_id: int, key: str, token: str) -> Annotation | None:
+    """The annotation an earlier submit with this key recorded, when this is its retry (the
+    same lease); a ``Conflict`` when the key was used on another lease, which would otherwise
+    be answered with the other sample's annotation and stay unanswered itself."""
+    earlier = _by_key(session, user_id, key)
+    if earlier is None or earlier.lease_id is None:
+        return earlier
+    lease = session.get(Lease, earlier.lease_id)
+    if lease is not None and lease.token_hash != hash_token(token):
+        raise Conflict(f"idempotency key {key!r} was used for another lease (annotation {earlier.id}); "
+                       "send a new key for a new answer")
+    return earlier
 
 
 def _by_key(session: Session, user_id: int, key: str) -> Annotation | None:

@@ -492,3 +492,25 @@ def test_a_json_body_that_is_not_an_object_is_refused(any_app, any_db):
                                           headers={"Accept": "application/json"})
     assert response.status_code == 422
     assert "JSON object" in response.get_json()["error"]
+
+
+def test_an_idempotency_key_reused_on_another_lease_is_a_conflict(app, db, accounts, blobs):
+    """Before: the second submit answered ``repeated: true`` with the first sample's id, and
+    the second lease stayed live unanswered."""
+    make_samples(db, blobs, 2, points=300)
+    _, token = create_token(db, "annotator0", "script")
+    headers = {"Authorization": f"Bearer {token}"}
+    client = app.test_client()
+    answer = {"action": "invalid", "invalid_reason": "blurred"}
+    first = _lease(client, headers)
+    assert client.post("/api/submit", json={"token": first["token"], "idempotency_key": "k", "annotation": answer},
+                       headers=headers).status_code == 200
+    second = _lease(client, headers)
+    reused = client.post("/api/submit", json={"token": second["token"], "idempotency_key": "k", "annotation": answer},
+                         headers=headers)
+    assert reused.status_code == 409 and "another lease" in reused.get_json()["error"]
+    # the retry of the first submit is still answered as a repeat
+    again = client.post("/api/submit", json={"token": first["token"], "idempotency_key": "k", "annotation": answer},
+                        headers=headers)
+    assert again.status_code == 200 and again.get_json()["repeated"] is True
+    assert client.post("/api/heartbeat", json={"token": second["token"]}, headers=headers).status_code == 200
