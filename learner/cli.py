@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import dataclasses
+import signal
 from pathlib import Path
 
 import click
@@ -71,6 +72,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
                                   lr=lr, devices=_devices(devices)),
         sim_eval=sim, sim_spacing=sim_spacing, state_dir=state_dir.resolve())
     db, blobs = open_database(), open_blob_store()
+    signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the episode in flight is given back
     result = run_pretrain(db, blobs, config)
     if result is None:
         click.echo("a stopped pretrain had stored version 1; it is published now")
@@ -85,6 +87,12 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
             untrained = evaluate(model_decider(Policy(UFONet(get_config(config_name))), None), garments, sim)
             click.echo("untrained network: " + _sim_line(untrained))
             click.echo("scripted expert:   " + _sim_line(expert_baseline(db, config.category, sim)))
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    """SIGTERM (``foldloop up``, a service manager, a background job's only stop) stops a pretrain
+    the way Ctrl-C does, so the workers give their episodes back and a rerun goes on from there."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def _sim_line(scores: dict) -> str:

@@ -106,8 +106,8 @@ def _pretrain_round(db: Database, config: PretrainConfig) -> CollectionRound | N
             Episode.round_id.in_([r.id for r in rounds]), Episode.status.in_(FINISHED))) or 0
     for collection_round in rounds:
         if collection_round.status is RoundStatus.paused:
-            change_round(db, collection_round.id, "resume", actor=ACTOR)
-        if collection_round.status in (RoundStatus.running, RoundStatus.paused):
+            return change_round(db, collection_round.id, "resume", actor=ACTOR)
+        if collection_round.status is RoundStatus.running:
             return collection_round
     missing = config.episodes - done
     if missing <= 0:

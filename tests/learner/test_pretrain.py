@@ -6,13 +6,14 @@ import pytest
 from sqlalchemy import select
 
 from learner.datasets import SplitRule
-from learner.pretrain import PretrainConfig, collect, pretrain
+from learner.pretrain import PretrainConfig, _pretrain_round, collect, pretrain
 from learner.sim_eval import SimEvalConfig, check_current, worse_by
 from learner.train import TrainConfig
 from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint
-from store.enums import CheckpointStatus
+from store.enums import CheckpointStatus, RoundPolicy, RoundStatus
 from store.errors import Conflict
 from store.models import AuditEvent, Checkpoint
+from store.rounds import change_round
 from tests.learner.store_data import CATEGORY, publish_untrained, register_sim_garments
 
 SIM = SimEvalConfig(episodes=1, max_steps=2, sim_spacing=0.05)
@@ -81,3 +82,16 @@ def test_worse_by_names_each_score_beyond_the_tolerance():
     child = {"coverage_after_unfolding": 0.7, "iou_after_unfolding": 0.58, "success_rate": 0.5}
     assert [r.split()[0] for r in worse_by(child, parent, 0.05)] == ["coverage_after_unfolding"]
     assert worse_by(parent, child, 0.05) == []
+
+
+def test_an_interrupted_pretrain_goes_on_with_its_round(db, tmp_path):
+    register_sim_garments(db)
+    config = PretrainConfig(CATEGORY, episodes=4, state_dir=tmp_path)
+    first = _pretrain_round(db, config)
+    assert first.target_episodes == 4 and first.policy is RoundPolicy.expert and first.name == "pretrain long_sleeve"
+    assert _pretrain_round(db, config).id == first.id  # not a second round
+    change_round(db, first.id, "pause", actor="operator")
+    resumed = _pretrain_round(db, config)
+    assert resumed.id == first.id and resumed.status is RoundStatus.running
+    change_round(db, first.id, "abort", actor="operator")  # nothing finished: all four again, in a new round
+    assert _pretrain_round(db, config).target_episodes == 4
