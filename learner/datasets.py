@@ -64,34 +64,33 @@ class SplitRule:
 
 
 @dataclass(frozen=True)
-class DemoRecord:
-    """One expert step: where its arrays are and what the expert did.
-
-    ``points`` (P, 3) world frame in the store's order (fling: left, right; the others: left
-    pick, right pick, left place, right place); ``rewards`` (R_C, R_A) of a fling, else None."""
+class StepRecord:
+    """One logged step as a dataset item: where its arrays are, the action (the expert's or an
+    annotator's) and its ``points`` (P, 3) world frame in the store's order (fling: left, right;
+    the others: left pick, right pick, left place, right place), and its stage."""
 
     sample_id: int
     episode_id: int
-    garment_id: int
     blobs: dict[str, str]
     action: ActionType
     points: tuple[tuple[float, float, float], ...]
     smoothed: bool
+
+
+@dataclass(frozen=True)
+class DemoRecord(StepRecord):
+    """An expert step; ``rewards`` (R_C, R_A) of a fling, else None."""
+
+    garment_id: int
     rewards: tuple[float, float] | None
 
 
 @dataclass(frozen=True)
-class FeedbackRecord:
+class FeedbackRecord(StepRecord):
     """One annotation (not superseded, not "invalid") of one sample, with its comparisons as
     (first pair (2, 3), second pair (2, 3), label code); ``cant_tell`` already left out."""
 
     annotation_id: int
-    sample_id: int
-    episode_id: int
-    blobs: dict[str, str]
-    action: ActionType
-    points: tuple[tuple[float, float, float], ...]
-    smoothed: bool
     comparisons: tuple[tuple[tuple[tuple[float, ...], ...], tuple[tuple[float, ...], ...], int], ...]
 
 
@@ -235,7 +234,7 @@ class _StoreDataset(Dataset):
     def __len__(self) -> int:
         return len(self.records)
 
-    def _cloud(self, record: Any) -> tuple[np.ndarray, np.ndarray]:
+    def _cloud(self, record: StepRecord) -> tuple[np.ndarray, np.ndarray]:
         """The full cloud (M, 3) and the indices (N,) of the points UFONet sees."""
         xyz = self.blobs.get_array(record.blobs[CLOUD]).astype(np.float32, copy=False)
         rng = np.random.default_rng(None if self.seed is None else (self.seed, record.sample_id))
