@@ -21,7 +21,7 @@ from robot_worker.sim.garment import (
     GarmentTemplate,
     template_to_world,
 )
-from robot_worker.sim.metrics import Metrics, _fixed_half, robust_rigid
+from robot_worker.sim.metrics import Metrics, fixed_half, robust_rigid
 from robot_worker.sim.rig import (
     ARM_BASES,
     GRIPPER_RADIUS,
@@ -153,7 +153,7 @@ def _body_fit(rig: SimRig) -> tuple[float, np.ndarray, np.ndarray, float]:
     world (x, y) of the collar half of the body, which the folds leave in place. A garment lying
     back up fits its mirror image better: then flip is -1 and left and right swap."""
     mesh = rig.mesh
-    anchor = _fixed_half(mesh)
+    anchor = fixed_half(mesh)
     scale = float(np.sqrt(mesh.area))
     fits = []
     for source, flip in ((mesh.canonical[anchor, :2], 1.0), (mesh.canonical[mesh.mirror[anchor], :2], -1.0)):

@@ -10,11 +10,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_worker.sim.garment import BODY, SLEEVE, GarmentMesh
+from robot_worker.sim.garment import BODY, LAYER_GAP, SLEEVE, GarmentMesh
 
 REWARD_SCALE = 0.072  # R_C = (d_before - d_after) / 0.072, as in ClothFunnels
 INLIER_ROUNDS = 5
 INLIER_FRACTION = 0.3  # inlier threshold is 0.3 * sqrt(area)
+FLAT_RESIDUAL = 0.1  # a part of the body lies flat in place when its mean residual is under this * sqrt(area)
+# share of sleeve vertices that must lie over body cloth for fold1: the expert's folds of flat
+# shirts give 0.97-1.0, but fold2 wraps the sleeves round its crease, where some lie beside the
+# body (0.84, back-up long sleeve); sleeves tucked under the body give 0.0-0.03
+ON_BODY_FRACTION = 0.75
 
 
 @dataclass(frozen=True)
@@ -23,7 +28,7 @@ class Metrics:
     iou: float
     canonicalisation: float
     alignment: float
-    fold1: bool  # both sleeves lie on the body
+    fold1: bool  # both sleeves lie on the body, which lies flat
     fold2: bool  # the body is folded in half
 
     def as_dict(self) -> dict[str, float | bool]:
@@ -102,12 +107,12 @@ def body_frame(positions: np.ndarray, mesh: GarmentMesh) -> np.ndarray:
     """(V, 2) current vertices mapped into the canonical frame by the rigid fit of the body's
     vertices that a fold leaves in place (the half near the collar and the shoulders)."""
     scale = float(np.sqrt(mesh.area))
-    anchor = _fixed_half(mesh)
+    anchor = fixed_half(mesh)
     rot, trans = robust_rigid(positions[anchor, :2], mesh.canonical[anchor, :2], scale)
     return positions[:, :2] @ rot.T + trans
 
 
-def _fixed_half(mesh: GarmentMesh) -> np.ndarray:
+def fixed_half(mesh: GarmentMesh) -> np.ndarray:
     """Body vertices on the collar half, which the folds leave in place (fold1 moves the
     sleeves, fold2 lays the hem half onto the collar half)."""
     top = mesh.rest_2d[:, 1] > 0.5 * mesh.template.body_length
@@ -117,32 +122,52 @@ def _fixed_half(mesh: GarmentMesh) -> np.ndarray:
 def fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
     """(fold1, fold2) of the garment or of its mirror image (a shirt lying back up folds the
     same way), see ``_fold_states``."""
-    plain = _fold_states(positions, mesh)
-    mirrored = _fold_states(positions[mesh.mirror], mesh)
+    on_body = _on_body(positions, mesh)
+    plain = _fold_states(positions, mesh, on_body)
+    mirrored = _fold_states(positions[mesh.mirror], mesh, on_body[mesh.mirror])
     return plain[0] or mirrored[0], plain[1] or mirrored[1]
 
 
-def _fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
+def _on_body(positions: np.ndarray, mesh: GarmentMesh) -> np.ndarray:
+    """(V,) whether body cloth lies under each vertex: a body vertex within one grid step of it
+    on the table and at least half a layer gap lower. A sleeve laid on the body has; a sleeve
+    tucked under it, or lying beside it, has not, though all three look alike from the side."""
+    sleeve, body = np.flatnonzero(mesh.part == SLEEVE), positions[mesh.part == BODY]
+    near = ((positions[sleeve, None, :2] - body[None, :, :2]) ** 2).sum(axis=2) < mesh.template.spacing ** 2
+    below = body[None, :, 2] < positions[sleeve, None, 2] - 0.5 * LAYER_GAP  # (sleeve, body)
+    out = np.zeros(len(positions), dtype=bool)
+    out[sleeve] = (near & below).any(axis=1)
+    return out
+
+
+def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) -> tuple[bool, bool]:
     """(fold1, fold2) judged from vertex positions in the body frame (the folding rules: fold1
     lays both sleeves on the body, fold2 folds the body in half, hem onto collar).
 
     Both need the collar half of the body, which neither fold moves, to be flat (mean residual
-    under 0.1 * sqrt(area)). fold1: at least 90 % of sleeve vertices lie within the body's
-    outline (with a margin of 10 % of the body width). fold2: the hem half's body vertices lie,
-    on average, within 0.12 * sqrt(area) of their mirror images across the body's middle line."""
+    under ``FLAT_RESIDUAL`` * sqrt(area)). fold2: the hem half's body vertices lie, on average,
+    within 0.12 * sqrt(area) of their mirror images across the body's middle line. fold1: the
+    hem half lies flat too, in place or folded by fold2; at least 90 % of sleeve vertices lie
+    within the body's outline (with a margin of 10 % of the body width) and ``ON_BODY_FRACTION``
+    of them over body cloth (``on_body``, (V,)). Without the last and the hem, a lump whose
+    collar half happened to lie flat, or a shirt landed with its sleeves tucked under, passed
+    for folded."""
     t = mesh.template
     scale = np.sqrt(mesh.area)
     aligned = body_frame(positions, mesh)  # canonical world frame, (V, 2)
     local = np.column_stack([-aligned[:, 0], 0.0 - aligned[:, 1]])  # undo the 180 degree turn
     ys = t.outline[:, 1]
     local[:, 1] += 0.5 * (ys.min() + ys.max())
-    anchor = _fixed_half(mesh)
-    body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < 0.1 * scale
-    margin = 0.1 * t.body_width
-    inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
-              & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
-    fold1 = bool(body_flat and inside[mesh.part == SLEEVE].mean() >= 0.9)
+    anchor = fixed_half(mesh)
+    body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < FLAT_RESIDUAL * scale
     moving = np.setdiff1d(np.flatnonzero(mesh.part == BODY), anchor)
     target = np.column_stack([mesh.rest_2d[moving, 0], t.body_length - mesh.rest_2d[moving, 1]])
     fold2 = bool(body_flat and np.linalg.norm(local[moving] - target, axis=1).mean() < 0.12 * scale)
+    hem_flat = np.linalg.norm(local[moving] - mesh.rest_2d[moving], axis=1).mean() < FLAT_RESIDUAL * scale
+    margin = 0.1 * t.body_width
+    inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
+              & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
+    sleeve = mesh.part == SLEEVE
+    fold1 = bool(body_flat and (hem_flat or fold2) and inside[sleeve].mean() >= 0.9
+                 and on_body[sleeve].mean() >= ON_BODY_FRACTION)
     return fold1, fold2

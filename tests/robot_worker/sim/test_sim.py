@@ -79,7 +79,8 @@ def test_metrics_identity_and_rotation():
 
 
 def test_renderer_matches_open3d_ray_casting():
-    o3d = pytest.importorskip("open3d")
+    import open3d as o3d  # a hard dependency (pyproject): a missing one must fail, not skip
+
     mesh = coarse("long_sleeve").mesh()
     vertices = mesh.canonical.copy()
     vertices[:, 2] += 0.2 * np.sin(3 * vertices[:, 0]) ** 2  # not flat, so depth varies
@@ -332,6 +333,19 @@ def test_fold_checks_on_constructed_folds(category):
     partial = mesh.rest_2d.copy()
     partial[hem_half, 1] += 0.25 * t.body_length
     assert not fold_states(_template_pose(mesh, partial, np.where(hem_half, 0.02, 0.0)), mesh)[1]
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_fold1_needs_the_sleeves_on_top_of_the_body(category):
+    """Sleeves folded onto the body pass fold1; the same sleeves tucked under the body (a fling
+    often lands a shirt so) fail it, though from the side, in the table plane, both look alike:
+    judged in the plane alone, a shirt never folded passed for folded."""
+    mesh = garment_set(category, "train", 1)[0].mesh()
+    assert fold_states(_sleeves_folded_over(mesh), mesh) == (True, False)
+    assert fold_states(_sleeves_folded_over(mesh, under=True), mesh) == (False, False)
+    # a shirt lying back up, sleeves folded onto its back: the same fold
+    turned = _sleeves_folded_over(mesh)[mesh.mirror] * [-1.0, 1.0, 1.0]
+    assert fold_states(turned, mesh)[0]
 
 
 @pytest.mark.slow
