@@ -43,7 +43,7 @@ from store.db import Database  # noqa: E402
 from store.enums import LeaseStatus  # noqa: E402
 from store.models import Annotation, Lease, Sample  # noqa: E402
 
-RETRIES = 5
+PATIENCE_S = 2.0  # how long a client keeps resending a request whose connection dropped
 
 
 @dataclass
@@ -67,19 +67,25 @@ class Tally:
 
 class AnnotatorClient:
     """One annotator's keep-alive HTTP connection with their API token. A dropped connection
-    is reopened and the request sent again (requests that change state carry idempotency keys)."""
+    is reopened and the request sent again for up to ``patience_s`` (requests that change state
+    carry idempotency keys, so a resent one is harmless). ``in_submit`` is set while a submit
+    is on the wire (the fault test kills the server then)."""
 
-    def __init__(self, port: int, token: str, tally: Tally) -> None:
-        self.port, self.tally = port, tally
+    def __init__(self, port: int, token: str, tally: Tally, patience_s: float = PATIENCE_S,
+                 in_submit: threading.Event | None = None) -> None:
+        self.port, self.tally, self.patience_s, self.in_submit = port, tally, patience_s, in_submit
         self.headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
         self.connection = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
 
     def call(self, method: str, path: str, body: dict | None = None, endpoint: str | None = None,
              **headers: str) -> tuple[int, Any]:
         payload = None if body is None else json.dumps(body)
-        for attempt in range(RETRIES):
+        deadline = time.monotonic() + self.patience_s
+        while True:
             start = time.perf_counter()
             try:
+                if self.in_submit is not None and path == "/api/submit":
+                    self.in_submit.set()
                 self.connection.request(method, path, body=payload, headers={**self.headers, **headers})
                 response = self.connection.getresponse()
                 data = response.read()
@@ -87,13 +93,14 @@ class AnnotatorClient:
                 self.tally.merge_errors("connection")
                 self.connection.close()
                 self.connection = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60)
-                time.sleep(0.05 * (attempt + 1))
+                if time.monotonic() > deadline:
+                    raise ConnectionError(f"{method} {path}: no answer within {self.patience_s} s") from None
+                time.sleep(0.1)
                 continue
             self.tally.add(endpoint or path.split("?")[0], time.perf_counter() - start)
             if response.status >= 500:
                 self.tally.merge_errors(f"{response.status}")
             return response.status, json.loads(data) if data else None
-        raise ConnectionError(f"{method} {path}: no answer after {RETRIES} tries")
 
 
 def annotate(client: AnnotatorClient, cycles: int, *, view: str | None = None, patience_s: float = 20.0) -> None:
@@ -136,9 +143,10 @@ def annotate(client: AnnotatorClient, cycles: int, *, view: str | None = None, p
             client.tally.merge_errors(f"submit {status}: {(reply or {}).get('error', '')[:60]}")
 
 
-def run_clients(port: int, tokens: list[str], cycles: int, tally: Tally, views: list[str] | None = None) -> float:
+def run_clients(port: int, tokens: list[str], cycles: int, tally: Tally, views: list[str] | None = None,
+                **client_options: Any) -> float:
     """Each token's client runs ``cycles`` cycles in its own thread; the wall seconds taken."""
-    clients = [AnnotatorClient(port, token, tally) for token in tokens]
+    clients = [AnnotatorClient(port, token, tally, **client_options) for token in tokens]
     threads = [threading.Thread(target=annotate, args=(client, cycles), kwargs={"view": views[i] if views else None})
                for i, client in enumerate(clients)]
     start = time.perf_counter()
@@ -264,6 +272,7 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     views = [viewer.open_view(user.id)[0] for user in accounts.annotators]
     tally = Tally()
     seconds = run_clients(port, tokens, cycles, tally, views)
+    after = audit(db, tally)
     store_rate = _store_cycles_per_s(db, [user.id for user in accounts.annotators], cycles, blobs)
     http_rate = tally.cycles / seconds
     print(f"\n{kind}, {clients} clients, {tally.cycles} cycles: {http_rate:.1f} cycles/s over HTTP; "
@@ -271,7 +280,7 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
           f"GET /api/whoami p50 {np.median(whoami.seconds['/api/whoami']) * 1000:.2f} ms; errors {dict(tally.errors) or 0}")
     for endpoint, (p50, p99, calls) in percentiles(tally).items():
         print(f"  {endpoint:<24} p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  ({calls} calls)")
-    print(f"  store afterwards: {audit(db, tally)}")
+    print(f"  store afterwards: {after}")
     server.close()
     viewer.server.stop()
     db.dispose()

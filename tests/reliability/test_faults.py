@@ -1,0 +1,248 @@
+"""Faults: the web server killed with SIGKILL mid-submit, the database unreachable, the blob
+store unwritable.
+
+- ``foldloop web`` runs as a real process on PostgreSQL; HTTP annotator clients work through
+  it and resend a request whose connection dropped, with the same idempotency keys (lease and
+  submit). The server is killed ``KILLS`` times (x FOLDLOOP_RELIABILITY_SCALE), each time at a
+  random moment within 60 ms after a submit went on the wire, and started again. Afterwards:
+  exactly one annotation per acknowledged submit, none unacknowledged beyond those the kills
+  cut off, and no live lease left behind.
+- The database behind a TCP relay that the test cuts: requests answer 503 with a JSON message
+  while it is down (never a traceback), and the app reconnects by itself when it is back
+  (pool pre-ping).
+- A read-only blob folder: logging a sample fails with a clear error and writes no row.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from factories import make_accounts, make_garment, make_samples
+from reliability.world import scaled
+from sqlalchemy import func, select
+
+from bench.http_annotation import AnnotatorClient, Tally, audit, run_clients
+from store.accounts import create_token
+from store.db import Database
+from store.enums import LeaseStatus
+from store.models import Lease, Sample
+
+KILLS = 3
+CLIENTS = 3
+ROOT = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class WebProcess:
+    """``foldloop web`` on a port of its own, started again after each kill."""
+
+    def __init__(self, database_url: str, blob_dir: Path, port: int) -> None:
+        self.port = port
+        self.env = {**os.environ, "FOLDLOOP_DATABASE_URL": database_url, "FOLDLOOP_BLOB_DIR": str(blob_dir),
+                    "FOLDLOOP_SECRET_KEY": "faults", "FOLDLOOP_GOLD_RATE": "0"}
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(
+            [str(Path(sys.executable).parent / "foldloop"), "web", "--no-viewer", "--port", str(self.port),
+             "--threads", "8"],
+            cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
+                    return
+            except OSError:
+                assert self.process.poll() is None, "foldloop web exited while starting"
+                time.sleep(0.1)
+        raise AssertionError("foldloop web did not start within 120 s")
+
+    def kill(self) -> None:
+        assert self.process is not None
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait()
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            self.process.wait(timeout=30)
+
+
+def test_sigkill_mid_submit_loses_and_duplicates_nothing(tmp_path, request):
+    from conftest import make_database
+
+    db = make_database("postgresql", tmp_path, request)
+    kills = scaled(KILLS)
+    cycles = 2 * kills + 2
+    accounts = make_accounts(db, annotators=CLIENTS)
+    blob_dir = tmp_path / "blobs"
+    from store.blobs import LocalBlobStore
+
+    make_samples(db, LocalBlobStore(blob_dir), CLIENTS * cycles, points=400)
+    tokens = [create_token(db, user.username, "faults")[1] for user in accounts.annotators]
+    server = WebProcess(db.url, blob_dir, _free_port())
+    server.start()
+    in_submit, finished = threading.Event(), threading.Event()
+    killed: list[float] = []
+
+    def killer() -> None:
+        rng = random.Random(18)
+        for _ in range(kills):
+            in_submit.clear()
+            if not in_submit.wait(timeout=120) or finished.is_set():
+                return
+            time.sleep(rng.uniform(0.0, 0.06))  # somewhere in the submit: parsing, checking, committing, replying
+            server.kill()
+            killed.append(time.monotonic())
+            server.start()
+
+    chaos = threading.Thread(target=killer)
+    chaos.start()
+    tally = Tally()
+    try:
+        run_clients(server.port, tokens, cycles, tally, patience_s=180.0, in_submit=in_submit)
+    finally:
+        finished.set()
+        in_submit.set()
+        chaos.join()
+        server.stop()
+
+    result = audit(db, tally)
+    with db.session() as session:
+        live = session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live))
+        room = session.scalar(select(func.sum(Sample.leases_live)))
+    print(f"\nSIGKILL x{len(killed)}: {tally.cycles} cycles, {result}, live leases {live}, errors {dict(tally.errors)}")
+    assert len(killed) == kills
+    assert tally.cycles == CLIENTS * cycles
+    assert not any(kind.startswith("5") for kind in tally.errors), tally.errors
+    assert result.lost == 0 and result.duplicated == 0
+    assert result.annotations == result.acknowledged == CLIENTS * cycles  # one annotation per acknowledged submit
+    assert live == 0 and room == 0  # no orphaned lease: a lease whose reply was lost was granted again
+    db.dispose()
+
+
+class Relay:
+    """A TCP relay on loopback in front of PostgreSQL that the test can cut and restore."""
+
+    def __init__(self, target: tuple[str, int]) -> None:
+        self.target = target
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.up = threading.Event()
+        self.up.set()
+        self.connections: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            if not self.up.is_set():
+                client.close()
+                continue
+            upstream = socket.create_connection(self.target)
+            self.connections += [client, upstream]
+            for source, sink in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(source, sink), daemon=True).start()
+
+    @staticmethod
+    def _pipe(source: socket.socket, sink: socket.socket) -> None:
+        try:
+            while data := source.recv(65536):
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for end in (source, sink):
+                try:
+                    end.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def cut(self) -> None:
+        self.up.clear()
+        for connection in self.connections:
+            try:
+                connection.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        self.connections = []
+
+    def restore(self) -> None:
+        self.up.set()
+
+    def close(self) -> None:
+        self.cut()
+        self.listener.close()
+
+
+def test_database_down_gives_503_json_and_the_app_reconnects(tmp_path, request):
+    from conftest import make_database
+
+    from app import create_app
+
+    db = make_database("postgresql", tmp_path, request)
+    make_accounts(db)
+    _, token = create_token(db, "annotator0", "faults")
+    url = db.url
+    host_port = url.split("@", 1)[1].split("/", 1)[0]
+    host, port = host_port.rsplit(":", 1)
+    relay = Relay((host, int(port)))
+    relayed = url.replace(host_port, f"127.0.0.1:{relay.port}")
+    app = create_app({"TESTING": True, "DATABASE_URL": relayed, "BLOB_DIR": str(tmp_path / "blobs"),
+                      "SECRET_KEY": "faults"})
+    client = app.test_client()
+    headers = {"Authorization": f"Bearer {token}"}
+    try:
+        assert client.get("/api/progress", headers=headers).status_code == 200
+        relay.cut()
+        for _ in range(3):
+            response = client.get("/api/progress", headers=headers)
+            assert response.status_code == 503, response.get_data(as_text=True)[:300]
+            assert "database" in response.get_json()["error"]
+            assert response.headers["Retry-After"]
+        page = client.get("/operate/", headers=headers)
+        assert page.status_code == 503 and b"Traceback" not in page.data
+        relay.restore()
+        assert client.get("/api/progress", headers=headers).status_code == 200  # reconnected by itself
+    finally:
+        relay.close()
+        app.extensions["foldloop.store"][0].dispose()
+        db.dispose()
+
+
+def test_unwritable_blob_store_gives_a_clear_error_and_writes_no_row(db, tmp_path):
+    """The blob folder turned into something no write can go through (a file where the
+    folder was: unlike a read-only folder, that holds for root too, as on these machines)."""
+    from store.blobs import LocalBlobStore
+
+    garment = make_garment(db)
+    make_samples(db, LocalBlobStore(tmp_path / "blobs"), 1, points=300, garment=garment)
+    with db.session() as session:
+        before = session.scalar(select(func.count(Sample.id)))
+    broken = LocalBlobStore(tmp_path / "broken")
+    (tmp_path / "broken").rmdir()
+    (tmp_path / "broken").write_text("not a folder")
+    with pytest.raises(OSError) as raised:
+        make_samples(db, broken, 1, points=300, seed=5, garment=garment)
+    assert str(tmp_path / "broken") in str(raised.value)  # the error says where it could not write
+    with db.session() as session:
+        assert session.scalar(select(func.count(Sample.id))) == before  # no row names a missing blob
