@@ -6,7 +6,7 @@ key), fetch the sample, one 3D-view update per judgement (the page shows each co
 pairs), submit (retried with the same idempotency key if the connection drops). Printed per
 database and client count: cycles/s, p50/p99 per endpoint; against two baselines from the same
 run: ``GET /api/whoami`` (the HTTP overhead) and the store's own lease+submit cycles/s with as
-many threads (``bench.store_throughput``'s cycle, without HTTP).
+many client processes (``bench.store_throughput.measure``, no HTTP).
 
     .venv/bin/python -m bench.http_annotation [--cycles 6] [--clients 1,8,32] [--databases sqlite,postgresql]
 
@@ -207,60 +207,20 @@ def percentiles(tally: Tally) -> dict[str, tuple[float, float, int]]:
 # --- the benchmark ----------------------------------------------------------------------------
 
 
-def _store_cycles_per_s(db: Database, user_ids: list[int], cycles: int, blobs: Any) -> float:
-    """The store's own lease+submit cycle (as bench.store_throughput), one thread per annotator."""
-    from store.leasing import lease_next_sample, submit_annotation
-
-    def loop(user_id: int) -> None:
-        for n in range(cycles):
-            grant = lease_next_sample(db, user_id, max_live=1)
-            if grant is None:
-                return
-            submit_annotation(db, blobs, grant.token, user_id, {"action": "drag", "action_points": [[0, 0, 0], [0.1, 0, 0]]},
-                              f"store-{user_id}-{n}-{uuid.uuid4().hex[:6]}")
-
-    threads = [threading.Thread(target=loop, args=(user_id,)) for user_id in user_ids]
-    start = time.perf_counter()
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    return len(user_ids) * cycles / (time.perf_counter() - start)
-
-
-def _database(kind: str, folder: Path) -> str:
-    from sqlalchemy import create_engine, text
-
-    from store.migrate import upgrade
-
-    if kind == "sqlite":
-        url = f"sqlite:///{folder / 'foldloop.db'}"
-    else:
-        admin_url = os.environ.get("FOLDLOOP_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-        name = f"foldloop_bench_{uuid.uuid4().hex[:8]}"
-        admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-        with admin.connect() as connection:
-            connection.execute(text(f'CREATE DATABASE "{name}"'))
-        admin.dispose()
-        url = admin_url.rsplit("/", 1)[0] + "/" + name
-    upgrade(url)
-    return url
-
-
 def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     from factories import make_accounts, make_samples
 
     from app import create_app
     from app.viewer import start_viewer
+    from bench.store_throughput import _fresh, measure
     from store.accounts import create_token
 
     folder = Path(tempfile.mkdtemp(prefix="foldloop-bench-http-"))
-    url = _database(kind, folder)
+    url, drop = _fresh(kind, folder)
     db = Database(url)
     app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "bench", "GOLD_RATE": 0.0})
-    blobs = app.extensions["foldloop.store"][1]
     accounts = make_accounts(db, annotators=clients)
-    make_samples(db, blobs, 2 * clients * cycles, points=points)
+    make_samples(db, app.extensions["foldloop.store"][1], clients * cycles, points=points)
     tokens = [create_token(db, user.username, "bench")[1] for user in accounts.annotators]
     viewer = start_viewer(app, "127.0.0.1", 0)
     server = serve(app, threads=8)
@@ -273,17 +233,19 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     tally = Tally()
     seconds = run_clients(port, tokens, cycles, tally, views)
     after = audit(db, tally)
-    store_rate = _store_cycles_per_s(db, [user.id for user in accounts.annotators], cycles, blobs)
+    server.close()
+    viewer.server.stop()
+    app.extensions["foldloop.store"][0].dispose()
+    db.dispose()
+    drop()
+    store = measure(kind, clients, max(cycles, 10), folder)  # the store's own cycle, in processes, no HTTP
     http_rate = tally.cycles / seconds
     print(f"\n{kind}, {clients} clients, {tally.cycles} cycles: {http_rate:.1f} cycles/s over HTTP; "
-          f"store alone {store_rate:.1f} cycles/s (HTTP = {http_rate / store_rate:.2f} x store); "
+          f"store alone {store['cycles_per_s']:.1f} cycles/s (HTTP = {http_rate / store['cycles_per_s']:.2f} x store); "
           f"GET /api/whoami p50 {np.median(whoami.seconds['/api/whoami']) * 1000:.2f} ms; errors {dict(tally.errors) or 0}")
     for endpoint, (p50, p99, calls) in percentiles(tally).items():
         print(f"  {endpoint:<24} p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  ({calls} calls)")
     print(f"  store afterwards: {after}")
-    server.close()
-    viewer.server.stop()
-    db.dispose()
 
 
 def main() -> None:
