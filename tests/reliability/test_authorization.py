@@ -15,6 +15,8 @@ from __future__ import annotations
 import pytest
 from werkzeug.routing import AnyConverter, IntegerConverter, Rule
 
+pytestmark = pytest.mark.slow
+
 PUBLIC = None  # anyone, logged in or not
 ANNOTATORS = frozenset({"annotator", "admin"})
 CONSOLE = frozenset({"operator", "admin"})

@@ -24,6 +24,8 @@ from sqlalchemy import select, update
 
 from store.models import Base, Lease, utcnow
 
+pytestmark = pytest.mark.slow
+
 EXAMPLES_PER_GROUP = 60  # requests per endpoint group and database at scale 1
 IGNORED_COLUMNS = {("api_tokens", "last_used_at")}
 IGNORED_TABLES = {"login_failures"}
