@@ -82,7 +82,7 @@ def test_the_simulator_runs_a_checkpoint_episode(db, blobs):
 def test_an_expert_round_logs_demonstrations_in_the_stores_point_order(db, blobs):
     garment = sim_garment(db, category="short_sleeve")
     collection_round = start(db, garment, episodes=1, policy=RoundPolicy.expert, seed=2)
-    Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=6))).run()
+    Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=3))).run()
     (episode,) = _episodes(db, collection_round.id)
     samples = _samples(db, episode.id)
     assert episode.status in (EpisodeStatus.succeeded, EpisodeStatus.failed) and samples
