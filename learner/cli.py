@@ -105,7 +105,7 @@ def _sim_line(scores: dict) -> str:
 @click.option("--min-new", type=click.IntRange(1), default=20, show_default=True,
               help="New annotations since the current checkpoint that start a training.")
 @click.option("--steps", type=click.IntRange(1), default=60, show_default=True, help="Steps per training at most.")
-@click.option("--max-seconds", type=click.FloatRange(min=1.0), default=300.0, show_default=True,
+@click.option("--max-seconds", type=click.FloatRange(min=1.0), default=90.0, show_default=True,
               help="Seconds per training at most.")
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
 @click.option("--demo-weight", type=click.FloatRange(min=0.0), default=0.1, show_default=True,

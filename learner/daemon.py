@@ -50,8 +50,9 @@ from store.models import Annotation, AuditEvent, Checkpoint, CollectionRound, Ep
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt
-STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=300.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4)
+# the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt; at most
+# 90 s of steps so that feedback reaches the workers within ~2 minutes (bench.feedback_latency)
+STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=90.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4)
 
 
 @dataclass(frozen=True)
