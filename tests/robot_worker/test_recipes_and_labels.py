@@ -17,6 +17,7 @@ from sqlalchemy import select
 from export.mcap_writer import ExportFilters, write_export
 from export.schemas import EXECUTED_TOPIC
 from robot_worker.episode import EpisodeConfig
+from robot_worker.rig import Rig
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.rig import SimRig
 from robot_worker.worker import Worker, WorkerConfig
@@ -49,6 +50,7 @@ def test_every_recipe_the_store_writes_resets_a_simulated_rig(db):
     assert kinds == {recipe.value for recipe in InitRecipe}
     for kind in sorted(kinds):
         rig = SimRig(_coarse(), seed=1)
+        assert isinstance(rig, Rig)  # the simulator implements the worker's rig protocol
         recipe, outcome = rig.reset(kind)
         assert recipe.value == kind and outcome.ok
         assert np.isfinite(rig.positions).all() and len(rig.observe().points_xyz) > 500

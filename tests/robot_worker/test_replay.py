@@ -14,7 +14,7 @@ from export.mcap_writer import ExportFilters, write_export
 from factories import make_garment
 from robot_worker.episode import EpisodeConfig
 from robot_worker.replay import ReplayRig, load_recordings
-from robot_worker.rig import RigStopped
+from robot_worker.rig import Rig, RigStopped
 from robot_worker.segment import segment_garment
 from robot_worker.worker import Worker, WorkerConfig
 from store.enums import Backend, EpisodeStatus
@@ -34,6 +34,7 @@ def test_a_frame_folder_replays_in_order_and_then_stops(tmp_path):
     write_frames(tmp_path / "run", 2, masks=False)  # no masks: the segmenter makes them
     load_recordings.cache_clear()
     rig = ReplayRig.open(tmp_path / "run", 0)
+    assert isinstance(rig, Rig) and isinstance(MockRig(), Rig)  # both implement the protocol
     rig.reset("random_lift")
     first = rig.observe()
     assert first.points_nocs is None and len(first.points_xyz) == first.mask.sum() > 1000
