@@ -12,12 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from policy.policy import _best_pair
 from policy.types import POINT_ACTIONS, Prediction, pick_place_fields
 from store.accounts import create_user
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import ActionType, Backend, GarmentCategory, Role, Split
 from store.models import Garment, Sample, User
+from store.questions import UNSAFE_PAIR_DISTANCE_M
 from store.rounds import RoundSpec, claim_next_episode, start_round
 from store.samples import SampleFields, log_sample
 
@@ -91,11 +93,11 @@ def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
     r_a = rng.normal(0, 1, (k, k)).astype(np.float32)
     r_c, r_a = (r_c + r_c.T) / 2, (r_a + r_a.T) / 2
     r_ca = 0.7 * r_c + 0.3 * r_a  # alignment_weight 0.3, as UFONetConfig
-    unsafe = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1) < 0.15
+    dist = np.linalg.norm(candidates[:, None] - candidates[None], axis=-1)
+    unsafe = (dist < UNSAFE_PAIR_DISTANCE_M) | np.eye(k, dtype=bool)
     for matrix in (r_c, r_a, r_ca):
         np.fill_diagonal(matrix, np.nan)
-    scores = np.where(unsafe | np.eye(k, dtype=bool), -np.inf, np.nan_to_num(r_ca, nan=-np.inf))
-    i, j = sorted(np.unravel_index(np.argmax(scores), scores.shape))
+    i, j = _best_pair(r_ca, unsafe, dist)  # the policy's own rule, widest-pair fallback included
     points = xyz[rng.choice(len(xyz), (len(POINT_ACTIONS), 2, 2))]  # (action, pick/place, arm, xyz)
     return Prediction(
         action_type=ActionType.fling.value,
@@ -107,8 +109,8 @@ def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
         r_c=r_c,
         r_a=r_a,
         r_ca=r_ca,
-        unsafe=unsafe | np.eye(k, dtype=bool),
-        best_pair=(int(i), int(j)),
+        unsafe=unsafe,
+        best_pair=(i, j),
         best_pair_xyz=candidates[[i, j]],
         **pick_place_fields(points),
         sample_seed=int(rng.integers(2**31)),
