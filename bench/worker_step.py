@@ -156,6 +156,16 @@ def run(config_name: str, kind: str, episodes: int, steps: int, spacing: float) 
     return split
 
 
+def warm_up(spacing: float) -> None:
+    """One crumple and one predict before any timing: numba compiles the cloth kernels on first
+    use (tens of seconds after the source changed) and torch's first call is slow."""
+    template = garment_set("short_sleeve", "train", 1)[0]
+    rig = SimRig(dataclasses.replace(template, spacing=spacing) if spacing else template, 0)
+    rig.reset("corner_pick_and_place")
+    torch.manual_seed(0)
+    Policy(UFONet(PRESETS["tiny"])).predict(Observation(rig.observe().points_xyz), seed=0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=1)
@@ -167,6 +177,7 @@ def main() -> None:
                         help="cloth grid step in metres (0: each garment's own ~2 cm)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    warm_up(args.spacing)
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores, shared)")
     header = ("config", "db", "steps", "step s", "reset/obs", "predict", "execute", "logging", "rest",
               "overhead %", "predict direct", "fling direct")
