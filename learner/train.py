@@ -38,7 +38,7 @@ class TrainConfig:
         demo_weight, feedback_weight: the hybrid loss's per-source weights (stage 1: feedback 0).
         recency_half_life: feedback sampling weight halves every this many annotations back.
         num_workers: blob-reading processes per loader (0: in the training process).
-        save_every: steps between resumable states (0: never).
+        save_every: steps between resumable states and progress log lines (0: never).
         accelerator, devices, precision: Fabric's; ``precision="auto"`` is 16-bit mixed on a GPU
             and 32-bit on a CPU.
         seed: weights of nothing here (they come from the parent), but sampling and shuffling.
@@ -173,10 +173,14 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
         bar.update(1)
         if on_step is not None and fabric.is_global_zero:
             on_step(state["step"], values)
-        if state_path is not None and config.save_every and state["step"] % config.save_every == 0:
+        if config.save_every and state["step"] % config.save_every == 0:
             state["elapsed"] = time.monotonic() - start
-            _sync_buffers(fabric, model)
-            _save(fabric, state, state_path)
+            if fabric.is_global_zero:
+                log.info("step %d/%d after %.0f s: loss %.4g", state["step"], config.max_steps, state["elapsed"],
+                         values["total"])
+            if state_path is not None:
+                _sync_buffers(fabric, model)
+                _save(fabric, state, state_path)
     bar.close()
     _sync_buffers(fabric, model)
     seconds = time.monotonic() - start
