@@ -142,6 +142,9 @@ def lines(
         for x, label in zip(xs, point_labels or ()):
             axes.annotate(label, (x, 0), xycoords=("data", "axes fraction"), xytext=(0, 3),
                           textcoords="offset points", ha="center", fontsize=7, color="#667085")
+        axes.xaxis.set_major_locator(MaxNLocator(integer=True))  # counts: no -0.04 annotations
+        if len(set(xs)) == 1:
+            axes.set_xlim(max(xs[0] - 1, -0.5), xs[0] + 1)
         axes.set_xlabel(xlabel)
         axes.set_ylabel(ylabel)
         axes.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
