@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -69,11 +70,10 @@ class ClothConfig:
     contact_damping: float = 0.3
 
 
-@dataclass
-class Contacts:
+class Contacts(NamedTuple):
     """Vertex-triangle pairs near each other, kept from one search to the next so a pair's side
     is remembered. The first ``count[0]`` are sorted by face, then vertex, so a pair is found
-    again by binary search on face * V + vertex."""
+    again by binary search on face * V + vertex. The kernels fill the arrays in place."""
 
     vertex: np.ndarray  # (C,) int64
     face: np.ndarray  # (C,) int64
@@ -87,6 +87,60 @@ class Contacts:
                    np.zeros(capacity), np.zeros(1, np.int64))
 
 
+# The kernels take their inputs as these few named tuples (numba compiles them as typed
+# structures), grouped by how long they live: the mesh's constraints for the garment's life, the
+# solver settings per cloth, the grasp and the moving state per frame.
+
+
+class Topology(NamedTuple):
+    """The mesh and its constraints, fixed for a garment."""
+
+    faces: np.ndarray  # (F, 3) int64
+    edges: np.ndarray  # (E, 2) int64 stretch constraints
+    edge_rest: np.ndarray  # (E,) rest lengths
+    bends: np.ndarray  # (B, 2) int64 vertices across each interior edge
+    bend_rest: np.ndarray  # (B,) rest distances
+    adj_ptr: np.ndarray  # (V + 1,) CSR neighbours, see geometry.adjacency
+    adj: np.ndarray
+    cell: float  # contact grid cell (m): the longest edge
+
+
+class Solver(NamedTuple):
+    """``ClothConfig``'s settings that one frame needs."""
+
+    frame_dt: float
+    substeps: int
+    stretch_compliance: float
+    bend_compliance: float
+    thickness: float
+    friction: float
+    damping: float
+    air_drag: float
+    max_contact_speed: float
+    contact_damping: float
+
+
+class Grasp(NamedTuple):
+    """What the grippers hold this frame and where they move (linearly over the substeps)."""
+
+    pin_vertex: np.ndarray  # (P,) int64 pinned vertices
+    pin_gripper: np.ndarray  # (P,) int64 the gripper holding each
+    pin_offset: np.ndarray  # (P, 3) from the gripper to the vertex
+    anchors: np.ndarray  # (K,) int64 one grasped vertex per gripper
+    tether: np.ndarray  # (K, V) rest geodesic distances from the anchors
+    grip_from: np.ndarray  # (G, 3) gripper positions at the frame's start
+    grip_to: np.ndarray  # (G, 3) and at its end
+
+
+class State(NamedTuple):
+    """The moving cloth: positions and velocities are advanced in place."""
+
+    x: np.ndarray  # (V, 3)
+    v: np.ndarray  # (V, 3)
+    inv_mass: np.ndarray  # (V,) 0 where pinned
+    motion: np.ndarray  # (V, 3) velocity over the last frame: it sweeps the contact search
+
+
 class Cloth:
     """Positions and velocities of a garment mesh plus the constraints that move them.
 
@@ -96,15 +150,16 @@ class Cloth:
     def __init__(self, mesh: GarmentMesh, config: ClothConfig | None = None) -> None:
         self.mesh = mesh
         self.config = config or ClothConfig()
-        self.faces = mesh.faces.astype(np.int64)
+        faces = mesh.faces.astype(np.int64)
         self.x = mesh.canonical.astype(np.float64).copy()
         self.v = np.zeros_like(self.x)
-        self.edges, self.bends = mesh_edges(self.faces)
+        edges, bends = mesh_edges(faces)
         rest_3d = mesh.rest.astype(np.float64)
         # rest lengths from the flat template: the garment's bending rest state is flat
-        self.edge_rest = np.linalg.norm(rest_3d[self.edges[:, 0]] - rest_3d[self.edges[:, 1]], axis=1)
-        self.bend_rest = np.linalg.norm(rest_3d[self.bends[:, 0]] - rest_3d[self.bends[:, 1]], axis=1)
-        self.adj_ptr, self.adj = adjacency(len(self.x), self.edges)
+        edge_rest = np.linalg.norm(rest_3d[edges[:, 0]] - rest_3d[edges[:, 1]], axis=1)
+        bend_rest = np.linalg.norm(rest_3d[bends[:, 0]] - rest_3d[bends[:, 1]], axis=1)
+        adj_ptr, adj = adjacency(len(self.x), edges)
+        self.topology = Topology(faces, edges, edge_rest, bends, bend_rest, adj_ptr, adj, float(edge_rest.max()))
         vertex_mass = self.config.density * 2 * mesh.area / len(self.x)
         self.base_inv_mass = np.full(len(self.x), 1.0 / vertex_mass)
         self.pin_vertex = np.zeros(0, dtype=np.int64)
@@ -114,7 +169,6 @@ class Cloth:
         self.tether = np.zeros((0, len(self.x)))  # (K, V) rest geodesic distances from anchors
         self.grippers = np.zeros((2, 3))
         self.sim_time = 0.0
-        self.cell = float(self.edge_rest.max())
         self.contacts = Contacts.empty(self.config.max_contacts_per_vertex * len(self.x))
         self.last_x = self.x.copy()  # positions a frame ago: their motion sizes the contact search
 
@@ -143,7 +197,7 @@ class Cloth:
     def geodesic(self, vertex: int) -> np.ndarray:
         """(V,) rest distances along the garment (over mesh edges of the flat template) from
         ``vertex``: how far apart two points can be pulled before the cloth between them tears."""
-        return _geodesic(self.adj_ptr, self.adj, self.mesh.rest, vertex)
+        return _geodesic(self.topology.adj_ptr, self.topology.adj, self.mesh.rest, vertex)
 
     def release(self, gripper: int | None = None) -> None:
         """Let go of one gripper's vertices, or of all of them."""
@@ -153,6 +207,11 @@ class Cloth:
         self.pin_vertex, self.pin_gripper, self.pin_offset = (
             self.pin_vertex[keep], self.pin_gripper[keep], self.pin_offset[keep])
         self.anchors, self.tether = self.anchors[keep_anchor], self.tether[keep_anchor]
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) mesh edges (the stretch constraints)."""
+        return self.topology.edges
 
     @property
     def inv_mass(self) -> np.ndarray:
@@ -172,14 +231,11 @@ class Cloth:
         travel = float(np.percentile(np.linalg.norm(motion, axis=1), 99)) * c.frame_dt
         searches = int(np.clip(np.ceil(travel / c.thickness), 1, max(c.substeps // c.collide_every, 1)))
         self.last_x = self.x.copy()
-        k = self.contacts
-        k.count[0] = _frame(self.x, self.v, self.inv_mass, self.faces, self.edges, self.edge_rest, self.bends,
-                            self.bend_rest, self.adj_ptr, self.adj, self.pin_vertex, self.pin_gripper,
-                            self.pin_offset, self.anchors, self.tether,
-                            self.grippers.copy(), target.copy(), c.frame_dt, c.substeps, c.stretch_compliance,
-                            c.bend_compliance, c.thickness, c.friction, c.damping, c.air_drag, searches, motion,
-                            self.cell, c.max_contact_speed, c.contact_damping,
-                            k.vertex, k.face, k.bary, k.side, k.count[0])
+        solver = Solver(c.frame_dt, c.substeps, c.stretch_compliance, c.bend_compliance, c.thickness, c.friction,
+                        c.damping, c.air_drag, c.max_contact_speed, c.contact_damping)
+        grasp = Grasp(self.pin_vertex, self.pin_gripper, self.pin_offset, self.anchors, self.tether,
+                      self.grippers.copy(), target.copy())
+        _frame(State(self.x, self.v, self.inv_mass, motion), self.topology, solver, grasp, self.contacts, searches)
         self.grippers = target.copy()
         self.sim_time += c.frame_dt
 
@@ -209,8 +265,9 @@ class Cloth:
 
     def edge_strain(self) -> np.ndarray:
         """(E,) relative stretch of each edge: length / rest length - 1."""
-        lengths = np.linalg.norm(self.x[self.edges[:, 0]] - self.x[self.edges[:, 1]], axis=1)
-        return lengths / self.edge_rest - 1.0
+        edges = self.topology.edges
+        lengths = np.linalg.norm(self.x[edges[:, 0]] - self.x[edges[:, 1]], axis=1)
+        return lengths / self.topology.edge_rest - 1.0
 
 
 @numba.njit(cache=True)
@@ -383,11 +440,10 @@ def _vertex_grid(p, vel, horizon, cell, pad):
 
 
 @numba.njit(cache=True, parallel=True)
-def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vertex, c_face, c_bary, c_side,
-                   previous):
+def _find_contacts(p, vel, horizon, topology, thickness, contacts):
     """Vertex-triangle pairs that are, or within ``horizon`` seconds at their current velocities
-    could come, closer than twice ``thickness``, replacing the ``previous`` ones in the c_*
-    arrays; returns how many.
+    could come, closer than twice ``thickness``, replacing the ones in ``contacts`` (how many:
+    ``contacts.count[0]``).
 
     Broad phase: each triangle's swept box, grown by that reach, visits the cells of a dense grid
     of swept vertex boxes (``_vertex_grid``); a pair counts once, in the first cell both boxes
@@ -396,8 +452,11 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
     Its side is the side it had at the last search if it was a pair then (the c_* arrays are kept
     sorted by face * V + vertex for that), else the side the vertex is on now: a pair seen while still apart keeps its
     true side even after a fast substep pushes the vertex through."""
+    faces, adj_ptr, adj = topology.faces, topology.adj_ptr, topology.adj
+    c_vertex, c_face, c_bary, c_side = contacts.vertex, contacts.face, contacts.bary, contacts.side
     n = p.shape[0]
     max_contacts = c_vertex.shape[0]
+    previous = contacts.count[0]
     old_key = c_face[:previous] * n + c_vertex[:previous]
     old_side = c_side[:previous].copy()
     speed = np.sqrt(vel[:, 0] ** 2 + vel[:, 1] ** 2 + vel[:, 2] ** 2)
@@ -405,6 +464,7 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
     # the garment less (50-episode bench medians of crossings after a crumple, measured with the
     # 2-ring exclusion of 9dcd2aa: 26 at 2x, 42 at 1.5x)
     reach = 2.0 * thickness
+    cell = topology.cell
     cell, origin, dims, box_min, box_max, lo, hi, start, entries = _vertex_grid(p, vel, horizon, cell, int(np.ceil(reach / cell)) + 1)
     n_faces = faces.shape[0]
     found_vertex = np.empty((SEARCH_CHUNKS, max_contacts), dtype=np.int64)
@@ -471,25 +531,37 @@ def _find_contacts(p, vel, horizon, faces, adj_ptr, adj, thickness, cell, c_vert
                                 found_side[chunk, count] = 1.0 if side >= 0.0 else -1.0
                             count += 1
         found[chunk] = count
-    count = 0
-    for chunk in range(SEARCH_CHUNKS):
-        take = min(found[chunk], max_contacts - count)
-        c_vertex[count:count + take] = found_vertex[chunk, :take]
-        c_face[count:count + take] = found_face[chunk, :take]
-        c_bary[count:count + take] = found_bary[chunk, :take]
-        c_side[count:count + take] = found_side[chunk, :take]
-        count += take
-    order = np.argsort(c_face[:count] * n + c_vertex[:count], kind="mergesort")
-    c_vertex[:count] = c_vertex[:count][order]
-    c_face[:count] = c_face[:count][order]
-    c_bary[:count] = c_bary[:count][order]
-    c_side[:count] = c_side[:count][order]
-    return count
+    _store_sorted(contacts, n, found, found_vertex, found_face, found_bary, found_side)
 
 
 @numba.njit(cache=True)
-def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
-                    contact_damping, friction):
+def _store_sorted(contacts, n, found, found_vertex, found_face, found_bary, found_side):
+    """Put the pairs each slice of the search ``found`` into ``contacts``, slice after slice up to
+    its capacity, sorted by face * n + vertex. A function of its own, without ``parallel``: inside
+    ``_find_contacts``, the in-place reordering of arrays taken from the named tuple swapped the
+    sides of neighbouring pairs (seen checking the kernels bit for bit against the positional
+    version; the same code there, on array arguments, was right)."""
+    max_contacts = contacts.vertex.shape[0]
+    count = 0
+    for chunk in range(found.shape[0]):
+        take = min(found[chunk], max_contacts - count)
+        contacts.vertex[count:count + take] = found_vertex[chunk, :take]
+        contacts.face[count:count + take] = found_face[chunk, :take]
+        contacts.bary[count:count + take] = found_bary[chunk, :take]
+        contacts.side[count:count + take] = found_side[chunk, :take]
+        count += take
+    order = np.argsort(contacts.face[:count] * n + contacts.vertex[:count], kind="mergesort")
+    vertex, face = contacts.vertex[:count][order], contacts.face[:count][order]
+    bary, side = contacts.bary[:count][order], contacts.side[:count][order]
+    contacts.vertex[:count] = vertex
+    contacts.face[:count] = face
+    contacts.bary[:count] = bary
+    contacts.side[:count] = side
+    contacts.count[0] = count
+
+
+@numba.njit(cache=True)
+def _solve_contacts(p, x_prev, inv_mass, faces, contacts, solver, max_push):
     """Push each contact vertex to ``thickness`` on its recorded side of the triangle, then take
     ``contact_damping`` of the touching pair's approach along the normal this substep away (an
     inelastic contact, which is what stops a fast sheet at another rather than only slowing it
@@ -498,7 +570,9 @@ def _solve_contacts(p, x_prev, inv_mass, faces, count, c_vertex, c_face, c_bary,
     how hard the pair was pressed together this substep (resting layers: their weight; a fling
     pulling layers apart: nothing), so a sleeve folded onto the body stays where it was laid
     instead of sliding off on the last of its stretch."""
-    for k in range(count):
+    c_vertex, c_face, c_bary, c_side = contacts.vertex, contacts.face, contacts.bary, contacts.side
+    thickness, contact_damping, friction = solver.thickness, solver.contact_damping, solver.friction
+    for k in range(contacts.count[0]):
         v = c_vertex[k]
         f = c_face[k]
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -603,13 +677,17 @@ def _vertex_normals(p, faces):
 
 
 @numba.njit(cache=True)
-def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, adj, pin_vertex,
-           pin_gripper, pin_offset, anchors, tether, grip_from, grip_to, frame_dt, substeps, stretch_compliance,
-           bend_compliance, thickness, friction, damping, air_drag, searches, motion, cell,
-           max_contact_speed, contact_damping, c_vertex, c_face, c_bary, c_side, count):
+def _frame(state, topology, solver, grasp, contacts, searches):
     """One frame of ``substeps`` XPBD substeps with ``searches`` evenly spaced contact searches
-    that sweep each vertex along ``motion`` (its velocity over the last frame); returns the
-    number of contacts kept in c_*."""
+    that sweep each vertex along ``state.motion`` (its velocity over the last frame); advances
+    ``state`` and keeps the contacts found in ``contacts``."""
+    x, v, inv_mass, motion = state.x, state.v, state.inv_mass, state.motion
+    faces = topology.faces
+    pin_vertex, pin_gripper, pin_offset = grasp.pin_vertex, grasp.pin_gripper, grasp.pin_offset
+    grip_from, grip_to = grasp.grip_from, grasp.grip_to
+    frame_dt, substeps, thickness, friction = solver.frame_dt, solver.substeps, solver.thickness, solver.friction
+    stretch_compliance, bend_compliance = solver.stretch_compliance, solver.bend_compliance
+    damping, air_drag, max_contact_speed = solver.damping, solver.air_drag, solver.max_contact_speed
     n = x.shape[0]
     dt = frame_dt / substeps
     alpha_stretch = stretch_compliance / (dt * dt)
@@ -636,16 +714,13 @@ def _frame(x, v, inv_mass, faces, edges, edge_rest, bends, bend_rest, adj_ptr, a
                 p[pin_vertex[k], axis] = (grip_from[g, axis] + t * (grip_to[g, axis] - grip_from[g, axis])
                                           + pin_offset[k, axis])
         if s % interval == 0:
-            count = _find_contacts(x, motion, interval * dt, faces, adj_ptr, adj, thickness, cell,
-                                   c_vertex, c_face, c_bary, c_side, count)
-        _solve_distance(p, inv_mass, edges, edge_rest, alpha_stretch)
-        _solve_distance(p, inv_mass, bends, bend_rest, alpha_bend)
-        _solve_tethers(p, inv_mass, anchors, tether)
-        _solve_contacts(p, x, inv_mass, faces, count, c_vertex, c_face, c_bary, c_side, thickness, max_push,
-                        contact_damping, friction)
+            _find_contacts(x, motion, interval * dt, topology, thickness, contacts)
+        _solve_distance(p, inv_mass, topology.edges, topology.edge_rest, alpha_stretch)
+        _solve_distance(p, inv_mass, topology.bends, topology.bend_rest, alpha_bend)
+        _solve_tethers(p, inv_mass, grasp.anchors, grasp.tether)
+        _solve_contacts(p, x, inv_mass, faces, contacts, solver, max_push)
         _solve_ground(p, x, inv_mass, 0.5 * thickness, friction)
         for i in range(n):
             for axis in range(3):
                 v[i, axis] = (p[i, axis] - x[i, axis]) / dt
                 x[i, axis] = p[i, axis]
-    return count
