@@ -51,9 +51,15 @@ class Decision:
 
 
 class Decider(Protocol):
+    """``decide`` returns the stage's action; in ``Stage.done`` a ``done`` action (nothing runs,
+    the step is logged with what the decider saw)."""
+
     checkpoint_version: int | None
 
     def decide(self, frame: Frame, stage: str, rng: np.random.Generator) -> Decision: ...
+
+
+DONE = Action(ActionType.done, np.zeros((0, 3)))
 
 
 # ---- exploration and uncertainty -----------------------------------------------------------
@@ -153,6 +159,9 @@ class ModelDecider:
         prediction = self.policy.predict(Observation(frame.points_xyz, frame.points_rgb),
                                          seed=int(rng.integers(2**31)))
         action_type = ActionType(prediction.action_type)
+        if stage == Stage.done:
+            return Decision(DONE, prediction, uncertainty=uncertainty(prediction, ActionType.done),
+                            arrays=prediction.arrays())
         if stage == Stage.unfolding and prediction.is_smoothed:
             action_type = ActionType.fold1
         elif stage != Stage.unfolding:
@@ -181,6 +190,8 @@ class ExpertDecider:
     def decide(self, frame: Frame, stage: str, rng: np.random.Generator) -> Decision:
         from robot_worker.sim import expert
 
+        if stage == Stage.done:
+            return Decision(DONE)
         if stage == Stage.unfolding:
             chosen = expert.expert_action(self.rig, frame, 0)
         else:

@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from robot_worker.decide import Decider, Decision, OutOfWorkspace, Stage, drag_into_reach
-from robot_worker.rig import Action, Frame, GroundTruth, Outcome, Rig, RigStopped, execute
+from robot_worker.rig import Frame, GroundTruth, Outcome, Rig, RigStopped, execute
 from store.enums import ActionType, EpisodeStatus
 from store.errors import InvalidInput
 
@@ -126,16 +126,15 @@ def _steps(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.random.Gen
         if len(frame.points_xyz) < config.min_points:
             return _result(EpisodeStatus.failed, False, before, state.executed, "the garment left the camera's view")
         cloth = np.array(rig.positions, dtype=np.float32) if isinstance(rig, HasClothState) else None
-        if state.stage == Stage.done:  # logged so the classifier learns "done" too; nothing runs
-            done = Decision(Action(ActionType.done, np.zeros((0, 3))))
-            record(Step(state.executed, frame, done, None, before, before, cloth))
-            success = before is None or bool(before.fold1 and before.fold2)
-            return _result(EpisodeStatus.succeeded if success else EpisodeStatus.failed, success, before,
-                           state.executed, "folded" if success else "both folds ran but the garment is not folded")
         try:
             decision = decider.decide(frame, state.stage, rng)
         except InvalidInput as error:  # e.g. too few points for UFONet: a view nothing can act on
             return _result(EpisodeStatus.failed, False, before, state.executed, f"no decision possible: {error}")
+        if state.stage == Stage.done:  # logged so the classifier learns "done" too; nothing runs
+            record(Step(state.executed, frame, decision, None, before, before, cloth))
+            success = before is None or bool(before.fold1 and before.fold2)
+            return _result(EpisodeStatus.succeeded if success else EpisodeStatus.failed, success, before,
+                           state.executed, "folded" if success else "both folds ran but the garment is not folded")
         try:
             drag = drag_into_reach(rig, frame, decision.action)
         except OutOfWorkspace as error:

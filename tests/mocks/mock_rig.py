@@ -39,7 +39,8 @@ class MockMetrics:
 class MockRig:
     """A flat 0.5 m x 0.6 m sheet of points that primitives move rigidly: a fling or a
     pick-and-place moves it by the mean of (place - pick) (a fling recentres it), a drag likewise.
-    Arms reach every point with y below ``reach_y``. Folds always "take". ``calls`` records what
+    Arms reach every point with y below ``reach_y``. Every pick-and-place "takes" the next fold
+    (fold1, then fold2) in ``folds``, which tests may reset. ``calls`` records what
     ran; ``on_execute(rig, n)`` runs after the n-th primitive (tests use it to act mid-episode)."""
 
     def __init__(self, seed: int = 0, offset: tuple[float, float] = (0.0, 0.0), reach_y: float = 1.0,
@@ -82,8 +83,8 @@ class MockRig:
         else:
             shift = np.mean([np.asarray(q) - np.asarray(p) for p, q in zip(picks, places)], axis=0)
             self.cloud[:, :2] += shift[:2]
-        if name in ("fold1", "fold2"):
-            self.folds[int(name[-1]) - 1] = True
+        if name == "pick_and_place" and not all(self.folds):
+            self.folds[self.folds.index(False)] = True
         if self.on_execute is not None:
             self.on_execute(self, len(self.calls))
         return MockOutcome()

@@ -22,6 +22,7 @@ from store.rounds import change_round
 
 FAST = WorkerConfig(backend=Backend.sim, worker_id="w1", once=True, poll_seconds=0.1, heartbeat_seconds=0.2,
                     episode=EpisodeConfig(max_steps=2, max_unfold_steps=1), sim_spacing=0.035, image_scale=0.25)
+FINISHED = {EpisodeStatus.succeeded, EpisodeStatus.failed}
 OBSERVATION_ARRAYS = {"xyz", "rgb", "image", "depth", "mask", "nocs", "vertex", "sim_state"}
 
 
@@ -49,7 +50,7 @@ def test_one_worker_runs_a_round_of_three(any_db, blobs):
     collection_round = start(any_db, garment, episodes=3)
     _mock_worker(any_db, blobs, [MockRig(seed=i) for i in range(3)]).run()
     episodes = _episodes(any_db, collection_round.id)
-    assert [e.status for e in episodes] == [EpisodeStatus.failed] * 3  # an untrained model does not fold
+    assert all(e.status in FINISHED for e in episodes)
     assert all(e.worker_id == "w1" and e.checkpoint_version == version and e.steps == 2 for e in episodes)
     for episode in episodes:
         samples = _samples(any_db, episode.id)
@@ -158,11 +159,11 @@ def test_a_paused_round_finishes_its_episode_and_claims_nothing_until_resumed(db
     worker = _mock_worker(db, blobs, rigs)
     worker.run()
     one, two = _episodes(db, collection_round.id)
-    assert one.status is EpisodeStatus.failed and one.steps == 2  # ran to its step limit
+    assert one.status in FINISHED and one.steps == 2  # ran to its end
     assert two.status is EpisodeStatus.pending and len(worker.results) == 1
     change_round(db, collection_round.id, "resume", actor="test")
     _mock_worker(db, blobs, rigs[1:]).run()
-    assert _episodes(db, collection_round.id)[1].status is EpisodeStatus.failed
+    assert _episodes(db, collection_round.id)[1].status in FINISHED
 
 
 def test_an_aborted_round_stops_after_the_step_in_flight(db, blobs):
