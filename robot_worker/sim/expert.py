@@ -72,13 +72,23 @@ class StepRecord:
 
 
 def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) -> float:
-    """Oracle quality of a fling pair: minus the summed NOCS (x, y) distance of the two grasp
-    points to the two shoulders, best assignment. Higher is better; 0 is exactly the shoulders."""
-    right = mesh.nocs[mesh.keypoints["right_shoulder"], :2]
-    left = mesh.nocs[mesh.keypoints["left_shoulder"], :2]
-    a, b = np.asarray(nocs_1)[:2], np.asarray(nocs_2)[:2]
-    return -float(min(np.linalg.norm(a - right) + np.linalg.norm(b - left),
-                      np.linalg.norm(a - left) + np.linalg.norm(b - right)))
+    """Oracle quality of a fling pair from the ground-truth NOCS of its two grasps: how far apart
+    across the garment they are (the NOCS x distance, 0 to 1; higher is better). A fling stretches
+    the garment between its grasps, so the wider across they hold it, the more of it opens; how
+    high up they are and which semantic points they are counted for little in rollouts.
+
+    What it is good for: ranking fling pairs of one state, for comparison labels and choices,
+    where rollouts are too slow. ``bench/oracle_agreement.py --states 6 --pairs 8`` (each pair
+    flung from the same crumpled state) measured a rank correlation with the coverage reached of
+    0.59 / 0.63 (short / long sleeve; the shoulder distance this replaced: 0.27 / 0.28) and the
+    right order in 0.74 / 0.74 of the comparisons whose coverages differ by more than 0.02, not
+    the 0.8 aimed at: about one label in four disagrees with the physics, more for pairs of
+    similar width, and it knows nothing of the state (a knotted shirt opens badly whatever the
+    pair). The formula was picked among a dozen candidates on those same 6 states per category,
+    not on held-out ones. Where the
+    label must be right, roll the pairs out. ``mesh`` is unused; it keeps callers' signature."""
+    del mesh
+    return float(abs(float(np.asarray(nocs_1)[0]) - float(np.asarray(nocs_2)[0])))
 
 
 def _nearest_visible(obs: Frame, nocs_xy: np.ndarray) -> int:

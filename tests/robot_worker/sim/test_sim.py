@@ -101,12 +101,17 @@ def test_renderer_matches_open3d_ray_casting():
     np.testing.assert_allclose(ours.depth[both], t_hit[both], rtol=0, atol=2e-6)
 
 
-def test_fling_pair_score_prefers_shoulders():
+def test_fling_pair_score_prefers_pairs_across_the_garment():
+    """Rollouts from one state open a shirt by its hem corners about as well as by its shoulders,
+    and by two points of one sleeve worst (bench/oracle_agreement.py); so does the score, and a
+    shirt turned over (NOCS x -> 1 - x) scores alike. It used to rank the hems below one sleeve."""
     mesh = coarse().mesh()
-    shoulders = [mesh.nocs[mesh.keypoints[n]] for n in ("left_shoulder", "right_shoulder")]
-    hems = [mesh.nocs[mesh.keypoints[n]] for n in ("left_hem", "right_hem")]
-    assert fling_pair_score(mesh, *shoulders) == pytest.approx(0.0)
-    assert fling_pair_score(mesh, *shoulders) > fling_pair_score(mesh, *hems)
+    nocs = {name: mesh.nocs[vertex] for name, vertex in mesh.keypoints.items()}
+    shoulders = fling_pair_score(mesh, nocs["left_shoulder"], nocs["right_shoulder"])
+    one_sleeve = fling_pair_score(mesh, nocs["right_cuff"], nocs["right_shoulder"])
+    assert min(shoulders, fling_pair_score(mesh, nocs["left_hem"], nocs["right_hem"])) > one_sleeve + 0.2
+    turned = [np.array([1.0, 0.0, 1.0]) - nocs[n] * [1, -1, 1] for n in ("left_shoulder", "right_shoulder")]
+    assert fling_pair_score(mesh, *turned) == pytest.approx(shoulders)
 
 
 def test_grasp_failures_and_observation():

@@ -1,0 +1,151 @@
+"""How well the fling comparison oracle agrees with the physics (issue 13 item 5).
+
+    .venv/bin/python -m bench.oracle_agreement [--states 2] [--pairs 6] [--category long_sleeve]
+
+For each of ``--states`` seeded initial states per category (made as episodes make them,
+``SimRig.reset()``), it picks ``--pairs`` fling pairs among the visible points (the three
+bilateral semantic pairs, two points of one sleeve, then random visible pairs), executes each from
+that same state and scores it with ``expert.fling_pair_score``. Prints, per category, the Spearman
+rank correlation between score and the coverage the fling reached (within each state, then the
+mean over states), the pairwise agreement (of two pairs from one state whose coverages differ by
+more than ``TIE_COVERAGE``, how often the higher score reached the higher coverage), how often the
+fold1 check claimed a fold after a single fling, and the mean crossings after the flings.
+The defaults take a few minutes on two cores (every fling is simulated); ``--states 6 --pairs 8``
+gives the figures quoted in the oracle's docstring. ``--save FILE.npz`` keeps every rollout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from robot_worker.sim.crossings import count_crossings
+from robot_worker.sim.expert import fling_pair_score
+from robot_worker.sim.garment import garment_set
+from robot_worker.sim.rig import SimRig
+
+TIE_COVERAGE = 0.02  # coverages nearer than this count as a tie, which no comparison label can get right
+MIN_PAIR_DISTANCE = 0.1  # m, as the expert's flings
+SEMANTIC_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"),
+                  ("right_cuff", "right_shoulder"))
+
+
+def ranks(values: np.ndarray) -> np.ndarray:
+    """Ranks from 0, ties sharing their mean rank (as Spearman's coefficient needs)."""
+    order = np.argsort(values, kind="mergesort")
+    out = np.empty(len(values))
+    out[order] = np.arange(len(values))
+    for value in np.unique(values):
+        same = values == value
+        out[same] = out[same].mean()
+    return out
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation; nan when either side is constant."""
+    ra, rb = ranks(np.asarray(a, float)), ranks(np.asarray(b, float))
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def pairwise_agreement(score: np.ndarray, outcome: np.ndarray) -> tuple[int, int]:
+    """(agreeing, compared): over pairs (i, j) whose outcomes differ by more than TIE_COVERAGE,
+    how many the score orders the same way (a score tie counts as half)."""
+    agree, compared = 0.0, 0
+    for i in range(len(score)):
+        for j in range(i + 1, len(score)):
+            if abs(outcome[i] - outcome[j]) <= TIE_COVERAGE:
+                continue
+            compared += 1
+            s = np.sign(score[i] - score[j]) * np.sign(outcome[i] - outcome[j])
+            agree += 1.0 if s > 0 else 0.5 if s == 0 else 0.0
+    return agree, compared
+
+
+def candidate_pairs(rig: SimRig, points_xyz: np.ndarray, points_nocs: np.ndarray, count: int,
+                    rng: np.random.Generator) -> list[tuple[int, int]]:
+    """Indices of ``count`` distinct reachable visible point pairs at least MIN_PAIR_DISTANCE apart:
+    the points nearest (in NOCS) to each semantic pair first, then random ones."""
+    ok = np.array([rig.reachable(p) for p in points_xyz])
+    pairs: list[tuple[int, int]] = []
+
+    def add(i: int, j: int) -> None:
+        if (ok[i] and ok[j] and np.linalg.norm(points_xyz[i] - points_xyz[j]) >= MIN_PAIR_DISTANCE
+                and (i, j) not in pairs and (j, i) not in pairs):
+            pairs.append((i, j))
+
+    for names in SEMANTIC_PAIRS:
+        targets = [rig.mesh.nocs[rig.mesh.keypoints[n], :2] for n in names]
+        i, j = (int(np.argmin(np.linalg.norm(points_nocs[:, :2] - t, axis=1))) for t in targets)
+        add(i, j)
+    for _ in range(50 * count):
+        if len(pairs) >= count:
+            break
+        add(*(int(k) for k in rng.choice(len(points_xyz), 2, replace=False)))
+    return pairs[:count]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=2, help="initial states per category")
+    parser.add_argument("--pairs", type=int, default=6, help="fling pairs executed from each state")
+    parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
+                        help="only these categories (repeatable; default both)")
+    parser.add_argument("--save", help="write every rollout to this .npz")
+    args = parser.parse_args()
+    if args.states < 1 or args.pairs < 2:
+        parser.error("need --states >= 1 and --pairs >= 2")
+    saved = defaultdict(list)
+    for category in args.category or ["short_sleeve", "long_sleeve"]:
+        correlations, agree, compared, claimed, flings, knots = [], 0.0, 0, 0, 0, []
+        start = time.perf_counter()
+        for seed, template in enumerate(garment_set(category, "train", args.states)):
+            rig = SimRig(template, seed)
+            rig.reset()
+            state, before = rig.positions.copy(), rig.metrics().coverage
+            obs = rig.observe()
+            pairs = candidate_pairs(rig, obs.points_xyz, obs.points_nocs, args.pairs, np.random.default_rng(seed))
+            scores, reached = [], []
+            for i, j in pairs:
+                rig.cloth.set_state(state)
+                outcome = rig.fling(obs.points_xyz[i].astype(float), obs.points_xyz[j].astype(float))
+                if not outcome.ok:
+                    continue
+                after = rig.metrics()
+                scores.append(fling_pair_score(rig.mesh, obs.points_nocs[i], obs.points_nocs[j]))
+                reached.append(after.coverage)
+                flings += 1
+                claimed += after.fold1
+                knots.append(count_crossings(rig.positions, rig.mesh))
+                for key, value in (("category", category), ("seed", seed), ("before", before),
+                                   ("nocs_1", obs.points_nocs[i]), ("nocs_2", obs.points_nocs[j]),
+                                   ("vertex_1", obs.points_vertex[i]), ("vertex_2", obs.points_vertex[j]),
+                                   ("coverage", after.coverage), ("fold1", after.fold1),
+                                   ("score", scores[-1]), ("crossings", knots[-1]),
+                                   ("positions", rig.positions.astype(np.float32))):
+                    saved[key].append(value)
+            if len(scores) >= 2:
+                correlations.append(spearman(np.array(scores), np.array(reached)))
+                a, c = pairwise_agreement(np.array(scores), np.array(reached))
+                agree, compared = agree + a, compared + c
+        valid = [c for c in correlations if np.isfinite(c)]
+        print(f"== {category}: {args.states} states x {args.pairs} pairs, {flings} flings in "
+              f"{time.perf_counter() - start:.0f} s wall")
+        print(f"  rank correlation (Spearman, per state): mean {np.mean(valid) if valid else float('nan'):.2f} "
+              f"(per state: {', '.join(f'{c:.2f}' for c in correlations)})")
+        print(f"  pairwise agreement: {agree / max(compared, 1):.2f} of {compared} comparisons "
+              f"(coverage ties within {TIE_COVERAGE} left out)")
+        print(f"  fold1 check true after a single fling: {claimed} of {flings}")
+        print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
+    if args.save:
+        positions = np.empty(len(saved["positions"]), dtype=object)  # vertex counts differ by garment
+        positions[:] = saved.pop("positions")
+        np.savez(args.save, positions=positions, **{key: np.array(values) for key, values in saved.items()})
+
+
+if __name__ == "__main__":
+    main()
