@@ -9,7 +9,7 @@ and a refused request writes nothing.
     POST /api/heartbeat   {"token"}                     -> {"expires_at"}
     GET  /api/sample      X-Lease-Token, ?arrays=xyz,rgb -> the sample, its prediction, its questions
     POST /api/submit      {"token", "idempotency_key", "annotation"} -> {"annotation_id", ...}
-    POST /api/skip        {"token"}                     -> {"sample_id"}
+    POST /api/skip        {"token", "reason"?}          -> {"sample_id", "reason"}
     GET  /api/progress, GET /api/whoami
     GET|POST /api/view/<view>                           -> the 3D view's picked points (app.viewer)
 
@@ -31,7 +31,7 @@ from sqlalchemy.orm import joinedload
 
 from app import database, store_of
 from app.auth import role_required
-from store import leasing
+from store import leasing, skips
 from policy.types import POINT_ACTIONS, Prediction
 from store.enums import ActionType, AnnotationAction
 from store.errors import InvalidInput, NotFound
@@ -151,8 +151,17 @@ def heartbeat():
 @bp.post("/skip")
 @role_required(*ANNOTATORS)
 def skip():
-    sample_id = release_lease(database(), _text(_body(), "token"), current_user.id)
-    return jsonify(sample_id=sample_id)
+    """Give the leased sample back. With a ``reason`` (``store.skips``) it is a skip: kept for
+    operators, and the sample goes to the back of this annotator's queue; without one (the
+    page closed) the sample is only given back."""
+    body = _body()
+    token = _text(body, "token")
+    reason = skips.parse_reason(body["reason"]) if "reason" in body else None
+    lease = live_lease(token, current_user.id)
+    sample_id = release_lease(database(), token, current_user.id)
+    if reason is not None:
+        skips.record_skip(database(), sample_id, current_user.id, reason, lease_id=lease.id)
+    return jsonify(sample_id=sample_id, reason=None if reason is None else reason.value)
 
 
 def _wire(array: np.ndarray, dtype: np.dtype) -> dict[str, Any]:

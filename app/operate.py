@@ -19,6 +19,7 @@ from app import database
 from app.auth import role_required
 from app.errors import wants_json
 from app.replies import actor, done, posted, posted_list, refused
+from store import skips
 from store.db import Database
 from store.enums import Backend, CheckpointStatus, GarmentCategory, RoundPolicy, RoundStatus
 from store.errors import FoldLoopError, InvalidInput, NotFound
@@ -143,6 +144,7 @@ def console_snapshot(db: Database) -> dict[str, Any]:
             "rounds": [round_dict(r, counts[r.id]) for r in rounds],
             "workers": _heartbeats(session, now),
             "backlog": asdict(backlog(db)),
+            "backlog_flagged": len(skips.flagged_samples(db)),
             "garments": [
                 {"id": g.id, "name": g.name, "category": g.category.value, "split": g.split.value}
                 for g in session.scalars(select(Garment).order_by(Garment.category, Garment.name))
@@ -159,7 +161,7 @@ def console_snapshot(db: Database) -> dict[str, Any]:
 def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int = 200):
     snapshot = console_snapshot(database())
     return (
-        render_template("operate/index.html", live=LIVE, form=form, chosen=set(garment_ids),
+        render_template("operate/index.html", live=LIVE, flag_after=skips.FLAG_AFTER, form=form, chosen=set(garment_ids),
                         categories=list(GarmentCategory), backends=list(Backend), policies=POLICY_LABELS,
                         **snapshot),
         status,
@@ -204,6 +206,15 @@ def change(round_id: int, verb: str):
                 round={"id": round_id, "status": collection_round.status.value})
 
 
+def _add_skips(db: Database, steps: list[dict[str, Any]]) -> None:
+    """Give each step the reasons annotators skipped it for and whether that flags it."""
+    ids = [step["sample_id"] for step in steps]
+    reasons, flagged = skips.skips_of(db, ids), skips.flagged_samples(db, ids)
+    for step in steps:
+        step["skips"] = reasons.get(step["sample_id"], [])
+        step["flagged"] = step["sample_id"] in flagged
+
+
 def round_detail(db: Database, round_id: int) -> dict[str, Any]:
     """A round with its episodes and, per episode, each step's action and coverage."""
     with db.session() as session:
@@ -226,6 +237,7 @@ def round_detail(db: Database, round_id: int) -> dict[str, Any]:
                 "coverage_before": (before or {}).get("coverage"), "coverage_after": (after or {}).get("coverage"),
             })
         counts = _episode_counts(session, [round_id])[round_id]
+        _add_skips(db, [step for episode_steps in steps.values() for step in episode_steps])
         return {
             "round": round_dict(collection_round, counts),
             "episodes": [
@@ -246,5 +258,5 @@ def round_page(round_id: int):
     detail = round_detail(database(), round_id)
     if wants_json():
         return jsonify(detail)
-    return render_template("operate/round.html", live=LIVE,
+    return render_template("operate/round.html", live=LIVE, flag_after=skips.FLAG_AFTER,
                            **detail)

@@ -42,6 +42,14 @@ AnnotationAction = enum.Enum(  # type: ignore[misc]
 )
 
 
+class SkipReason(str, enum.Enum):
+    """Why an annotator gave a sample back unanswered (``store.skips``)."""
+
+    cant_judge = "cant_judge"
+    bad_cloud = "bad_cloud"
+    robot_error = "robot_error"
+
+
 class ComparisonLabel(str, enum.Enum):
     first_better = "first_better"
     second_better = "second_better"

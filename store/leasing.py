@@ -25,7 +25,7 @@ from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from store import questions
+from store import questions, skips
 from store.accounts import hash_token
 from store.blobs import BlobStore
 from store.db import Database
@@ -62,8 +62,17 @@ def _order_by(order: QueueOrder) -> tuple:
     raise ValueError(f"unknown queue order {order!r}; choose one of {', '.join(QUEUE_ORDERS)}")
 
 
-def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) -> int | None:
-    """Reserve room on the first eligible sample; return its id or None when there is none."""
+def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder, now: dt.datetime) -> int | None:
+    """Reserve room on the first eligible sample; return its id or None when there is none.
+    Samples this annotator skipped lately come only after all others (``store.skips``)."""
+    return (_take(session, user_id, gold=gold, order=order, skipped=False, now=now)
+            or _take(session, user_id, gold=gold, order=order, skipped=True, now=now))
+
+
+def _take(session: Session, user_id: int, *, gold: bool, order: QueueOrder, skipped: bool,
+          now: dt.datetime) -> int | None:
+    # the first pass keeps the plain filter so the database walks the queue's partial index
+    ordering = (skips.skipped_longest_ago(user_id, now), *_order_by(order)) if skipped else _order_by(order)
     candidate = (
         select(Sample.id)
         .where(
@@ -74,8 +83,9 @@ def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder) 
             ~exists().where(
                 Lease.sample_id == Sample.id, Lease.user_id == user_id, Lease.status == LeaseStatus.live
             ),
+            *(() if skipped else (skips.not_skipped_by(user_id, now),)),
         )
-        .order_by(*_order_by(order))
+        .order_by(*ordering)
         .limit(1)
         .with_for_update(skip_locked=True)
         .scalar_subquery()
@@ -165,9 +175,9 @@ def lease_next_sample(
                     _release_oldest(session, user_id, keep=max_live - 1, now=now or utcnow())
                 sample_id = None
                 if want_gold:
-                    sample_id = _take_one(session, user_id, gold=True, order=order)
+                    sample_id = _take_one(session, user_id, gold=True, order=order, now=now or utcnow())
                 if sample_id is None:
-                    sample_id = _take_one(session, user_id, gold=False, order=order)
+                    sample_id = _take_one(session, user_id, gold=False, order=order, now=now or utcnow())
                 if sample_id is None:
                     return None
                 # read the clock only now that the sample row is ours, so a lease never

@@ -43,6 +43,7 @@ from store.enums import (
     Role,
     RoundPolicy,
     RoundStatus,
+    SkipReason,
     Split,
 )
 
@@ -339,6 +340,21 @@ class Annotation(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     user: Mapped[User] = relationship(lazy="joined")
+
+
+class Skip(Base):
+    """An annotator gave a sample back unanswered, and why (``store.skips``): it goes to the
+    back of their queue for a while, and operators see the reasons."""
+
+    __tablename__ = "skips"
+    __table_args__ = (Index("ix_skips_sample_user", "sample_id", "user_id", "created_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    sample_id: Mapped[int] = mapped_column(ForeignKey("samples.id", ondelete="CASCADE"))
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
+    lease_id: Mapped[Optional[int]] = mapped_column(ForeignKey("leases.id"))
+    reason: Mapped[SkipReason] = mapped_column(_enum(SkipReason))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class Checkpoint(Base):

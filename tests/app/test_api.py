@@ -204,7 +204,7 @@ def test_heartbeat_extends_and_skip_returns_the_sample(world):
     renewed = client.post("/api/heartbeat", headers=headers(world, "annotator0"), json={"token": grant["token"]})
     assert dt.datetime.fromisoformat(renewed.get_json()["expires_at"]) >= dt.datetime.fromisoformat(grant["expires_at"])
     skipped = client.post("/api/skip", headers=headers(world, "annotator0"), json={"token": grant["token"]})
-    assert skipped.get_json() == {"sample_id": grant["sample_id"]}
+    assert skipped.get_json() == {"sample_id": grant["sample_id"], "reason": None}  # given back, not a skip
     with world["db"].session() as session:
         lease_row = session.get(Lease, grant["lease_id"])
         row = session.get(Sample, grant["sample_id"])
