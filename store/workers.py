@@ -8,8 +8,8 @@ reaches its target. A fresh row, not the old one reset, because samples are uniq
 (episode, step): a rerun under the old id would collide with the steps already logged.
 
 It runs from every worker's loop and from the operator console, so it must be idempotent and
-safe to run concurrently: each round is locked before its episodes are touched, and an episode is
-only given back while it is still running.
+safe to run concurrently: the episode and then its round are locked (the order ``finish_episode``
+takes them in), and an episode is only given back while it is still running.
 """
 
 from __future__ import annotations
@@ -58,11 +58,12 @@ def give_back(db: Database, episode_id: int, *, actor: str, reason: str,
     False when it is no longer running, or (with ``only_if_silent_since``) its worker has
     heartbeated since. A worker that stops on SIGTERM gives its own episode back this way."""
     with db.transaction() as session:
-        round_id = session.scalar(select(Episode.round_id).where(Episode.id == episode_id))
-        if round_id is None:
+        # the episode first, then its round: the order finish_episode locks them in (no deadlock)
+        episode = session.get(Episode, episode_id, with_for_update={"of": Episode})
+        if episode is None:
             raise NotFound(f"no episode {episode_id}")
-        collection_round = session.get(CollectionRound, round_id, with_for_update=True)  # serialise per round
-        episode = session.get(Episode, episode_id, populate_existing=True)
+        round_id = episode.round_id
+        collection_round = session.get(CollectionRound, round_id, with_for_update=True)  # one fresh index at a time
         if episode.status is not EpisodeStatus.running:
             return False
         if only_if_silent_since is not None and _heard_since(session, episode.worker_id, only_if_silent_since):
