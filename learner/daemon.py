@@ -251,8 +251,13 @@ def run(db: Database, blobs: BlobStore, config: LearnerConfig, *, once: bool = F
     if fabric.is_global_zero:
         for version in finish_pending(db, config.category):
             log.info("finished the gate decision of checkpoint v%d left by a stopped learner", version)
-        if current_checkpoint(db, config.category) is None:
+        current = current_checkpoint(db, config.category)
+        if current is None:
             log.info("waiting for a published %s checkpoint (`foldloop pretrain`)", config.category.value)
+        else:
+            log.info("learner for %s: current v%d, %d new annotations since it (trains at %d)",
+                     config.category.value, current.version,
+                     new_annotations(db, config.category, watermark_of(current)), config.min_new)
     while True:
         reason = fabric.broadcast(due(db, config) if fabric.is_global_zero else None)
         try:
