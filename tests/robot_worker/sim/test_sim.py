@@ -354,6 +354,25 @@ def test_fold1_needs_the_sleeves_on_top_of_the_body(category):
 
 
 @pytest.mark.slow
+def test_a_lump_landed_by_a_fling_is_not_fold1():
+    """Bench/oracle_agreement.py's short-sleeve state 2, flung by the middle of the body and a
+    point below the left shoulder, lands a lump (coverage 0.36) whose collar half lies flat
+    enough and whose sleeves lie within the body's outline: the plane-only check called it
+    fold1 (as it did 10 of 96 single flings there; now none). Its hem half is crumpled and most
+    of its sleeves lie over no body cloth."""
+    rig = SimRig(garment_set("short_sleeve", "train", 3)[2], seed=2)
+    rig.reset()
+    obs = rig.observe()
+    grasps = [np.float32([0.4710082411766052, 0.48418092727661133, 1.0]),
+              np.float32([0.7018682956695557, 0.8076944947242737, 1.0])]
+    picks = [obs.points_xyz[np.flatnonzero((obs.points_nocs == g).all(axis=1))[0]].astype(float) for g in grasps]
+    assert rig.fling(*picks).ok
+    after = rig.metrics()
+    assert after.coverage < 0.45
+    assert not after.fold1
+
+
+@pytest.mark.slow
 def test_expert_folds_flat_shirts():
     """The expert's fold1 then fold2 on canonical flat shirts, front and back up, both
     categories: each fold passes its check (issue 3). Before the layers had friction and the
