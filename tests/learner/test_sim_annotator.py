@@ -30,12 +30,13 @@ from store.accounts import create_token
 from store.blobs import LocalBlobStore
 from store.db import Database
 from store.enums import ActionType, Backend, ComparisonLabel, GarmentCategory, InitRecipe, Split
-from store.models import Annotation, Garment, Sample
+from store.errors import InvalidInput
+from store.models import Annotation, Episode, Garment, Sample
 from store.questions import ranked_pairs
 from store.rounds import RoundSpec, claim_next_episode, start_round
 from store.samples import SampleFields, log_sample
 
-SEED = 3  # a random-lift state of the first long-sleeve train garment that the expert flings from
+SEED = 3  # where the search for a state the expert flings from starts
 
 
 @dataclass
@@ -82,6 +83,19 @@ def served(db: Database, tmp_path: Path) -> Iterator[Served]:
         yield Served(url, db, LocalBlobStore(tmp_path / "blobs"), token)
 
 
+def fling_prediction(xyz: np.ndarray, seed: int) -> dict:
+    """A prediction as a worker logs it (``factories.prediction``: candidates on this cloud)
+    with at least two pairs the robot could fling, so there are comparisons to judge."""
+    for attempt in range(seed, seed + 50):
+        try:
+            predicted = prediction(xyz, np.random.default_rng(attempt))
+        except InvalidInput:  # all its candidates too close together to fling any pair
+            continue
+        if len(ranked_pairs(predicted)) >= 2:
+            return predicted
+    raise AssertionError("no prediction with two flingable pairs on this cloud")
+
+
 @dataclass
 class Logged:
     sample: Sample
@@ -89,8 +103,21 @@ class Logged:
     frame: object
 
 
+def flinging_state(template: object, first_seed: int) -> tuple[int, SimRig, object]:
+    """The first rig seed from ``first_seed`` whose random-lift state the scripted expert unfolds
+    by a fling (the case with comparisons to judge), the rig at that state and its frame."""
+    for seed in range(first_seed, first_seed + 20):
+        rig = SimRig(template, seed)
+        rig.reset(InitRecipe.random_lift)
+        frame = rig.observe()
+        if expert_action(rig, frame, 0).action_type is ActionType.fling:
+            return seed, rig, frame
+    raise AssertionError(f"no random-lift state from seed {first_seed} on is unfolded by a fling")
+
+
 def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED) -> Logged:
-    """A round on a simulator garment and one step logged from a real SimRig frame."""
+    """A round on a simulator garment and one step logged from a real SimRig frame as a worker
+    logs it; the episode records the rig's seed and recipe."""
     template = garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0]
     with db.transaction() as session:
         garment = Garment(name=f"sim-ls-{seed}", category=GarmentCategory.long_sleeve, split=Split.train,
@@ -98,14 +125,15 @@ def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED) -> Log
         session.add(garment)
     start_round(db, RoundSpec(category=garment.category, garment_ids=[garment.id], target_episodes=1,
                               backend=Backend.sim, seed=seed), actor="test")
-    episode = claim_next_episode(db, "sim-test")
-    assert episode is not None
-    rig = SimRig(template, episode.seed)
-    rig.reset(InitRecipe(episode.init_recipe["kind"]))
-    frame = rig.observe()
-    predicted = prediction(frame.points_xyz, np.random.default_rng(seed))
+    claimed = claim_next_episode(db, "sim-test")
+    assert claimed is not None
+    rig_seed, rig, frame = flinging_state(template, seed)
+    with db.transaction() as session:
+        episode = session.get(Episode, claimed.id)
+        episode.seed, episode.init_recipe = rig_seed, {"kind": InitRecipe.random_lift.value}
+    predicted = fling_prediction(frame.points_xyz, seed)
     arrays = {**frame_arrays(frame), "sim_state": rig.positions.astype(np.float32)}
-    sample = log_sample(db, blobs, episode.id, 0, arrays,
+    sample = log_sample(db, blobs, claimed.id, 0, arrays,
                         SampleFields(camera=camera_fields(frame), prediction=predicted, action_type=ActionType.fling,
                                      action_points=[predicted["candidates_xyz"][i] for i in predicted["best_pair"]],
                                      metrics_before=rig.metrics().as_dict()))
@@ -138,7 +166,6 @@ def _rca(rig: SimRig, state: np.ndarray, pair: list[list[float]]) -> float:
 def test_rollout_answers_like_the_expert_and_the_simulated_outcome(served: Served) -> None:
     logged = log_sim_sample(served.db, served.blobs)
     expected = expert_action(logged.rig, logged.frame, 0)
-    assert expected.action_type is ActionType.fling  # the state this test is about
 
     summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="rollout",
                                            stop_when_empty=True, seed=0)).run()
