@@ -16,6 +16,7 @@ from flask_login import current_user
 
 from app.auth import role_required
 from store.enums import AnnotationAction
+from store.skips import REASON_WORDS
 from store.payloads import POINT_NAMES
 from store.questions import COMPARISONS
 
@@ -40,6 +41,12 @@ def action_choices() -> list[dict[str, object]]:
             for action, (key, label) in ACTION_KEYS.items()]
 
 
+def skip_choices() -> list[dict[str, str]]:
+    """The reasons a skip may give, keyed 1, 2, 3 on the page's skip step."""
+    return [{"value": reason.value, "key": str(n), "label": words}
+            for n, (reason, words) in enumerate(REASON_WORDS.items(), start=1)]
+
+
 def _page_host() -> str:
     """The host name the browser used for this page, so the iframe goes to the same host."""
     hostname = urlsplit(f"//{request.host}").hostname or "127.0.0.1"
@@ -59,12 +66,14 @@ def index():
         "lease_seconds": int(current_app.config["LEASE_SECONDS"]),
         "comparisons": COMPARISONS,
         "actions": action_choices(),
+        "skip_reasons": skip_choices(),
         "urls": {
             "lease": url_for("api.lease"),
             "sample": url_for("api.sample"),
             "heartbeat": url_for("api.heartbeat"),
             "submit": url_for("api.submit"),
             "skip": url_for("api.skip"),
+            "check": url_for("api.check"),
             "view": url_for("api.view_state", view_id=view_id) if view_id else None,
         },
     }

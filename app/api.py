@@ -9,6 +9,7 @@ and a refused request writes nothing.
     POST /api/heartbeat   {"token"}                     -> {"expires_at"}
     GET  /api/sample      X-Lease-Token, ?arrays=xyz,rgb -> the sample, its prediction, its questions
     POST /api/submit      {"token", "idempotency_key", "annotation"} -> {"annotation_id", ...}
+    POST /api/check       {"token", "action", "points"} -> {"refusal", "best_vs_all_unasked"}
     POST /api/skip        {"token", "reason"?}          -> {"sample_id", "reason"}
     GET  /api/progress, GET /api/whoami
     GET|POST /api/view/<view>                           -> the 3D view's picked points (app.viewer)
@@ -31,14 +32,13 @@ from sqlalchemy.orm import joinedload
 
 from app import database, store_of
 from app.auth import role_required
-from store import leasing, skips
+from store import leasing, questions, skips
 from policy.types import POINT_ACTIONS, Prediction
 from store.enums import ActionType, AnnotationAction
 from store.errors import InvalidInput, NotFound
 from store.leasing import annotation_by_key, backlog, lease_next_sample, release_lease, renew_lease, submit_annotation
 from store.models import Annotation, Lease, Sample, utcnow
-from store.payloads import POINT_COUNTS
-from store.questions import questions_for
+from store.payloads import POINT_COUNTS, POINT_NAMES, parse_annotation
 from store.samples import load_arrays
 
 bp = Blueprint("api", __name__, url_prefix="/api")
@@ -174,24 +174,55 @@ def prediction_of(sample: Sample) -> Prediction | None:
     return None if sample.prediction is None else Prediction.from_dict(sample.prediction)
 
 
-def suggested_points(sample: Sample) -> dict[str, list[list[float]]]:
-    """Per action type, the points the "accept the model's points" key fills in: the model's
-    best fling pair and the pick/place points of every other action with points (left pick,
-    right pick, left place, right place; none from a model older than that action's head),
-    and the executed points for the executed action type when the model has none."""
+def _model_points(sample: Sample) -> dict[str, list[list[float]]]:
+    """Per action type, the points the model (or, for the executed action, the robot) gives:
+    the best fling pair, the first points of each pick/place head in the store's order (left
+    pick, right pick, left place, right place; drag takes the two picks), and the executed
+    points for the executed action type when the model has none."""
     prediction = prediction_of(sample)
-    suggestions: dict[str, list[list[float]]] = {}
+    found: dict[str, list[list[float]]] = {}
     if prediction is not None:
-        suggestions[ActionType.fling.value] = prediction.best_pair_xyz.tolist()
+        found[ActionType.fling.value] = prediction.best_pair_xyz.tolist()
         for action in POINT_ACTIONS:
-            points = np.concatenate(prediction.pick_place(action))  # (4, 3) world
-            if np.isfinite(points).all():
-                suggestions[action.value] = points.tolist()
+            points = np.concatenate(prediction.pick_place(action))[: POINT_COUNTS[AnnotationAction(action.value)]]
+            if np.isfinite(points).all():  # none from a model older than that action's head
+                found[action.value] = points.tolist()
     executed = sample.action_type.value if sample.action_type is not None else None
-    if executed is not None and executed not in suggestions and sample.action_points:
+    if executed is not None and executed not in found and sample.action_points:
         if len(sample.action_points) == POINT_COUNTS[AnnotationAction(executed)]:
-            suggestions[executed] = [list(point) for point in sample.action_points]
-    return suggestions
+            found[executed] = [list(point) for point in sample.action_points]
+    return found
+
+
+def refusal(sample: Sample, action: str, points: list[list[float]], cloud: np.ndarray | None) -> str | None:
+    """Why a submit of ``points`` for ``action`` would be refused (the first point off the
+    garment by its name), or None when the store's checks accept it."""
+    try:
+        answer = parse_annotation({"action": action, "action_points": points})
+        if cloud is not None:
+            names = POINT_NAMES[answer.action]
+            for name, problem in zip(names, questions.point_problems(answer.action_points, cloud)):
+                if problem is not None:
+                    return f"{name} is {problem}"
+        questions.checked_answer(answer, sample.prediction, cloud)
+    except InvalidInput as error:
+        return str(error)
+    return None
+
+
+def suggested_points(sample: Sample, cloud: np.ndarray | None) -> tuple[dict[str, list[list[float]]], dict[str, str]]:
+    """What the "accept the model's points" key may fill in, per action type, and why the
+    model's points of the other action types are withheld: only points the server accepts
+    are offered, so accept -> submit is never refused."""
+    offered: dict[str, list[list[float]]] = {}
+    withheld: dict[str, str] = {}
+    for action, points in _model_points(sample).items():
+        problem = refusal(sample, action, points, cloud)
+        if problem is None:
+            offered[action] = points
+        else:
+            withheld[action] = problem
+    return offered, withheld
 
 
 def _wanted_arrays() -> list[str]:
@@ -209,7 +240,10 @@ def sample():
     comparisons to judge (same for every call with this lease) and the suggested points."""
     wanted = _wanted_arrays()
     lease, row = leased_sample(request.headers.get("X-Lease-Token", ""))
-    arrays = load_arrays(store_of(current_app)[1], row, wanted) if wanted else {}
+    # the cloud is read for the checks of the offered points even when it is not sent
+    checked = ["xyz"] if "xyz" in row.blobs and "xyz" not in wanted else []
+    arrays = load_arrays(store_of(current_app)[1], row, [*wanted, *checked])
+    offered, withheld = suggested_points(row, arrays.get("xyz"))
     return jsonify(
         sample_id=row.id,
         lease_id=lease.id,
@@ -224,11 +258,30 @@ def sample():
             "fallback": row.fallback,
         },
         prediction=row.prediction,
-        comparisons=questions_for(row.prediction, lease.id),
-        suggested_points=suggested_points(row),
+        comparisons=questions.questions_for(row.prediction, lease.id),
+        comparisons_note=questions.why_no_comparisons(row.prediction),
+        suggested_points=offered,
+        withheld_points=withheld,
         point_counts={action.value: count for action, count in POINT_COUNTS.items()},
         lease_expires_at=lease.expires_at.isoformat(),
     )
+
+
+@bp.post("/check")
+@role_required(*ANNOTATORS)
+def check():
+    """What the store would say of an action and its points for the leased sample before they
+    are submitted: why it would refuse them (None when it accepts), and for a fling pair why
+    best-vs-all is not asked (None when it is), so the page skips that question."""
+    body = _body()
+    _, row = leased_sample(_text(body, "token"))
+    action, points = _text(body, "action"), body.get("points")
+    cloud = load_arrays(store_of(current_app)[1], row, ["xyz"])["xyz"] if "xyz" in row.blobs else None
+    problem = refusal(row, action, points, cloud)
+    unasked = None
+    if problem is None and action == AnnotationAction.fling.value:
+        unasked = questions.why_best_vs_all_unasked(row.prediction, points)
+    return jsonify(refusal=problem, best_vs_all_unasked=unasked)
 
 
 @bp.post("/submit")

@@ -46,6 +46,7 @@ import numpy as np
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from store import questions
 from store.errors import Forbidden, InvalidInput, NotFound
 
 if TYPE_CHECKING:
@@ -168,12 +169,17 @@ class View:
         return True
 
     def state(self) -> dict[str, Any]:
+        """What the page polls: the picked points and, per point, why the store would refuse
+        it (``store.questions.point_problems``; None where it is accepted), so the page shows
+        a bad click next to its point as it is made instead of at submit."""
+        problems = questions.point_problems(self.points, self.xyz) if self.points and self.xyz is not None else []
         return {
             "view": self.id,
             "version": self.version,
             "connected": self.client is not None,
             "sample_id": self.sample_id,
             "points": [list(point) for point in self.points],
+            "problems": problems,
         }
 
 

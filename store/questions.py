@@ -176,6 +176,43 @@ def questions_for(prediction: Mapping[str, Any] | None, seed: int | str) -> list
     return [question.to_dict(choices) for question in _choose(choices, seed)]
 
 
+def why_no_comparisons(prediction: Mapping[str, Any] | None) -> str | None:
+    """Why a sample offers no comparison, in words for the annotator; None when it offers some.
+    An untrained model puts all its candidates within centimetres, so every pair is unsafe."""
+    choices = FlingChoices.of(prediction)
+    if choices is None:
+        return "the model predicted no fling candidates for this sample"
+    ranked = _ranked(choices)
+    if len(ranked) >= 2:
+        return None
+    k = len(choices.candidates)
+    total = k * (k - 1) // 2
+    flingable = "none" if not ranked else "only one"
+    return (f"{flingable} of the {total} pairs of the model's {k} candidates can be flung (the others have their "
+            f"points closer than {UNSAFE_PAIR_DISTANCE_M:.2f} m or repeat a candidate), and a comparison needs two")
+
+
+def _model_pair(choices: FlingChoices, own: Sequence[Sequence[float]]) -> CandidatePair | None:
+    """The two candidates the annotator's (left, right) pair is, in either order, if it is."""
+    ends = [np.flatnonzero(np.linalg.norm(choices.candidates - np.asarray(point), axis=1) <= CANDIDATE_TOLERANCE_M)
+            for point in own]
+    if len(ends) != 2 or not len(ends[0]) or not len(ends[1]) or ends[0][0] == ends[1][0]:
+        return None
+    return int(ends[0][0]), int(ends[1][0])
+
+
+def why_best_vs_all_unasked(prediction: Mapping[str, Any] | None, own: Sequence[Sequence[float]]) -> str | None:
+    """Why "is your pair better than every predicted pair?" is not asked for this fling pair
+    (it is recorded as not asked, ``best_vs_all`` null); None when it is asked."""
+    choices = FlingChoices.of(prediction)
+    if choices is None or not _ranked(choices):
+        return "the model has no pair the robot could fling to compare yours with"
+    pair = _model_pair(choices, own)
+    if pair is not None:
+        return f"your pair is the model's own pair (candidates {pair[0]} and {pair[1]})"
+    return None
+
+
 def best_vs_all(prediction: Mapping[str, Any] | None, own: Sequence[Sequence[float]], answer: bool) -> list[Comparison]:
     """The comparisons a best-vs-all answer stands for. "Yes, my pair beats every predicted
     pair" is one comparison per flingable predicted pair with the annotator's pair (world
@@ -201,16 +238,26 @@ def check_candidate_indices(answer: AnnotationPayload, count: int) -> None:
         raise InvalidInput(f"a comparison names candidate {highest} but this sample has {count}")
 
 
+def point_problems(points: Sequence[Sequence[float]], cloud: np.ndarray) -> list[str | None]:
+    """Per action point, why the store refuses it on this (N, 3) cloud, or None where it is
+    accepted: the one rule behind submitting, offering the model's points and checking a click."""
+    problems: list[str | None] = []
+    for point in points:
+        distance = float(np.min(np.linalg.norm(cloud - np.asarray(point, dtype=np.float32), axis=1)))
+        off = distance > MAX_POINT_OFF_CLOUD_M
+        problems.append(f"{distance:.2f} m from the garment's cloud (at most {MAX_POINT_OFF_CLOUD_M} m)" if off else None)
+    return problems
+
+
 def _check_on_cloud(answer: AnnotationPayload, cloud: np.ndarray | None) -> None:
     """Every action point lies on the garment: within MAX_POINT_OFF_CLOUD_M of a cloud point."""
     if not answer.action_points:
         return
     if cloud is None:
         raise InvalidInput("this sample has no point cloud, so it takes no action points")
-    for point in answer.action_points:
-        distance = float(np.min(np.linalg.norm(cloud - np.asarray(point, dtype=np.float32), axis=1)))
-        if distance > MAX_POINT_OFF_CLOUD_M:
-            raise InvalidInput(f"action point {list(point)} is {distance:.2f} m from the garment's cloud")
+    for point, problem in zip(answer.action_points, point_problems(answer.action_points, cloud)):
+        if problem is not None:
+            raise InvalidInput(f"action point {list(point)} is {problem}")
 
 
 def _check_comparisons(answer: AnnotationPayload, choices: FlingChoices | None) -> None:

@@ -12,6 +12,7 @@ from app import create_app
 from app.annotate import ACTION_KEYS
 from app.viewer import Overlay, View, Viewer, handshake_request, nearest_point
 from store.enums import AnnotationAction
+from store.models import Sample
 from store.errors import Forbidden
 from store.payloads import POINT_COUNTS
 
@@ -168,3 +169,66 @@ def test_a_marker_click_and_its_scene_echo_add_one_point():
     assert view.click(other, (0.1, 0.0, 0.0), snapped=False)
     assert not view.click((0.2, 0.0, 1.0, 0.0, 0.0, -1.0), (0.2, 0.0, 0.0), snapped=False)  # capacity reached
     assert view.points == [(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)]
+
+
+def _lease_and_fetch(client) -> tuple[dict, dict]:
+    grant = client.post("/api/lease", json={}).get_json()["lease"]
+    sample = client.get("/api/sample?arrays=", headers={"X-Lease-Token": grant["token"]}).get_json()
+    return grant, sample
+
+
+def test_the_model_points_offered_are_points_the_server_accepts(client, auth, accounts, db, app_blobs):
+    """The "a" key once offered fold1 points below the table (refused only at submit) and drag
+    points of the wrong count: now every offered suggestion passes the submit's own checks, and
+    a withheld one says why."""
+    [row] = make_samples(db, app_blobs, 1, points=2000)
+    with db.transaction() as session:
+        sample = session.get(Sample, row.id)
+        prediction = dict(sample.prediction)
+        place = [list(point) for point in prediction["fold1_place"]]
+        place[0][2] -= 0.08  # the left place point 8 cm below the cloth
+        sample.prediction = {**prediction, "fold1_place": place}
+    auth.login("annotator0")
+    grant, offered = _lease_and_fetch(client)
+    assert "fold1" not in offered["suggested_points"]
+    assert "left place" in offered["withheld_points"]["fold1"] and "from the garment's cloud" in offered["withheld_points"]["fold1"]
+    assert {"fling", "drag", "pick_and_place", "fold2"} <= set(offered["suggested_points"])
+    for action, points in offered["suggested_points"].items():
+        assert len(points) == POINT_COUNTS[AnnotationAction(action)], action
+    answer = {"action": "drag", "action_points": offered["suggested_points"]["drag"]}
+    response = client.post("/api/submit", json={"token": grant["token"], "idempotency_key": "k", "annotation": answer})
+    assert response.status_code == 200, response.get_json()
+
+
+def test_best_vs_all_is_not_asked_for_the_models_own_pair_and_no_comparison_says_why(client, auth, accounts, db, app_blobs):
+    """An untrained model's candidates lie within centimetres of each other: every pair is
+    unsafe, so no comparison can be offered; the sample says why instead of showing nothing."""
+    [trained, untrained] = make_samples(db, app_blobs, 2, points=2000)
+    with db.transaction() as session:
+        row = session.get(Sample, untrained.id)
+        xyz = np.asarray(row.prediction["candidates_xyz"])
+        huddled = (xyz[0] + 0.01 * np.arange(len(xyz))[:, None] * np.array([1.0, 0.0, 0.0])).tolist()
+        row.prediction = {**row.prediction, "candidates_xyz": huddled}
+    auth.login("annotator0")
+    grant, sample = _lease_and_fetch(client)  # newest first: the untrained one
+    assert sample["sample_id"] == untrained.id and sample["comparisons"] == []
+    assert "none of the 28 pairs of the model's 8 candidates can be flung" in sample["comparisons_note"]
+    client.post("/api/skip", json={"token": grant["token"], "reason": "cant_judge"})
+    grant, sample = _lease_and_fetch(client)
+    assert sample["sample_id"] == trained.id and len(sample["comparisons"]) == 16 and sample["comparisons_note"] is None
+    own = sample["suggested_points"]["fling"]  # the model's best pair
+    verdict = client.post("/api/check", json={"token": grant["token"], "action": "fling", "points": own}).get_json()
+    assert verdict["refusal"] is None and "the model's own pair" in verdict["best_vs_all_unasked"]
+    beside = [[x + 0.003, y, z] for x, y, z in own]  # on the cloth, 3 mm from the candidates: the annotator's own
+    verdict = client.post("/api/check", json={"token": grant["token"], "action": "fling", "points": beside}).get_json()
+    assert verdict == {"refusal": None, "best_vs_all_unasked": None}
+    verdict = client.post("/api/check", json={"token": grant["token"], "action": "fold1", "points": own}).get_json()
+    assert "fold1 needs 4 action points" in verdict["refusal"]
+
+
+def test_the_view_says_why_a_clicked_point_would_be_refused():
+    cloud = np.zeros((10, 3), np.float32)
+    cloud[:, 0] = np.linspace(0, 0.5, 10)
+    view = View(id="v", user_id=1, xyz=cloud, overlay=Overlay(capacity=2))
+    view.points = [(0.1, 0.0, 0.0), (0.2, 0.3, 0.0)]
+    assert view.state()["problems"] == [None, "0.30 m from the garment's cloud (at most 0.05 m)"]

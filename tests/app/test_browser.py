@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 from factories import PASSWORD, make_accounts, make_samples
 from PIL import Image
-from sqlalchemy import select
+from sqlalchemy import select, update
 from werkzeug.serving import make_server
 
 from app import create_app
 from app.viewer import start_viewer
-from store import questions
 from store.db import Database
 from store.migrate import upgrade
-from store.models import Annotation, Sample
+from store.enums import SkipReason
+from store.models import Annotation, Sample, Skip
 from store.samples import load_arrays
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -121,8 +121,9 @@ def test_fling_sample_with_the_keyboard(browser, site):
         key = COMPARISON_KEYS[i % 4]
         pressed.append(key)
         page.keyboard.press(key)
-    page.keyboard.press("y")
+    # the pair is the model's own, so "is yours better than every predicted pair?" is not asked
     page.wait_for_selector("#annotate[data-step=review]")
+    assert "best vs all: not asked (your pair is the model's own pair" in page.inner_text("#step-body")
     page.keyboard.press("Enter")
     wait_for_next(page, sample_id)
 
@@ -140,8 +141,8 @@ def test_fling_sample_with_the_keyboard(browser, site):
                     "3": "equal", "4": "cant_tell"}[key]
         assert comparison["label"] == expected
     assert {c["shown_first"] for c in ranking} == {"first", "second"}
-    wins = [c for c in annotation.comparisons if c["source"] == "best_vs_all"]
-    assert annotation.best_vs_all is True and len(wins) == len(questions.ranked_pairs(row.prediction))
+    assert annotation.best_vs_all is None  # recorded as not asked
+    assert not [c for c in annotation.comparisons if c["source"] == "best_vs_all"]
     page.context.close()
 
 
@@ -250,3 +251,58 @@ def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
     assert share((230, 0, 170)) > 0.0003, "pair B (magenta) is not visible"
     print(f"screenshot: {path}")
     page.context.close()
+
+
+def screenshot(page, site, name: str) -> Path:
+    """A picture of the page as a person sees it, under the test's folder (or
+    FOLDLOOP_SCREENSHOT_DIR, to keep it somewhere a person will look at it)."""
+    folder = Path(os.environ.get("FOLDLOOP_SCREENSHOT_DIR", site["folder"]))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    print(f"screenshot: {path}")
+    return path
+
+
+def test_skip_asks_why_and_moves_on_to_another_sample(browser, site):
+    page = log_in(browser, site, "annotator1")
+    first = current_sample(page)
+    page.keyboard.press("s")
+    page.wait_for_selector("#annotate[data-step=skip]")
+    assert [line.strip() for line in page.inner_text("#step-body ul").splitlines()][:3] == [
+        "1 can't judge", "2 bad cloud", "3 robot error"]
+    page.keyboard.press("Escape")  # changed their mind: back where they were
+    page.wait_for_selector("#annotate[data-step=action]")
+    page.keyboard.press("s")
+    page.keyboard.press("2")
+    second = wait_for_next(page, first)
+    page.keyboard.press("s")
+    page.keyboard.press("3")
+    third = wait_for_next(page, second)
+    assert len({first, second, third}) == 3  # the skipped samples did not come straight back
+    with site["db"].session() as session:
+        reasons = dict(session.execute(select(Skip.sample_id, Skip.reason)
+                                       .where(Skip.sample_id.in_([first, second]))).all())
+    assert reasons == {first: SkipReason.bad_cloud, second: SkipReason.robot_error}
+    page.context.close()
+
+
+def test_an_empty_queue_shows_no_dead_ends(browser, site):
+    """With nothing to annotate: no 3D view "connecting..." forever, no skip/back hints, no
+    empty reference card, no stray separator in the progress line."""
+    with site["db"].transaction() as session:
+        needed = dict(session.execute(select(Sample.id, Sample.annotations_needed)).all())
+        session.execute(update(Sample).values(annotations_needed=0))
+    try:
+        page = log_in(browser, site, "annotator2")
+        page.wait_for_selector("#annotate[data-step=empty]")
+        assert page.inner_text("#step-title") == "Nothing to annotate"
+        assert page.inner_text("#view-status") == "3D view: no sample to show"
+        assert not page.is_visible("#keys-always") and not page.is_visible("#reference")
+        assert page.inner_text("#progress").strip().startswith("done today")
+        screenshot(page, site, "annotate_empty")
+        page.context.close()
+    finally:
+        with site["db"].transaction() as session:
+            for sample_id, count in needed.items():
+                session.execute(update(Sample).where(Sample.id == sample_id).values(annotations_needed=count))

@@ -13,6 +13,7 @@
   const ACTIONS = Object.fromEntries(cfg.actions.map((a) => [a.key, a.value]));
   const POINT_LABELS = Object.fromEntries(cfg.actions.map((a) => [a.value, a.points]));
   const LABELS = { 3: "equal", 4: "cant_tell" };
+  const SKIP_REASONS = Object.fromEntries(cfg.skip_reasons.map((r) => [r.key, r.value]));
 
   let s = null; // the sample being answered, see fresh()
   let busy = false;
@@ -21,7 +22,8 @@
 
   function fresh(lease, sample) {
     return {
-      lease, sample, step: "action", action: null, reason: "", points: [], answers: [],
+      lease, sample, step: "action", action: null, reason: "", points: [], problems: [], answers: [], skipFrom: null,
+      refusal: null, bestUnasked: null,
       bestVsAll: null, key: crypto.randomUUID(), started: performance.now(),
     };
   }
@@ -57,7 +59,7 @@
     const list = ["action", "points"];
     if (action === "fling") {
       questions().forEach((_, i) => list.push(`compare${i}`));
-      list.push("best");
+      if (!s.bestUnasked) list.push("best");
     }
     list.push("review");
     return list;
@@ -65,10 +67,11 @@
   function go(step) { s.step = step; render(); syncView(); }
   function forward() { const list = steps(); go(list[list.indexOf(s.step) + 1]); }
   function back() {
+    if (s.step === "skip") { go(s.skipFrom); return; }
     if (s.step === "action") return;
     const list = steps();
     let previous = list[list.indexOf(s.step) - 1];
-    if (previous === "points") s.points.pop();
+    if (previous === "points") { s.points.pop(); s.refusal = null; s.bestUnasked = null; }
     if (previous.startsWith("compare")) s.answers.pop();
     if (previous === "best") s.bestVsAll = null;
     if (previous === "action") { s.action = null; s.points = []; s.answers = []; }
@@ -104,12 +107,15 @@
     try {
       const state = await post(cfg.urls.view, { token: s.lease.token, overlay: overlay() });
       viewVersion = state.version;
+      if (s && s.step === "points") { s.problems = state.problems || []; render(); }
       showViewState(state);
     } catch (error) { message(`3D view: ${error.message}`, true); }
   }
 
+  // connected null: no sample leased, so the view has nothing to show
   function showViewState(state) {
-    $("view-status").textContent = state.connected ? "3D view: connected" : "3D view: connecting…";
+    $("view-status").textContent = state.connected === null ? "3D view: no sample to show"
+      : (state.connected ? "3D view: connected" : "3D view: connecting…");
     $("view-status").dataset.connected = state.connected ? "yes" : "no";
     $("view-status").dataset.sample = state.sample_id ?? "";
   }
@@ -123,15 +129,34 @@
           viewVersion = state.version;
           const grew = state.points.length > s.points.length;
           s.points = state.points;
+          s.problems = state.problems || [];
           root.focus(); // take the keyboard back from the iframe after a click
-          if (grew && s.points.length === needed()) forward(); else render();
+          if (grew && s.points.length === needed() && !s.problems.some(Boolean)) pointsDone(); else render();
         }
       } catch (error) { /* transient: the next poll retries */ }
     }
     setTimeout(pollView, s && s.step === "points" ? 200 : 1000);
   }
 
+  // the points are complete: ask the server whether it would take them (and whether
+  // best-vs-all is asked for this pair) before moving on, so a refusal never waits for submit
+  async function pointsDone() {
+    busy = true;
+    try {
+      const verdict = await post(cfg.urls.check, { token: s.lease.token, action: s.action, points: s.points });
+      s.refusal = verdict.refusal;
+      s.bestUnasked = verdict.best_vs_all_unasked;
+    } catch (error) { s.refusal = error.message; }
+    busy = false;
+    if (s.refusal) render(); else forward();
+  }
+
   function li(keys, text) { return `<li><kbd>${keys}</kbd> ${text}</li>`; }
+  // a picked point, or why the server would refuse it (checked as it is clicked)
+  function pointText(problem) {
+    return problem ? `<span class='swatch bad'></span><span class='problem'>refused: ${escapeHtml(problem)}; <kbd>u</kbd> undoes it</span>`
+      : "<span class='swatch pick'></span>picked";
+  }
   function pairText(pair) {
     return pair.candidates ? `candidates ${pair.candidates[0]} → ${pair.candidates[1]}` : "your pair";
   }
@@ -139,12 +164,15 @@
   function render() {
     root.dataset.step = s ? s.step : "empty";
     $("reason-form").hidden = !(s && s.step === "reason");
+    // with nothing leased there is nothing to skip, go back from or refer to
+    $("reference").hidden = !s;
+    $("keys-always").hidden = !s;
     if (!s) {
       $("step-title").textContent = "Nothing to annotate";
       $("step-body").innerHTML = '<p>The queue is empty. <kbd>r</kbd> looks again.</p>';
       $("progress-step").textContent = "";
-      $("reference").textContent = "";
       $("sample-label").textContent = "";
+      if (cfg.view) showViewState({ connected: null, sample_id: null });
       return;
     }
     const sample = s.sample;
@@ -162,17 +190,26 @@
       title = "1 · Which action is best here?";
       body = "<ul class='keys'>" + cfg.actions.map((a) => li(a.key, a.label)).join("") + "</ul>";
       stepText = "action type";
+    } else if (step === "skip") {
+      title = "Skip this sample: why?";
+      body = "<ul class='keys'>" + cfg.skip_reasons.map((r) => li(r.key, r.label)).join("") +
+        li("Esc", "back to the sample") + "</ul><p class='muted'>It comes back to you only after every other sample.</p>";
+      stepText = "skip";
     } else if (step === "reason") {
       title = "Why is the sample invalid?";
       stepText = "reason";
     } else if (step === "points") {
       const labels = POINT_LABELS[s.action];
       const canAccept = Boolean(sample.suggested_points[s.action]);
+      const withheld = (sample.withheld_points || {})[s.action];
       title = `2 · Click the ${labels.length} ${s.action} points`;
       body = "<ol class='points'>" + labels.map((label, i) =>
-        `<li>${label}: ${i < s.points.length ? "<span class='swatch pick'></span>picked" : (i === s.points.length ? "<b>click it</b>" : "")}</li>`).join("") +
+        `<li>${label}: ${i < s.points.length ? pointText(s.problems[i]) : (i === s.points.length ? "<b>click it</b>" : "")}</li>`).join("") +
         "</ol><ul class='keys'>" + (canAccept ? li("a", "accept the model's points") : "") +
-        li("u", "undo the last point") + "</ul>";
+        li("u", "undo the last point") + "</ul>" +
+        (withheld ? `<p class="muted withheld">The model's points are not offered: ${escapeHtml(withheld)}.</p>` : "") +
+        (s.refusal ? `<p class="problem refusal">The server would refuse these points: ${escapeHtml(s.refusal)}. <kbd>u</kbd> undoes the last one.</p>` : "") +
+        (s.action === "fling" ? noComparisons() : "");
       stepText = `points ${s.points.length}/${labels.length}`;
     } else if (step.startsWith("compare")) {
       const i = Number(step.slice(7));
@@ -189,14 +226,22 @@
       stepText = "best vs all";
     } else if (step === "review") {
       title = "5 · Submit";
-      const counts = s.action === "fling" ? `${s.answers.length} comparisons, best vs all: ${s.bestVsAll ? "yes" : "no"}` : "";
+      const best = s.bestUnasked ? `not asked (${escapeHtml(s.bestUnasked)})` : (s.bestVsAll ? "yes" : "no");
+      const counts = s.action === "fling" ? `${s.answers.length} comparisons, best vs all: ${best}` : "";
       body = `<p>${s.action}${s.points.length ? `, ${s.points.length} points` : ""}${counts ? ", " + counts : ""}` +
-        `${s.reason ? ", reason: " + escapeHtml(s.reason) : ""}</p><ul class='keys'>` + li("Enter", "submit and open the next sample") + "</ul>";
+        `${s.reason ? ", reason: " + escapeHtml(s.reason) : ""}</p>` + (s.action === "fling" ? noComparisons() : "") +
+        "<ul class='keys'>" + li("Enter", "submit and open the next sample") + "</ul>";
       stepText = "review";
     }
     $("step-title").textContent = title;
     $("step-body").innerHTML = body;
     $("progress-step").textContent = stepText;
+  }
+
+  // why a fling answer has no comparisons to judge (an untrained model: every pair unsafe)
+  function noComparisons() {
+    const note = s.sample.comparisons_note;
+    return questions().length || !note ? "" : `<p class="muted no-comparisons">No comparison to judge: ${escapeHtml(note)}.</p>`;
   }
 
   function escapeHtml(text) {
@@ -243,7 +288,7 @@
       seconds_spent: (performance.now() - s.started) / 1000,
     };
     if (s.action === "invalid") annotation.invalid_reason = s.reason;
-    if (s.action === "fling") annotation.best_vs_all = s.bestVsAll;
+    if (s.action === "fling") annotation.best_vs_all = s.bestUnasked ? null : s.bestVsAll; // null: not asked
     try {
       const result = await post(cfg.urls.submit, { token: s.lease.token, idempotency_key: s.key, annotation });
       showProgress(result.progress);
@@ -255,10 +300,10 @@
     }
   }
 
-  async function skip() {
+  async function skip(reason) {
     if (busy || !s) return;
     busy = true;
-    try { await post(cfg.urls.skip, { token: s.lease.token }); } catch (error) { message(error.message, true); }
+    try { await post(cfg.urls.skip, { token: s.lease.token, reason }); } catch (error) { message(error.message, true); }
     busy = false;
     await next();
   }
@@ -283,7 +328,8 @@
     if (busy) return;
     let handled = true;
     const step = s.step;
-    if (key === "s") skip();
+    if (step === "skip" && SKIP_REASONS[key]) skip(SKIP_REASONS[key]);
+    else if (key === "s" && step !== "skip") { s.skipFrom = step; go("skip"); }
     else if (key === "Backspace" || key === "Escape") back();
     else if (step === "action" && ACTIONS[key]) {
       s.action = ACTIONS[key];
@@ -291,9 +337,16 @@
       if (s.action === "invalid") { forward(); $("reason").value = s.reason; $("reason").focus(); } else forward();
     } else if (step === "points" && key === "a" && s.sample.suggested_points[s.action]) {
       s.points = s.sample.suggested_points[s.action].map((p) => p.slice());
-      forward();
+      s.problems = []; // offered points are points the server accepts
+      pointsDone();
     } else if (step === "points" && key === "u") {
-      if (s.points.length) { s.points.pop(); render(); syncView(); } else back();
+      if (s.points.length) {
+        s.points.pop();
+        s.problems = s.problems.slice(0, s.points.length);
+        s.refusal = null;
+        render();
+        syncView();
+      } else back();
     } else if (step.startsWith("compare") && ["1", "2", "3", "4"].includes(key)) answer(Number(step.slice(7)), key);
     else if (step === "best" && (key === "y" || key === "n")) { s.bestVsAll = key === "y"; forward(); }
     else if (step === "review" && key === "Enter") submit();
