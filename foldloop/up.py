@@ -119,6 +119,7 @@ class Supervisor:
             env=env, start_new_session=True,
         )
         entry.started, entry.start_at = time.monotonic(), None
+        entry.tail.clear()  # the last lines quoted on giving up are this run's
         assert entry.process.stdout is not None
         entry.reader = threading.Thread(target=self._pump, args=(entry, entry.process.stdout), daemon=True,
                                         name=f"output-{entry.child.name}")
