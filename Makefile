@@ -22,14 +22,18 @@ system-run:
 system-test: system-run
 	scripts/apt-need chromium
 
+# the whole system: store, accounts, garments, a tiny stage-1 checkpoint on the first run
+# (a few minutes, reused afterwards), a running round, then web + one worker + the learner
+DEMO_MIN_NEW ?= 10
 demo: venv system-run
 	$(BIN)/foldloop db upgrade
 	$(BIN)/foldloop users bootstrap
 	$(BIN)/foldloop sim garments
-	$(BIN)/foldloop status
 	@echo
-	@echo "Open http://127.0.0.1:5000/ and log in with one of the accounts above (Ctrl-C stops)."
-	$(BIN)/foldloop web --host 127.0.0.1 --port 5000
+	@echo "The first run pretrains a tiny checkpoint (a few minutes). Then open http://127.0.0.1:5000/ as the"
+	@echo "annotator above: samples arrive within a minute, and $(DEMO_MIN_NEW) answers make the learner publish"
+	@echo "a new checkpoint that the worker's next episode uses. Ctrl-C stops everything."
+	$(BIN)/foldloop up --prepare --workers 1 --learner-args "--min-new $(DEMO_MIN_NEW)"
 
 test: venv system-test
 	$(BIN)/pytest -q -ra
