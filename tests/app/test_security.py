@@ -296,8 +296,9 @@ def test_unknown_and_real_users_cost_the_same_work(app, db, monkeypatch):
                     environ_base={"REMOTE_ADDR": f"10.1.{len(username)}.1"})
         return time.perf_counter() - start
 
-    known = min(seconds("slowhash") for _ in range(2))
-    unknown = min(seconds("nosuchuser") for _ in range(2))
+    # the least of a few tries each: load on the machine only ever adds time
+    known = min(seconds("slowhash") for _ in range(4))
+    unknown = min(seconds("nosuchuser") for _ in range(4))
     assert known > 0.02
     assert unknown > 0.5 * known, (known, unknown)
 

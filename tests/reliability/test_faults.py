@@ -52,26 +52,30 @@ def _free_port() -> int:
 class WebProcess:
     """``foldloop web`` on a port of its own, started again after each kill."""
 
-    def __init__(self, database_url: str, blob_dir: Path, port: int) -> None:
-        self.port = port
+    def __init__(self, database_url: str, blob_dir: Path, port: int, log: Path) -> None:
+        self.port, self.log = port, log
         self.env = {**os.environ, "FOLDLOOP_DATABASE_URL": database_url, "FOLDLOOP_BLOB_DIR": str(blob_dir),
                     "FOLDLOOP_SECRET_KEY": "faults", "FOLDLOOP_GOLD_RATE": "0"}
         self.process: subprocess.Popen | None = None
 
-    def start(self) -> None:
-        self.process = subprocess.Popen(
-            [str(Path(sys.executable).parent / "foldloop"), "web", "--no-viewer", "--port", str(self.port),
-             "--threads", "8"],
-            cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
-                    return
-            except OSError:
-                assert self.process.poll() is None, "foldloop web exited while starting"
-                time.sleep(0.1)
-        raise AssertionError("foldloop web did not start within 120 s")
+    def start(self, tries: int = 3) -> None:
+        """Start it and wait until it accepts connections; a start that fails (the port not
+        yet free after the kill) is tried again."""
+        for _ in range(tries):
+            with self.log.open("ab") as log:
+                self.process = subprocess.Popen(
+                    [str(Path(sys.executable).parent / "foldloop"), "web", "--no-viewer", "--port", str(self.port),
+                     "--threads", "8"], cwd=ROOT, env=self.env, stdout=log, stderr=log)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and self.process.poll() is None:
+                try:
+                    with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
+                        return
+                except OSError:
+                    time.sleep(0.1)
+            self.stop()
+            time.sleep(1.0)
+        raise AssertionError(f"foldloop web did not start; its log ends: {self.log.read_text()[-800:]}")
 
     def kill(self) -> None:
         assert self.process is not None
@@ -96,27 +100,31 @@ def test_sigkill_mid_submit_loses_and_duplicates_nothing(tmp_path, request):
 
     make_samples(db, LocalBlobStore(blob_dir), CLIENTS * cycles, points=400)
     tokens = [create_token(db, user.username, "faults")[1] for user in accounts.annotators]
-    server = WebProcess(db.url, blob_dir, _free_port())
+    server = WebProcess(db.url, blob_dir, _free_port(), tmp_path / "web.log")
     server.start()
     in_submit, finished = threading.Event(), threading.Event()
     killed: list[float] = []
+    trouble: list[BaseException] = []
 
     def killer() -> None:
         rng = random.Random(18)
-        for _ in range(kills):
-            in_submit.clear()
-            if not in_submit.wait(timeout=120) or finished.is_set():
-                return
-            time.sleep(rng.uniform(0.0, 0.06))  # somewhere in the submit: parsing, checking, committing, replying
-            server.kill()
-            killed.append(time.monotonic())
-            server.start()
+        try:
+            for _ in range(kills):
+                in_submit.clear()
+                if not in_submit.wait(timeout=120) or finished.is_set():
+                    return
+                time.sleep(rng.uniform(0.0, 0.06))  # somewhere in the submit: parsing, checking, committing, replying
+                server.kill()
+                killed.append(time.monotonic())
+                server.start()
+        except BaseException as error:  # noqa: BLE001 - reported by the test below
+            trouble.append(error)
 
     chaos = threading.Thread(target=killer)
     chaos.start()
     tally = Tally()
     try:
-        run_clients(server.port, tokens, cycles, tally, patience_s=180.0, in_submit=in_submit)
+        run_clients(server.port, tokens, cycles, tally, patience_s=150.0, in_submit=in_submit)
     finally:
         finished.set()
         in_submit.set()
@@ -128,6 +136,7 @@ def test_sigkill_mid_submit_loses_and_duplicates_nothing(tmp_path, request):
         live = session.scalar(select(func.count(Lease.id)).where(Lease.status == LeaseStatus.live))
         room = session.scalar(select(func.sum(Sample.leases_live)))
     print(f"\nSIGKILL x{len(killed)}: {tally.cycles} cycles, {result}, live leases {live}, errors {dict(tally.errors)}")
+    assert not trouble, trouble
     assert len(killed) == kills
     assert tally.cycles == CLIENTS * cycles
     assert not any(kind.startswith("5") for kind in tally.errors), tally.errors
