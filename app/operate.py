@@ -81,7 +81,8 @@ def parse_round_spec(data: Mapping[str, Any], garment_ids: list[Any]) -> RoundSp
     if problems:
         raise InvalidInput("; ".join(problems))
     return RoundSpec(name=str(data.get("name", "")), category=category, garment_ids=ids, target_episodes=episodes,
-                     backend=backend, policy=policy, pinned_checkpoint_version=pinned, exploration_rate=exploration)
+                     backend=backend, policy=policy, pinned_checkpoint_version=pinned, exploration_rate=exploration,
+                     require_published=True)
 
 
 def round_dict(collection_round: CollectionRound, counts: Mapping[str, int]) -> dict[str, Any]:
@@ -132,6 +133,20 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
     ]
 
 
+def worker_command(backend: str) -> str:
+    """The command that starts a worker for a backend (a real rig runs its own worker)."""
+    return f"foldloop worker --backend {backend}" if backend in (Backend.sim.value, Backend.replay.value) \
+        else f"a worker on the {backend} rig"
+
+
+def unserved_rounds(rounds: list[dict[str, Any]], workers: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Running rounds that no live worker can run, each with the command that starts one:
+    after starting a round nothing visibly happens until a worker of its backend is alive."""
+    alive = {worker["backend"] for worker in workers if not worker["stale"]}
+    return [{"round_id": r["id"], "backend": r["backend"], "command": worker_command(r["backend"])}
+            for r in rounds if r["status"] == RoundStatus.running.value and not alive & {r["backend"], None}]
+
+
 def console_snapshot(db: Database) -> dict[str, Any]:
     """Everything the console page shows, as plain data. Episodes of workers silent too long
     are given back first (idempotent), so the page never shows a dead worker's episode running."""
@@ -140,9 +155,11 @@ def console_snapshot(db: Database) -> dict[str, Any]:
     with db.session() as session:
         rounds = list(session.scalars(select(CollectionRound).order_by(CollectionRound.id.desc()).limit(ROUNDS_SHOWN)))
         counts = _episode_counts(session, [r.id for r in rounds])
+        shown, workers = [round_dict(r, counts[r.id]) for r in rounds], _heartbeats(session, now)
         return {
-            "rounds": [round_dict(r, counts[r.id]) for r in rounds],
-            "workers": _heartbeats(session, now),
+            "rounds": shown,
+            "workers": workers,
+            "unserved": unserved_rounds(shown, workers),
             "backlog": asdict(backlog(db)),
             "backlog_flagged": len(skips.flagged_samples(db)),
             "garments": [
@@ -197,11 +214,11 @@ def start():
 @bp.post("/rounds/<int:round_id>/<any(pause, resume, abort):verb>")
 @role_required("operator", "admin")
 def change(round_id: int, verb: str):
-    back = url_for("operate.index")
+    back = url_for("operate.round_page", round_id=round_id)
     try:
         collection_round = change_round(database(), round_id, verb, **actor())
     except FoldLoopError as error:
-        return refused(error, back)
+        return refused(error, url_for("operate.index") if isinstance(error, NotFound) else back)
     return done(f"Round {round_id} is now {collection_round.status.value}.", back,
                 round={"id": round_id, "status": collection_round.status.value})
 
@@ -238,8 +255,10 @@ def round_detail(db: Database, round_id: int) -> dict[str, Any]:
             })
         counts = _episode_counts(session, [round_id])[round_id]
         _add_skips(db, [step for episode_steps in steps.values() for step in episode_steps])
+        shown = round_dict(collection_round, counts)
         return {
-            "round": round_dict(collection_round, counts),
+            "round": shown,
+            "unserved": unserved_rounds([shown], _heartbeats(session, utcnow())),
             "episodes": [
                 {
                     "id": e.id, "index": e.index, "garment": e.garment.name, "status": e.status.value,

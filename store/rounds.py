@@ -21,7 +21,7 @@ from store.db import Database
 from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundStatus, draw_init_recipe
 from store.enums import CheckpointStatus, RoundPolicy
 from store.errors import Conflict, InvalidInput, NotFound
-from store.models import Checkpoint, CollectionRound, Episode, Garment, WorkerHeartbeat, utcnow
+from store.models import Checkpoint, CollectionRound, CurrentCheckpoint, Episode, Garment, WorkerHeartbeat, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,8 @@ class RoundSpec:
         exploration_rate: the share of exploratory actions, in [0, 1].
         name: shown to operators; empty gives "<category> <UTC date and time>".
         seed: draws each episode's seed and initial-state recipe; None draws afresh.
+        require_published: refuse "latest" while no checkpoint of the category is published
+            (the operator console: such a round would start and then nothing would happen).
     """
 
     category: GarmentCategory
@@ -63,6 +65,7 @@ class RoundSpec:
     exploration_rate: float = 0.05
     name: str = ""
     seed: int | None = None
+    require_published: bool = False
 
 
 def start_round(db: Database, spec: RoundSpec, *, actor: str, user_id: int | None = None) -> CollectionRound:
@@ -149,13 +152,24 @@ def _policy_problems(session: Session, spec: RoundSpec) -> list[str]:
         return problems
     version = spec.pinned_checkpoint_version
     if version is None:
-        return []
+        return _latest_problems(session, spec)
     pinned = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
     if pinned is None or pinned.status is not CheckpointStatus.published:
         return [f"checkpoint v{version} is not a published checkpoint"]
     if pinned.category is not spec.category:
         return [f"checkpoint v{version} is for {pinned.category.value}, not {spec.category.value}"]
     return []
+
+
+def _latest_problems(session: Session, spec: RoundSpec) -> list[str]:
+    """Why "latest" cannot run when it must: nothing of the category is published yet."""
+    if not spec.require_published or session.get(CurrentCheckpoint, spec.category) is not None:
+        return []
+    category = spec.category.value
+    way_out = f"publish one first (foldloop pretrain --category {category})"
+    if spec.backend is Backend.sim:
+        way_out += ", or choose the scripted expert policy to collect demonstrations in the simulator"
+    return [f'no checkpoint of {category} is published yet, so "latest" has nothing to run: {way_out}']
 
 
 def change_round(db: Database, round_id: int, verb: str, *, actor: str, user_id: int | None = None) -> CollectionRound:

@@ -1,8 +1,10 @@
+import re
+
 from factories import make_garment, make_samples
 from sqlalchemy import func, select
 
 from store.accounts import create_token
-from store.enums import GarmentCategory, RoundPolicy, RoundStatus
+from store.enums import Backend, GarmentCategory, RoundPolicy, RoundStatus
 from store.models import AuditEvent, CollectionRound
 from store.rounds import heartbeat
 
@@ -44,8 +46,9 @@ def test_each_page_and_action_refuses_the_wrong_roles(client, auth, accounts, db
         assert response.status_code == 403 and "admin" in response.get_json()["error"], path
 
 
-def test_operator_starts_a_round_from_the_form(client, auth, accounts, db):
+def test_operator_starts_a_round_from_the_form(client, auth, accounts, db, app_blobs):
     garment = make_garment(db)
+    _published(db, app_blobs)
     auth.login("operator")
     page = client.get("/operate/")
     assert garment.name.encode() in page.data and b'value="0.05"' in page.data
@@ -92,8 +95,9 @@ def test_bad_round_form_says_why_and_creates_nothing(client, auth, accounts, db)
     assert _round_count(db) == 0
 
 
-def test_scripts_start_and_steer_rounds_with_json_and_a_token(client, accounts, db):
+def test_scripts_start_and_steer_rounds_with_json_and_a_token(client, accounts, db, app_blobs):
     garment = make_garment(db, "ss-1", GarmentCategory.short_sleeve)
+    _published(db, app_blobs, GarmentCategory.short_sleeve)
     _, token = create_token(db, "operator", "script")
     headers = {**JSON, "Authorization": f"Bearer {token}"}
     started = client.post("/operate/rounds", headers=headers, json={
@@ -133,3 +137,68 @@ def test_console_shows_rounds_steps_workers_and_backlog(client, auth, accounts, 
     for before, after in (("50.0", "55.0"), ("52.0", "57.0"), ("54.0", "59.0")):
         assert f"{before} % → {after} %".encode() in detail
     assert client.get("/operate/rounds/99").status_code == 404
+
+
+def _published(db, app_blobs, category=GarmentCategory.long_sleeve):
+    from store.checkpoints import add_checkpoint, publish_checkpoint
+
+    checkpoint = add_checkpoint(db, app_blobs, b"weights", category=category, config_name="tiny",
+                                parent_version=None, training_summary={}, validation_metrics={})
+    return publish_checkpoint(db, checkpoint.version, actor="test")
+
+
+def _form(garment, **change):
+    return {"category": "long_sleeve", "garment_ids": [str(garment.id)], "episodes": "2", "checkpoint": "latest",
+            "exploration_rate": "0.05", "backend": "sim", **change}
+
+
+def test_latest_with_nothing_published_is_refused_with_the_way_out(client, auth, accounts, db, app_blobs):
+    garment = make_garment(db)
+    auth.login("operator")
+    refused = client.post("/operate/rounds", data=_form(garment))
+    text = refused.get_data(as_text=True).replace("&#39;", "'").replace("&#34;", '"')
+    assert refused.status_code == 422 and _round_count(db) == 0
+    assert "no checkpoint of long_sleeve is published yet" in text and "scripted expert" in text
+    assert client.post("/operate/rounds", data=_form(garment, policy="expert")).status_code == 302
+    _published(db, app_blobs)
+    assert client.post("/operate/rounds", data=_form(garment)).status_code == 302
+    assert _round_count(db) == 2
+
+
+def test_console_says_when_no_worker_runs_a_live_round_and_how_to_start_one(client, auth, accounts, db):
+    garment = make_garment(db)
+    auth.login("operator")
+    client.post("/operate/rounds", data=_form(garment, policy="expert"))
+    page = client.get("/operate/").get_data(as_text=True)
+    assert "No worker is alive for round 1" in page and "<code>foldloop worker --backend sim</code>" in page
+    assert "foldloop worker --backend sim" in client.get("/operate/rounds/1").get_data(as_text=True)
+    heartbeat(db, "sim-0", state="idle", backend=Backend.sim)
+    assert "No worker is alive" not in client.get("/operate/").get_data(as_text=True)
+
+
+def test_round_actions_return_to_the_round_page_and_abort_is_confirmed(client, auth, accounts, db):
+    garment = make_garment(db)
+    auth.login("operator")
+    client.post("/operate/rounds", data=_form(garment, policy="expert"))
+    page = client.get("/operate/rounds/1").get_data(as_text=True)
+    abort = re.search(r'<form[^>]*action="/operate/rounds/1/abort"[^>]*>.*?</form>', page, re.S).group(0)
+    assert "data-confirm=" in abort and 'class="danger"' in abort
+    pause = re.search(r'<form[^>]*action="/operate/rounds/1/pause"[^>]*>.*?</form>', page, re.S).group(0)
+    assert 'class="danger"' not in pause and 'class="secondary"' not in pause  # pause is the primary action
+    assert client.post("/operate/rounds/1/pause").headers["Location"].endswith("/operate/rounds/1")
+    assert client.post("/operate/rounds/1/abort").headers["Location"].endswith("/operate/rounds/1")
+    # its 2 episodes were aborted, none done: the console does not say "2 / 2"
+    console = client.get("/operate/").get_data(as_text=True)
+    assert "0 / 2" in console and "2 / 2" not in console
+
+
+def test_the_garment_list_follows_the_chosen_category(client, auth, accounts, db):
+    make_garment(db, "ls-1")
+    make_garment(db, "ss-1", GarmentCategory.short_sleeve)
+    auth.login("operator")
+    page = client.get("/operate/").get_data(as_text=True)
+    assert 'data-category="long_sleeve"' in page and 'data-category="short_sleeve"' in page
+    assert 'src="/static/operate/operate.js"' in page
+    # the first category is chosen at first, so only its garments are shown (the script follows a change)
+    assert '<div class="garment" data-category="short_sleeve" hidden>' in page
+    assert '<div class="garment" data-category="long_sleeve">' in page
