@@ -16,10 +16,11 @@ REWARD_SCALE = 0.072  # R_C = (d_before - d_after) / 0.072, as in ClothFunnels
 INLIER_ROUNDS = 5
 INLIER_FRACTION = 0.3  # inlier threshold is 0.3 * sqrt(area)
 FLAT_RESIDUAL = 0.1  # a part of the body lies flat in place when its mean residual is under this * sqrt(area)
-# share of sleeve vertices that must lie over body cloth for fold1: the expert's folds of flat
-# shirts give 0.97-1.0, but fold2 wraps the sleeves round its crease, where some lie beside the
-# body (0.84, back-up long sleeve); sleeves tucked under the body give 0.0-0.03
-ON_BODY_FRACTION = 0.75
+# share of sleeve vertices that must lie over body cloth for fold1. Measured: the expert's folds
+# of flat shirts 0.97-1.0, 0.84 once fold2 wraps the sleeves round its crease; its fold1 of a
+# flung long sleeve that left a sleeve half beside the body 0.6; sleeves tucked under the body
+# 0.0-0.03; of 10 single flings the plane-only check passed, those with a flat hem half 0.11-0.26
+ON_BODY_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
