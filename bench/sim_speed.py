@@ -6,13 +6,15 @@ Prints wall seconds per crumple, fling, pick-and-place, render and whole expert 
 both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
 RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
 coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step;
-and how knotted the solver leaves the garment (non-local edge-triangle crossings after the
-crumple and at the end of the episode).
+and how knotted the solver leaves the garment (edge-triangle crossings more than
+``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple and at the end of the episode).
+Prints the machine's load average too: other processes skew the wall times.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections import defaultdict
 
@@ -51,6 +53,8 @@ def main() -> None:
     parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
                         help="only these categories (repeatable; default both), e.g. one per process")
     args = parser.parse_args()
+    # other processes on the machine skew every wall time: say how loaded it was
+    print("load average (1, 5, 15 min) at the start: " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     for category in args.category or ["short_sleeve", "long_sleeve"]:
         garments = garment_set(category, "train", args.episodes)
         times, sim_seconds = defaultdict(list), defaultdict(list)
@@ -110,6 +114,7 @@ def main() -> None:
             f"{name} median {np.median(v):.0f} (max {np.max(v)})" for name, v in crossings.items()))
         print("  mean coverage after step: " + ", ".join(
             f"{step + 1}: {np.mean(v):.2f} (n={len(v)})" for step, v in sorted(coverage_after.items())))
+        print("  load average (1, 5, 15 min) now: " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":
