@@ -9,8 +9,8 @@ from __future__ import annotations
 from flask import Blueprint, Response, current_app, request
 
 from app.auth import role_required
-from export.mcap_writer import COMPRESSIONS, ExportFilters, iter_export
-from store.errors import InvalidInput, NotFound
+from export.mcap_writer import COMPRESSIONS, ExportFilters, count_samples, iter_export
+from store.errors import Conflict, InvalidInput, NotFound
 from store.models import CollectionRound
 
 export_views = Blueprint("export_views", __name__)
@@ -27,6 +27,8 @@ def round_mcap(round_id: int) -> Response:
     with db.session() as session:
         if session.get(CollectionRound, round_id) is None:
             raise NotFound(f"no round {round_id}")
+    if count_samples(db, ExportFilters(round_id=round_id)) == 0:  # an empty file would only look like an export
+        raise Conflict(f"round {round_id} has no samples yet, so there is nothing to export")
     body = iter_export(db, blobs, ExportFilters(round_id=round_id), compression=compression)  # type: ignore[arg-type]
     return Response(
         body,

@@ -34,6 +34,13 @@ def parse_time(text: str | None, option: str) -> dt.datetime | None:
     return moment if moment.tzinfo is not None else moment.replace(tzinfo=dt.timezone.utc)
 
 
+def _umask() -> int:
+    """The process's umask (reading it means setting it; it is put straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @click.group()
 def export() -> None:
     """Export samples and their annotations to files other tools open."""
@@ -62,12 +69,16 @@ def export_mcap(out: Path, round_id: int | None, episode_id: int | None, categor
     )
     db, blobs = open_database(), open_blob_store()
     total = count_samples(db, filters)
+    if total == 0:  # an empty file would only look like an export
+        raise InvalidInput(f"no samples match these filters, so nothing was exported and {out} was not written")
     out.parent.mkdir(parents=True, exist_ok=True)
     # written beside OUT and renamed at the end, so a failed export never leaves half a file
     fd, partial = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial")
     try:
         with os.fdopen(fd, "wb") as stream, tqdm(total=total, unit="sample", desc="export", disable=None) as bar:
             size = write_export(db, blobs, stream, filters, compression=compression, on_sample=bar.update)  # type: ignore[arg-type]
+        # mkstemp makes the file private (0600); an export is shared like any file the user writes
+        os.chmod(partial, 0o666 & ~_umask())
         os.replace(partial, out)
     except BaseException:
         Path(partial).unlink(missing_ok=True)

@@ -278,7 +278,8 @@ def _round_lines(database: Database) -> list[str]:
             )
         )
         lines = []
-        for collection_round in session.scalars(select(CollectionRound).order_by(CollectionRound.id)):
+        # newest first, as the operator console lists them
+        for collection_round in session.scalars(select(CollectionRound).order_by(CollectionRound.id.desc())):
             done = sum(counts.get((collection_round.id, status), 0)
                        for status in (EpisodeStatus.succeeded, EpisodeStatus.failed))
             lines.append(f"round {collection_round.id:>3} {collection_round.name:<24} {collection_round.status.value:<8} "

@@ -65,7 +65,7 @@ def test_operator_starts_a_round_from_the_form(client, auth, accounts, db, app_b
     assert created.policy is RoundPolicy.checkpoint and b'<option value="expert"' in page.data
     detail = client.get(response.headers["Location"])
     assert b"Round 1: morning" in detail.data and detail.data.count(b"ls-train-000") >= 3
-    assert b'href="/rounds/1/export.mcap"' in detail.data  # the download button
+    assert b"Nothing to export yet" in detail.data  # no step logged yet: no download of an empty file
 
 
 BAD_ROUND_FORMS = [
@@ -136,6 +136,7 @@ def test_console_shows_rounds_steps_workers_and_backlog(client, auth, accounts, 
     # coverage per step from the samples' metrics: 0.50 -> 0.55, 0.52 -> 0.57, 0.54 -> 0.59
     for before, after in (("50.0", "55.0"), ("52.0", "57.0"), ("54.0", "59.0")):
         assert f"{before} % → {after} %".encode() in detail
+    assert b'href="/rounds/1/export.mcap"' in detail  # the download button, now that there are steps
     assert client.get("/operate/rounds/99").status_code == 404
 
 
@@ -202,3 +203,15 @@ def test_the_garment_list_follows_the_chosen_category(client, auth, accounts, db
     # the first category is chosen at first, so only its garments are shown (the script follows a change)
     assert '<div class="garment" data-category="short_sleeve" hidden>' in page
     assert '<div class="garment" data-category="long_sleeve">' in page
+
+
+def test_an_empty_round_has_nothing_to_export_and_says_so(client, auth, accounts, db, app_blobs):
+    garment = make_garment(db)
+    auth.login("operator")
+    client.post("/operate/rounds", data=_form(garment, policy="expert"))
+    page = client.get("/operate/rounds/1").get_data(as_text=True)
+    assert "Nothing to export yet" in page and "export.mcap" not in page
+    response = client.get("/rounds/1/export.mcap", headers=JSON)
+    assert response.status_code == 409 and "round 1 has no samples yet" in response.get_json()["error"]
+    assert client.get("/favicon.ico").status_code in (200, 404)  # browsers follow the page's icon link instead
+    assert 'rel="icon" href="/static/favicon.svg"' in page and client.get("/static/favicon.svg").status_code == 200

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 from click.testing import CliRunner
@@ -77,3 +78,18 @@ def test_import_refuses_a_second_time(exportable, tmp_path):
     assert run(["import", "mcap", str(out)], url, tmp_path / "blobs").exit_code == 0
     again = run(["import", "mcap", str(out)], url, tmp_path / "blobs")
     assert again.exit_code == 1 and "already imported" in again.output
+
+
+def test_an_export_is_readable_like_any_file_and_an_empty_one_is_refused(exportable, tmp_path):
+    out = tmp_path / "round.mcap"
+    old = os.umask(0o022)
+    try:
+        result = run(["export", "mcap", str(out)], exportable.db.url, exportable.blobs.root)
+    finally:
+        os.umask(old)
+    assert result.exit_code == 0, result.output
+    assert oct(out.stat().st_mode & 0o777) == "0o644"  # mkstemp's 0600 made it private
+    empty = tmp_path / "empty.mcap"
+    result = run(["export", "mcap", str(empty), "--round", "999"], exportable.db.url, exportable.blobs.root)
+    assert result.exit_code == 1 and "no samples match these filters" in result.output
+    assert not empty.exists()

@@ -93,6 +93,9 @@ def test_a_round_started_from_the_cli_shows_in_status(run):
     status = run("status").output
     assert "1 running" in status and "4 pending" in status and "none published yet" in status
     assert "is paused" in run("rounds", "pause", "1").output
+    run("rounds", "start", "--category", "long_sleeve", "--episodes", "1")
+    listed = run("rounds", "list").output.splitlines()
+    assert [line.split()[1] for line in listed] == ["2", "1"]  # newest first, as the console lists them
 
 
 @pytest.mark.parametrize(
