@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from factories import PASSWORD, make_accounts, make_samples
+from factories import PASSWORD, make_accounts, make_garment, make_samples
 from PIL import Image
 from sqlalchemy import select, update
 from werkzeug.serving import make_server
@@ -20,7 +20,7 @@ from app import create_app
 from app.viewer import start_viewer
 from store.db import Database
 from store.migrate import upgrade
-from store.enums import SkipReason
+from store.enums import GarmentCategory, SkipReason
 from store.models import Annotation, Sample, Skip
 from store.samples import load_arrays
 
@@ -72,14 +72,14 @@ def browser(site):
         chromium.close()
 
 
-def log_in(browser, site, username):
+def log_in(browser, site, username, home=r".*/annotate/$"):
     context = browser.new_context(viewport={"width": 1400, "height": 900})
     page = context.new_page()
     page.goto(f"{site['url']}/auth/login")
     page.fill("#username", username)
     page.fill("#password", PASSWORD)
     page.click("button[type=submit]")
-    page.wait_for_url(re.compile(r".*/annotate/$"))
+    page.wait_for_url(re.compile(home))
     return page
 
 
@@ -124,6 +124,7 @@ def test_fling_sample_with_the_keyboard(browser, site):
     # the pair is the model's own, so "is yours better than every predicted pair?" is not asked
     page.wait_for_selector("#annotate[data-step=review]")
     assert "best vs all: not asked (your pair is the model's own pair" in page.inner_text("#step-body")
+    screenshot(page, site, "annotate_review")
     page.keyboard.press("Enter")
     wait_for_next(page, sample_id)
 
@@ -160,6 +161,9 @@ def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
         # a function, not an expression string: the page's CSP (no 'unsafe-eval') blocks Playwright's eval
         page.wait_for_function("n => document.querySelectorAll('#step-body .swatch.pick').length >= n"
                                " || document.querySelector('#annotate').dataset.step === 'review'", arg=n)
+        if n == 2:
+            page.wait_for_timeout(500)  # let the viser client draw the two markers
+            screenshot(page, site, "annotate_fold_points")
     page.wait_for_selector("#annotate[data-step=review]")
     page.keyboard.press("Enter")
     wait_for_next(page, sample_id)
@@ -306,3 +310,40 @@ def test_an_empty_queue_shows_no_dead_ends(browser, site):
         with site["db"].transaction() as session:
             for sample_id, count in needed.items():
                 session.execute(update(Sample).where(Sample.id == sample_id).values(annotations_needed=count))
+
+
+def test_operator_console_as_an_operator_uses_it(browser, site):
+    """The console of a running round with no worker alive, its garment list following the
+    category, abort asking first; a screenshot of each page an operator or admin opens."""
+    make_garment(site["db"], "ss-train-000", GarmentCategory.short_sleeve)
+    page = log_in(browser, site, "operator", home=r".*/operate/$")
+    warning = page.inner_text(".flash.error")
+    assert "No worker is alive for round 1 (sim)" in warning and "foldloop worker --backend sim" in warning
+    ls, ss = page.locator("label[for^=garment-]", has_text="ls-train-000"), page.locator("label[for^=garment-]", has_text="ss-train-000")
+    assert ls.is_visible() and not ss.is_visible()
+    page.select_option("#category", "short_sleeve")
+    assert ss.is_visible() and not ls.is_visible()
+    page.select_option("#category", "long_sleeve")
+    screenshot(page, site, "console_live_round")
+
+    page.goto(f"{site['url']}/operate/rounds/1")
+    dialogs = []
+    page.once("dialog", lambda dialog: (dialogs.append(dialog.message), dialog.dismiss()))
+    page.click("form[action$='/abort'] button")
+    assert dialogs and dialogs[0].startswith("Abort round 1?")
+    page.wait_for_timeout(300)
+    assert page.url.endswith("/operate/rounds/1") and "running" in page.inner_text(".card p")  # not aborted
+    page.click("form[action$='/pause'] button")
+    page.wait_for_selector(".flash:has-text('Round 1 is now paused')")
+    assert page.url.endswith("/operate/rounds/1")
+    page.click("form[action$='/resume'] button")
+    page.wait_for_selector(".flash:has-text('Round 1 is now running')")
+    screenshot(page, site, "round_page")
+    for name in ("checkpoints", "dashboard"):
+        page.goto(f"{site['url']}/{name}/")
+        screenshot(page, site, name)
+    page.context.close()
+    admin = log_in(browser, site, "admin", home=r".*/(operate|exam|dashboard)/$")
+    admin.goto(f"{site['url']}/exam/")
+    screenshot(admin, site, "exam")
+    admin.context.close()
