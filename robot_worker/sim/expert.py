@@ -74,19 +74,20 @@ class StepRecord:
 def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) -> float:
     """Oracle quality of a fling pair from the ground-truth NOCS of its two grasps: how far apart
     across the garment they are (the NOCS x distance, 0 to 1; higher is better). A fling stretches
-    the garment between its grasps, so the wider across they hold it, the more of it opens; how
-    high up they are and which semantic points they are counted for little in rollouts.
+    the garment between its grasps, so the wider across it is held, the more of it opens; in
+    rollouts, closeness to the shoulders or to other semantic pairs, and how high up the grasps
+    are, ranked the outcomes worse than this width alone.
 
     What it is good for: ranking fling pairs of one state, for comparison labels and choices,
     where rollouts are too slow. ``bench/oracle_agreement.py --states 6 --pairs 8`` (each pair
     flung from the same crumpled state) measured a rank correlation with the coverage reached of
-    0.59 / 0.63 (short / long sleeve; the shoulder distance this replaced: 0.27 / 0.28) and the
-    right order in 0.74 / 0.74 of the comparisons whose coverages differ by more than 0.02, not
-    the 0.8 aimed at: about one label in four disagrees with the physics, more for pairs of
-    similar width, and it knows nothing of the state (a knotted shirt opens badly whatever the
-    pair). The formula was picked among a dozen candidates on those same 6 states per category,
-    not on held-out ones. Where the
-    label must be right, roll the pairs out. ``mesh`` is unused; it keeps callers' signature."""
+    0.59 / 0.63 (short / long sleeve; the shoulder distance this replaced: 0.29 / 0.24), and the
+    right order in 0.74 / 0.74 of the comparisons whose coverages differ by more than 0.02
+    (0.62 / 0.61 before): not the 0.8 aimed at, so about one label in four disagrees with the
+    physics. It knows nothing of the state (a knotted shirt opens badly whatever the pair). The
+    formula was picked among a dozen candidates on those same 6 states per category, not on
+    held-out ones. Where a label must be right, roll the pairs out. ``mesh`` is unused; it keeps
+    the callers' signature."""
     del mesh
     return float(abs(float(np.asarray(nocs_1)[0]) - float(np.asarray(nocs_2)[0])))
 
