@@ -18,7 +18,7 @@ from app.auth import role_required
 from store.enums import AnnotationAction
 from store.skips import REASON_WORDS
 from store.payloads import POINT_NAMES
-from store.questions import COMPARISONS
+from store.questions import COMPARISONS, table_targets
 
 bp = Blueprint("annotate", __name__, url_prefix="/annotate")
 
@@ -35,9 +35,11 @@ ACTION_KEYS: dict[AnnotationAction, tuple[str, str]] = {
 
 
 def action_choices() -> list[dict[str, object]]:
-    """Every answer an annotator may give, as the page offers it: its value, key, label and the
-    names of its points in the store's order, so the page copies none of them."""
-    return [{"value": action.value, "key": key, "label": label, "points": list(POINT_NAMES[action])}
+    """Every answer an annotator may give, as the page offers it: its value, key, label, the
+    names of its points in the store's order and which of them are place targets (clicked on
+    the table plane, not snapped to the cloth), so the page copies none of them."""
+    return [{"value": action.value, "key": key, "label": label, "points": list(POINT_NAMES[action]),
+             "targets": list(table_targets(action))}
             for action, (key, label) in ACTION_KEYS.items()]
 
 

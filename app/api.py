@@ -201,7 +201,8 @@ def refusal(sample: Sample, action: str, points: list[list[float]], cloud: np.nd
         answer = parse_annotation({"action": action, "action_points": points})
         if cloud is not None:
             names = POINT_NAMES[answer.action]
-            for name, problem in zip(names, questions.point_problems(answer.action_points, cloud)):
+            targets = questions.table_targets(answer.action)
+            for name, problem in zip(names, questions.point_problems(answer.action_points, cloud, targets)):
                 if problem is not None:
                     return f"{name} is {problem}"
         questions.checked_answer(answer, sample.prediction, cloud)

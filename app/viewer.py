@@ -22,7 +22,8 @@ How a viser client is bound to a person (viser itself has no authentication):
    another view's sample.
 
 Clicks: ``client.scene.on_click`` gives a ray, not a hit point, so the server picks the cloud
-point nearest the ray (``nearest_point``). Candidate markers are clickable too (a click on one
+point nearest the ray (``nearest_point``), or, for a place target (the page says which points
+are), the point where the ray meets the table plane z = 0 (``View.target_point``). Candidate markers are clickable too (a click on one
 snaps to that candidate), and a click on a marker fires both the marker's and the scene's
 callback, so the second report of the same ray is dropped (``View.click``). The page learns
 about picked points by polling ``GET /api/view/<view>`` (a few hundred bytes) and moves
@@ -95,6 +96,8 @@ class Overlay(BaseModel):
     capacity: int = Field(default=0, ge=0, le=4)
     pairs: list[OverlayPair] = Field(default_factory=list, max_length=2)
     show_candidates: bool = False
+    # indices of the points that are place targets: a click for one meets the table plane
+    table_targets: list[int] = Field(default_factory=list, max_length=4)
 
     @field_validator("labels")
     @classmethod
@@ -168,11 +171,26 @@ class View:
         self.version += 1
         return True
 
+    def target_point(self, index: int, origin: np.ndarray, direction: np.ndarray) -> Point | None:
+        """Where a click ray puts point ``index``: a place target where the ray meets the table
+        plane (z = 0), so a target on the bare table can be given; any other point on the cloud
+        point the ray hits. None when the ray never meets what it must."""
+        if index in self.overlay.table_targets:
+            origin, direction = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
+            if direction[2] >= 0 or origin[2] <= 0:
+                return None
+            hit = origin + (-origin[2] / direction[2]) * direction
+            return (float(hit[0]), float(hit[1]), 0.0)
+        if self.xyz is None:
+            return None
+        return tuple(float(value) for value in self.xyz[nearest_point(self.xyz, origin, direction)])
+
     def state(self) -> dict[str, Any]:
         """What the page polls: the picked points and, per point, why the store would refuse
         it (``store.questions.point_problems``; None where it is accepted), so the page shows
         a bad click next to its point as it is made instead of at submit."""
-        problems = questions.point_problems(self.points, self.xyz) if self.points and self.xyz is not None else []
+        problems = (questions.point_problems(self.points, self.xyz, self.overlay.table_targets)
+                    if self.points and self.xyz is not None else [])
         return {
             "view": self.id,
             "version": self.version,
@@ -368,8 +386,9 @@ class Viewer:
         with view.lock:
             if view.xyz is None or view.overlay.capacity == 0:
                 return
-            index = nearest_point(view.xyz, np.asarray(event.ray_origin), np.asarray(event.ray_direction))
-            point = tuple(float(value) for value in view.xyz[index])
+            point = view.target_point(len(view.points), np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+            if point is None:
+                return
             ray = (*event.ray_origin, *event.ray_direction)
             if view.click(ray, point, snapped=False):
                 self._draw_overlay(view)

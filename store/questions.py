@@ -37,7 +37,7 @@ import numpy as np
 
 from store.enums import AnnotationAction, ComparisonLabel
 from store.errors import InvalidInput
-from store.payloads import AnnotationPayload, Comparison, Pair
+from store.payloads import POINT_NAMES, AnnotationPayload, Comparison, Pair
 
 COMPARISONS = 16
 TOP_FRACTION = 0.2
@@ -47,6 +47,10 @@ UNSAFE_PAIR_DISTANCE_M = 0.15
 DUPLICATE_DISTANCE_M = 0.02
 # an action point farther than this from every cloud point is not on the garment
 MAX_POINT_OFF_CLOUD_M = 0.05
+# a place target may instead lie on the bare table, the world frame's plane z = 0, within this
+# height of it and no farther than MAX_TARGET_REACH_M from the garment's cloud
+TABLE_HEIGHT_TOLERANCE_M = 0.01
+MAX_TARGET_REACH_M = 0.6
 # a comparison's xyz must be its candidates' xyz up to float rounding
 CANDIDATE_TOLERANCE_M = 1e-4
 
@@ -238,14 +242,30 @@ def check_candidate_indices(answer: AnnotationPayload, count: int) -> None:
         raise InvalidInput(f"a comparison names candidate {highest} but this sample has {count}")
 
 
-def point_problems(points: Sequence[Sequence[float]], cloud: np.ndarray) -> list[str | None]:
+def table_targets(action: AnnotationAction) -> tuple[int, ...]:
+    """Which of an answer's points are place targets: those may lie on the bare table, where
+    a garment is put down, while grasps and picks must be on the cloth."""
+    return tuple(i for i, name in enumerate(POINT_NAMES[action]) if name.endswith("place"))
+
+
+def point_problems(points: Sequence[Sequence[float]], cloud: np.ndarray,
+                   targets: Sequence[int] = ()) -> list[str | None]:
     """Per action point, why the store refuses it on this (N, 3) cloud, or None where it is
-    accepted: the one rule behind submitting, offering the model's points and checking a click."""
+    accepted: the one rule behind submitting, offering the model's points and checking a click.
+    A point is on the garment (within MAX_POINT_OFF_CLOUD_M of the cloud); one whose index is
+    in ``targets`` may be on the table plane instead."""
     problems: list[str | None] = []
-    for point in points:
+    for i, point in enumerate(points):
         distance = float(np.min(np.linalg.norm(cloud - np.asarray(point, dtype=np.float32), axis=1)))
-        off = distance > MAX_POINT_OFF_CLOUD_M
-        problems.append(f"{distance:.2f} m from the garment's cloud (at most {MAX_POINT_OFF_CLOUD_M} m)" if off else None)
+        if distance <= MAX_POINT_OFF_CLOUD_M:
+            problems.append(None)
+        elif i not in targets:
+            problems.append(f"{distance:.2f} m from the garment's cloud (at most {MAX_POINT_OFF_CLOUD_M} m)")
+        elif abs(point[2]) <= TABLE_HEIGHT_TOLERANCE_M and distance <= MAX_TARGET_REACH_M:
+            problems.append(None)
+        else:
+            problems.append(f"{distance:.2f} m from the garment's cloud at height {point[2]:.2f} m: a place target "
+                            f"lies on the cloth or on the table (z = 0) within {MAX_TARGET_REACH_M} m of it")
     return problems
 
 
@@ -255,7 +275,8 @@ def _check_on_cloud(answer: AnnotationPayload, cloud: np.ndarray | None) -> None
         return
     if cloud is None:
         raise InvalidInput("this sample has no point cloud, so it takes no action points")
-    for point, problem in zip(answer.action_points, point_problems(answer.action_points, cloud)):
+    targets = table_targets(answer.action)
+    for point, problem in zip(answer.action_points, point_problems(answer.action_points, cloud, targets)):
         if problem is not None:
             raise InvalidInput(f"action point {list(point)} is {problem}")
 

@@ -84,7 +84,7 @@ def test_the_page_offers_every_answer_with_its_key_and_point_names(client, auth,
     assert {a["value"]: len(a["points"]) for a in actions} == {a.value: n for a, n in POINT_COUNTS.items()}
     assert next(a for a in actions if a["value"] == "pick_and_place") == {
         "value": "pick_and_place", "key": "p", "label": "pick and place",
-        "points": ["left pick", "right pick", "left place", "right place"]}
+        "points": ["left pick", "right pick", "left place", "right place"], "targets": [2, 3]}
 
 
 def test_the_page_drives_the_api_with_its_session_and_csrf_token(db, tmp_path, accounts, viser_server):
@@ -232,3 +232,29 @@ def test_the_view_says_why_a_clicked_point_would_be_refused():
     view = View(id="v", user_id=1, xyz=cloud, overlay=Overlay(capacity=2))
     view.points = [(0.1, 0.0, 0.0), (0.2, 0.3, 0.0)]
     assert view.state()["problems"] == [None, "0.30 m from the garment's cloud (at most 0.05 m)"]
+
+
+def test_a_place_target_may_lie_on_the_bare_table_and_a_pick_may_not(client, auth, accounts, db, app_blobs):
+    [row] = make_samples(db, app_blobs, 1, points=2000)
+    auth.login("annotator0")
+    grant, sample = _lease_and_fetch(client)
+    picks = [list(p) for p in row.prediction["fold1_pick"]]  # on the cloth
+    table = [[0.75, 0.0, 0.0], [0.8, 0.1, 0.0]]  # on the table, 20+ cm beyond the sleeves
+    check = lambda points: client.post("/api/check", json={"token": grant["token"], "action": "fold1",  # noqa: E731
+                                                         "points": points}).get_json()["refusal"]
+    assert check([*picks, *table]) is None
+    assert "left pick is 0." in check([table[0], picks[1], *table])
+    floating = [[0.75, 0.0, 0.1], table[1]]  # 10 cm above the table: neither on it nor on the cloth
+    assert "left place is" in check([*picks, *floating])
+    answer = {"action": "fold1", "action_points": [*picks, *table]}
+    response = client.post("/api/submit", json={"token": grant["token"], "idempotency_key": "t", "annotation": answer})
+    assert response.status_code == 200, response.get_json()
+
+
+def test_a_click_for_a_place_target_lands_where_the_ray_meets_the_table():
+    cloud = np.array([[0.0, 0.0, 0.01], [0.1, 0.0, 0.01]], np.float32)
+    view = View(id="v", user_id=1, xyz=cloud, overlay=Overlay(capacity=4, table_targets=[2, 3]))
+    origin, direction = np.array([0.0, 0.0, 1.0]), np.array([0.5, 0.0, -1.0])
+    assert view.target_point(0, origin, np.array([0.1, 0.0, -1.0])) == pytest.approx((0.1, 0.0, 0.01))  # a pick snaps to the cloth
+    assert view.target_point(2, origin, direction) == pytest.approx((0.5, 0.0, 0.0))  # a place meets z = 0
+    assert view.target_point(2, origin, np.array([0.0, 0.0, 1.0])) is None  # a ray that never meets the table

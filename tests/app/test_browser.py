@@ -172,8 +172,10 @@ def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
     assert annotation.action.value == "fold1"
     points = np.asarray(annotation.action_points)  # (4, 3) world frame
     xyz = load_arrays(site["app"].extensions["foldloop.store"][1], sample_row(site, sample_id), ["xyz"])["xyz"]
-    # every clicked point is a point of the cloud (picked on the server from the click's ray)
-    assert all(np.min(np.linalg.norm(xyz - point, axis=1)) < 1e-6 for point in points)
+    # the picks are points of the cloud (picked on the server from the click's ray); the place
+    # targets are where the ray meets the table plane, so a target on the bare table can be given
+    assert all(np.min(np.linalg.norm(xyz - point, axis=1)) < 1e-6 for point in points[:2])
+    assert (points[2:, 2] == 0).all() and all(np.min(np.linalg.norm(xyz - point, axis=1)) > 1e-6 for point in points[2:])
     # screen right is world +x and screen down is world -y in the top view
     assert points[0, 0] < points[1, 0] and points[2, 0] < points[3, 0]
     assert points[2, 1] < points[0, 1] and points[3, 1] < points[1, 1]

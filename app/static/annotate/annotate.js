@@ -12,6 +12,7 @@
   // every answer's key, label and point names come from the server (app/annotate.py)
   const ACTIONS = Object.fromEntries(cfg.actions.map((a) => [a.key, a.value]));
   const POINT_LABELS = Object.fromEntries(cfg.actions.map((a) => [a.value, a.points]));
+  const TABLE_TARGETS = Object.fromEntries(cfg.actions.map((a) => [a.value, a.targets]));
   const LABELS = { 3: "equal", 4: "cant_tell" };
   const SKIP_REASONS = Object.fromEntries(cfg.skip_reasons.map((r) => [r.key, r.value]));
 
@@ -90,7 +91,7 @@
     if (!s) return empty;
     if (s.step === "points") {
       return { ...empty, points: s.points, labels: POINT_LABELS[s.action] || [], capacity: needed(),
-               show_candidates: s.action === "fling" };
+               show_candidates: s.action === "fling", table_targets: TABLE_TARGETS[s.action] || [] };
     }
     if (s.step.startsWith("compare")) {
       const { A, B } = shownPairs(Number(s.step.slice(7)));
@@ -152,6 +153,11 @@
   }
 
   function li(keys, text) { return `<li><kbd>${keys}</kbd> ${text}</li>`; }
+  // what to click for point i: a place target goes where the click meets the table
+  function clickText(i) {
+    return TABLE_TARGETS[s.action].includes(i) ? "<b>click it</b> (on the cloth or the bare table)" : "<b>click it</b> (on the cloth)";
+  }
+
   // a picked point, or why the server would refuse it (checked as it is clicked)
   function pointText(problem) {
     return problem ? `<span class='swatch bad'></span><span class='problem'>refused: ${escapeHtml(problem)}; <kbd>u</kbd> undoes it</span>`
@@ -204,7 +210,7 @@
       const withheld = (sample.withheld_points || {})[s.action];
       title = `2 · Click the ${labels.length} ${s.action} points`;
       body = "<ol class='points'>" + labels.map((label, i) =>
-        `<li>${label}: ${i < s.points.length ? pointText(s.problems[i]) : (i === s.points.length ? "<b>click it</b>" : "")}</li>`).join("") +
+        `<li>${label}: ${i < s.points.length ? pointText(s.problems[i]) : (i === s.points.length ? clickText(i) : "")}</li>`).join("") +
         "</ol><ul class='keys'>" + (canAccept ? li("a", "accept the model's points") : "") +
         li("u", "undo the last point") + "</ul>" +
         (withheld ? `<p class="muted withheld">The model's points are not offered: ${escapeHtml(withheld)}.</p>` : "") +
