@@ -9,6 +9,7 @@ still works, with the model's points as the only way to answer point questions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from urllib.parse import urlsplit
 
 from flask import Blueprint, current_app, render_template, request, url_for
@@ -41,6 +42,25 @@ def action_choices() -> list[dict[str, object]]:
     return [{"value": action.value, "key": key, "label": label, "points": list(POINT_NAMES[action]),
              "targets": list(table_targets(action))}
             for action, (key, label) in ACTION_KEYS.items()]
+
+
+# NOCS (x, y) of a shirt (robot_worker.sim.garment): x runs from the garment's right (0) to its
+# left (1), y from the hem (0) to the collar (1); beyond SLEEVE_X of the middle lie the sleeves
+SLEEVE_X = 0.3
+TOP_Y, BOTTOM_Y = 0.7, 0.3
+
+
+def nocs_words(nocs: Sequence[float]) -> str:
+    """Where on the garment a predicted NOCS point is, in words ("left shoulder", "right hem"),
+    so a fling pair reads as what it grasps instead of two candidate numbers."""
+    x, y = float(nocs[0]), float(nocs[1])
+    side = "left" if x >= 0.5 else "right"
+    if abs(x - 0.5) > SLEEVE_X:
+        return f"{side} sleeve"
+    if abs(x - 0.5) < 0.1:
+        return "collar" if y > TOP_Y else ("hem middle" if y < BOTTOM_Y else "middle")
+    part = "shoulder" if y > TOP_Y else ("hem" if y < BOTTOM_Y else "side")
+    return f"{side} {part}"
 
 
 def skip_choices() -> list[dict[str, str]]:

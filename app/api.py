@@ -31,6 +31,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import joinedload
 
 from app import database, store_of
+from app.annotate import nocs_words
 from app.auth import role_required
 from store import leasing, questions, skips
 from policy.types import POINT_ACTIONS, Prediction
@@ -261,6 +262,7 @@ def sample():
         prediction=row.prediction,
         comparisons=questions.questions_for(row.prediction, lease.id),
         comparisons_note=questions.why_no_comparisons(row.prediction),
+        candidate_words=[nocs_words(nocs) for nocs in (row.prediction or {}).get("candidates_nocs") or []],
         suggested_points=offered,
         withheld_points=withheld,
         point_counts={action.value: count for action, count in POINT_COUNTS.items()},

@@ -74,6 +74,9 @@ COLOURS = {
 }
 MARKER_RADIUS_M = 0.016
 MARKER_LIFT_M = 0.012  # markers sit above the cloth so a top view shows them
+# pair A's labels above their marker, B's below, so two pairs that share a candidate do not
+# print "A L" over "B L"
+LABEL_OFFSETS = {"A": (0.0, 0.03, 0.02), "B": (0.0, -0.03, 0.02)}
 
 Point = tuple[float, float, float]
 
@@ -453,7 +456,7 @@ class Viewer:
                     scene.add_icosphere(f"{root}/pair{pair.name}/{side}", radius=MARKER_RADIUS_M, color=colour,
                                         position=tuple(end))
                     scene.add_label(f"{root}/pair{pair.name}/{side}/label", f"{pair.name} {side}",
-                                    position=(0.0, 0.0, 0.02))
+                                    position=LABEL_OFFSETS[pair.name])
             for marker in view.candidate_nodes:
                 marker.visible = view.overlay.show_candidates
         client.flush()

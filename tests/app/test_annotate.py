@@ -9,7 +9,7 @@ import pytest
 from factories import PASSWORD, make_samples
 
 from app import create_app
-from app.annotate import ACTION_KEYS
+from app.annotate import ACTION_KEYS, nocs_words
 from app.viewer import Overlay, View, Viewer, handshake_request, nearest_point
 from store.enums import AnnotationAction
 from store.models import Sample
@@ -258,3 +258,19 @@ def test_a_click_for_a_place_target_lands_where_the_ray_meets_the_table():
     assert view.target_point(0, origin, np.array([0.1, 0.0, -1.0])) == pytest.approx((0.1, 0.0, 0.01))  # a pick snaps to the cloth
     assert view.target_point(2, origin, direction) == pytest.approx((0.5, 0.0, 0.0))  # a place meets z = 0
     assert view.target_point(2, origin, np.array([0.0, 0.0, 1.0])) is None  # a ray that never meets the table
+
+
+@pytest.mark.parametrize(("nocs", "words"), [
+    ((0.75, 0.9, 1.0), "left shoulder"), ((0.2, 0.1, 1.0), "right hem"), ((0.95, 0.8, 0.0), "left sleeve"),
+    ((0.02, 0.8, 1.0), "right sleeve"), ((0.5, 0.95, 1.0), "collar"), ((0.3, 0.5, 1.0), "right side"),
+])
+def test_a_candidate_is_named_by_where_it_lies_on_the_garment(nocs, words):
+    assert nocs_words(nocs) == words
+
+
+def test_the_sample_names_each_candidate_in_words(client, auth, accounts, db, app_blobs):
+    [row] = make_samples(db, app_blobs, 1, points=2000)
+    auth.login("annotator0")
+    _, sample = _lease_and_fetch(client)
+    assert sample["candidate_words"] == [nocs_words(nocs) for nocs in row.prediction["candidates_nocs"]]
+    assert len(sample["candidate_words"]) == 8

@@ -163,8 +163,13 @@
     return problem ? `<span class='swatch bad'></span><span class='problem'>refused: ${escapeHtml(problem)}; <kbd>u</kbd> undoes it</span>`
       : "<span class='swatch pick'></span>picked";
   }
+  // a pair as what it grasps (from the predicted NOCS), its candidate numbers beside
   function pairText(pair) {
-    return pair.candidates ? `candidates ${pair.candidates[0]} → ${pair.candidates[1]}` : "your pair";
+    if (!pair.candidates) return "your pair";
+    const [left, right] = pair.candidates;
+    const words = s.sample.candidate_words || [];
+    const numbers = `<span class="muted">(candidates ${left} → ${right})</span>`;
+    return words.length ? `${escapeHtml(words[left])} + ${escapeHtml(words[right])} ${numbers}` : numbers;
   }
 
   function render() {
