@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import func, select
+from test_up import alive
 
 from foldloop.up import ANNOTATOR_USER, foldloop_command
 from store.db import Database
@@ -31,14 +32,6 @@ def _free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 class Up:
@@ -103,7 +96,7 @@ def test_feedback_over_http_becomes_version_2_and_the_next_episode_uses_it(any_d
     output = "\n".join(up.lines)
     assert code == 0, output[-4000:]
     pids = up.child_pids()
-    assert len(pids) >= 4 and not any(_alive(pid) for pid in pids), "a child of foldloop up is still running"
+    assert len(pids) >= 4 and not any(alive(pid) for pid in pids), "a child of foldloop up is still running"
 
     episode = _episode_on(any_db, 2)
     assert episode is not None, output[-4000:]

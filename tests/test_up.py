@@ -51,7 +51,8 @@ def test_names_must_differ() -> None:
         Supervisor([Child("a", ["true"]), Child("a", ["true"])])
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether a process with this id exists (shared with tests/test_loop.py)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -80,15 +81,15 @@ def test_sigterm_stops_every_child_even_one_that_ignores_ctrl_c(tmp_path) -> Non
             line = process.stdout.readline()
             if "| pid " in line:
                 pids.append(int(line.rsplit(" ", 1)[1]))
-        assert len(pids) == 2 and all(_alive(pid) for pid in pids)
+        assert len(pids) == 2 and all(alive(pid) for pid in pids)
         process.send_signal(signal.SIGTERM)
         rest, _ = process.communicate(timeout=30)
         assert process.returncode == 0
         assert "stopping sleeper, stubborn (SIGINT)" in rest and "stopping stubborn (SIGTERM)" in rest
-        assert not any(_alive(pid) for pid in pids)
+        assert not any(alive(pid) for pid in pids)
     finally:  # a failing run leaves nothing behind either
         for pid in [process.pid, *pids]:
-            if _alive(pid):
+            if alive(pid):
                 os.kill(pid, signal.SIGKILL)
         process.wait()
 
