@@ -31,15 +31,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from store.enums import ActionType, InitRecipe
+from store.enums import ActionType, AnnotationAction, InitRecipe
+from store.payloads import POINT_COUNTS
 
-# how many world-frame points each executed action carries, in the store's order
-# (store.payloads.POINT_COUNTS): fling (left, right); the others (left pick, right pick, left
-# place, right place). A drag has places too: the rig needs to know where to pull to.
-ACTION_POINT_COUNTS: dict[ActionType, int] = {
-    ActionType.fling: 2, ActionType.drag: 4, ActionType.pick_and_place: 4,
-    ActionType.fold1: 4, ActionType.fold2: 4, ActionType.done: 0,
-}
+# how many world-frame points each executed action carries, in the store's order: the same
+# counts an annotation of that action carries (fling (left, right); the others (left pick,
+# right pick, left place, right place))
+ACTION_POINT_COUNTS: dict[ActionType, int] = {action: POINT_COUNTS[AnnotationAction(action.value)] for action in ActionType}
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,13 @@ from store.errors import InvalidInput
 
 _GRASPS = ("left grasp", "right grasp")
 _PICK_AND_PLACE = ("left pick", "right pick", "left place", "right place")
-# the world-frame points each answer carries, in this order: fling and drag grasp with the left
-# and the right arm; pick-and-place and the folds pick with both arms and place with both
+# the world-frame points each answer carries, in this order: a fling grasps with the left and the
+# right arm; a drag, pick-and-place and the folds pick with both arms and place with both (a drag
+# needs its places as much as a fold: the rig must know where to pull the garment to, and the
+# policy's drag head predicts them)
 POINT_NAMES: dict[AnnotationAction, tuple[str, ...]] = {
     AnnotationAction.fling: _GRASPS,
-    AnnotationAction.drag: _GRASPS,
+    AnnotationAction.drag: _PICK_AND_PLACE,
     AnnotationAction.pick_and_place: _PICK_AND_PLACE,
     AnnotationAction.fold1: _PICK_AND_PLACE,
     AnnotationAction.fold2: _PICK_AND_PLACE,

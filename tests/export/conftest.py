@@ -75,7 +75,7 @@ def _odd_sample(db: Database, blobs: LocalBlobStore, episode_id: int, step: int)
         "nocs": rng.random((50, 3)).astype(np.float16),
     }
     fields = SampleFields(camera={"width": 8}, action_type=ActionType.drag,
-                          action_points=[[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]], fallback="mop",
+                          action_points=[[0.1, 0.0, 0.0], [0.2, 0.0, 0.0], [0.1, 0.1, 0.0], [0.2, 0.1, 0.0]], fallback="mop",
                           annotations_needed=0)
     return log_sample(db, blobs, episode_id, step, arrays, fields).id
 

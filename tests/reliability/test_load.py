@@ -84,7 +84,7 @@ def test_the_audit_sees_double_leases_lost_and_duplicated_answers(db, blobs):
     tally = Tally(acknowledged=[(999, sample.id)])
     result = audit(db, tally)
     assert (result.samples_with_two_live_leases, result.room_mismatches, result.lost) == (1, 1, 1)
-    answer = {"action": "drag", "action_points": [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]}
+    answer = {"action": "drag", "action_points": [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.1, 0.1, 0.0]]}
     stored = submit_annotation(db, blobs, grant.token, first.id, answer, "k")
     with db.transaction() as session:
         session.add(Annotation(sample_id=sample.id, user_id=first.id, action=stored.action, idempotency_key="k2",
