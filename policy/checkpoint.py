@@ -8,7 +8,6 @@ sha256 catches truncated or altered blobs before torch sees them.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 import io
 import json
@@ -21,6 +20,7 @@ import torch
 
 from policy.config import UFONetConfig
 from policy.ufonet import UFONet
+from store.blobs import sha256_hex
 from store.errors import InvalidInput
 
 MAGIC = b"FOLDLOOP-UFONET\n"
@@ -52,7 +52,7 @@ def checkpoint_bytes(model: UFONet, metadata: dict[str, Any] | None = None) -> b
     weights = buf.getvalue()
     header = json.dumps({
         "format": FORMAT_VERSION, "config": model.config.to_dict(), "code_version": code_version(),
-        "weights_sha256": hashlib.sha256(weights).hexdigest(), "weights_size": len(weights),
+        "weights_sha256": sha256_hex(weights), "weights_size": len(weights),
         "metadata": metadata or {},
     }, sort_keys=True).encode()
     return MAGIC + _LENGTH.pack(len(header)) + header + weights
@@ -62,7 +62,7 @@ def save_checkpoint(model: UFONet, path: str | Path, metadata: dict[str, Any] | 
     """Write the checkpoint to ``path``; returns the sha256 of the whole file (its blob address)."""
     data = checkpoint_bytes(model, metadata)
     Path(path).write_bytes(data)
-    return hashlib.sha256(data).hexdigest()
+    return sha256_hex(data)
 
 
 def read_header(data: bytes) -> dict[str, Any]:
@@ -91,7 +91,7 @@ def load_checkpoint(source: str | Path | bytes, config: UFONetConfig | None = No
     data = source if isinstance(source, bytes) else Path(source).read_bytes()
     header = read_header(data)
     weights = data[header["_weights_offset"]:]
-    digest = hashlib.sha256(weights).hexdigest()
+    digest = sha256_hex(weights)
     if len(weights) != header["weights_size"] or digest != header["weights_sha256"]:
         raise InvalidInput(f"checkpoint weights are corrupt: sha256 {digest}, header says "
                            f"{header['weights_sha256']}")
