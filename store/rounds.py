@@ -127,9 +127,12 @@ def _check_round(session: Session, spec: RoundSpec) -> list[Garment]:
 
 
 def _garments_of(session: Session, spec: RoundSpec, problems: list[str]) -> list[Garment]:
-    """The spec's garments in its order; a problem for each unknown or wrong-category one."""
+    """The spec's garments in its order; a problem for each unknown, repeated or
+    wrong-category one (a round holds each garment once: repeats would break its unique link)."""
     if not spec.garment_ids:
         problems.append("choose at least one garment")
+    repeated = sorted({garment_id for garment_id in spec.garment_ids if list(spec.garment_ids).count(garment_id) > 1})
+    problems += [f"garment {garment_id} is chosen more than once" for garment_id in repeated]
     garments = {garment.id: garment for garment in session.scalars(select(Garment).where(Garment.id.in_(spec.garment_ids)))}
     for garment_id in spec.garment_ids:
         garment = garments.get(garment_id)

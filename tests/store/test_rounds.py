@@ -135,3 +135,11 @@ def test_a_refusal_names_every_problem_at_once(db):
     with pytest.raises(InvalidInput) as refused:
         start_round(db, spec, actor="t")
     assert str(refused.value).count("; ") == 3  # episodes, exploration, garment 999, the expert's backend
+
+
+def test_a_garment_named_twice_is_refused_not_a_database_error(db):
+    garment = make_garment(db)
+    spec = RoundSpec(name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id, garment.id],
+                     target_episodes=2, backend=Backend.sim)
+    with pytest.raises(InvalidInput, match=f"garment {garment.id} is chosen more than once"):
+        start_round(db, spec, actor="test")
