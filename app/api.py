@@ -177,15 +177,15 @@ def prediction_of(sample: Sample) -> Prediction | None:
 
 def _model_points(sample: Sample) -> dict[str, list[list[float]]]:
     """Per action type, the points the model (or, for the executed action, the robot) gives:
-    the best fling pair, the first points of each pick/place head in the store's order (left
-    pick, right pick, left place, right place; drag takes the two picks), and the executed
-    points for the executed action type when the model has none."""
+    the best fling pair, the points of each pick/place head in the store's order (left pick,
+    right pick, left place, right place), and the executed points for the executed action type
+    when the model has none."""
     prediction = prediction_of(sample)
     found: dict[str, list[list[float]]] = {}
     if prediction is not None:
         found[ActionType.fling.value] = prediction.best_pair_xyz.tolist()
         for action in POINT_ACTIONS:
-            points = np.concatenate(prediction.pick_place(action))[: POINT_COUNTS[AnnotationAction(action.value)]]
+            points = np.concatenate(prediction.pick_place(action))  # (4, 3) world
             if np.isfinite(points).all():  # none from a model older than that action's head
                 found[action.value] = points.tolist()
     executed = sample.action_type.value if sample.action_type is not None else None

@@ -178,9 +178,8 @@ def _lease_and_fetch(client) -> tuple[dict, dict]:
 
 
 def test_the_model_points_offered_are_points_the_server_accepts(client, auth, accounts, db, app_blobs):
-    """The "a" key once offered fold1 points below the table (refused only at submit) and drag
-    points of the wrong count: now every offered suggestion passes the submit's own checks, and
-    a withheld one says why."""
+    """The "a" key once offered fold1 points below the table, refused only at submit: now every
+    offered suggestion passes the submit's own checks, and a withheld one says why."""
     [row] = make_samples(db, app_blobs, 1, points=2000)
     with db.transaction() as session:
         sample = session.get(Sample, row.id)
