@@ -236,7 +236,7 @@ def children(config: UpConfig, annotator_token: str | None = None) -> list[Child
 
 # the first-run checkpoint of ``--prepare``: tiny UFONet on a few expert episodes, a few minutes
 FIRST_PRETRAIN = ("--config", "tiny", "--episodes", "6", "--steps", "200", "--minutes", "2", "--eval-episodes", "0")
-FIRST_ROUND_EPISODES = 20
+FIRST_ROUND_EPISODES = 100  # about 40 minutes of samples for one worker: time to annotate
 
 
 def prepare_store(db, category: str, say: Callable[[str], None]) -> None:  # noqa: ANN001 - store.db.Database
