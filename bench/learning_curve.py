@@ -1,0 +1,309 @@
+"""Learning curve: does human feedback make the policy fold better than the same episodes without it?
+
+    .venv/bin/python -m bench.learning_curve --out var/bench/learning_curve [--budget 300] [--per-step 50]
+
+Every arm starts from the same stage-1 checkpoint (``foldloop pretrain``, made once in a base
+store and copied) and collects the same number of episodes per step with the current checkpoint:
+
+- ``rollout`` / ``keypoints``: the simulated annotator (``foldloop annotate-sim``'s client, over
+  HTTP against a served ``foldloop web``, with people's noise and can't-tell rates) answers up to
+  ``per_step`` of the new samples; the learner's own ``train_once`` fine-tunes on the hybrid loss
+  and publishes (or its gate rejects) as in production;
+- ``ablation``: no feedback; the learner fine-tunes on the demonstration loss only;
+- ``expert``: the scripted expert, the ceiling (evaluated once).
+
+After each step the current checkpoint is evaluated on the held-out (test) garments with fixed
+seeds (``learner.sim_eval``): coverage after unfolding, IoU and success (both folds within 10
+steps), each with a bootstrap 95 % interval over the evaluation episodes. It prints the table and
+writes ``curve.png`` and ``curve.json`` under ``--out``.
+
+Resumable: each arm's store (SQLite + blobs) and its points live under ``--out/<arm>``; a step
+whose point is recorded is not run again, a round half collected is finished, the learner resumes
+its own training state. Not part of ``make test``: a full run takes hours on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+log = logging.getLogger("bench.learning_curve")
+
+ARMS = ("rollout", "keypoints", "ablation", "expert")
+METRICS = ("coverage", "iou", "success")
+
+
+@dataclass(frozen=True)
+class CurveConfig:
+    out: Path
+    category: str = "long_sleeve"
+    budget: int = 300  # feedback samples per feedback arm, in all
+    per_step: int = 50  # feedback samples between two checkpoints
+    episodes_per_step: int = 10  # episodes collected per step, the same in every arm
+    eval_episodes: int = 20
+    noise: float = 0.1  # people's label noise and can't-tell rates for the simulated annotator
+    cant_tell: float = 0.1
+    pretrain_episodes: int = 20
+    pretrain_minutes: float = 20.0
+    seed: int = 0
+
+    @property
+    def steps(self) -> int:
+        return -(-self.budget // self.per_step)
+
+
+# ---- stores --------------------------------------------------------------------------------
+
+
+def store_env(root: Path) -> dict[str, str]:
+    return {**os.environ, "FOLDLOOP_DATABASE_URL": f"sqlite:///{root / 'foldloop.db'}",
+            "FOLDLOOP_BLOB_DIR": str(root / "blobs"), "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def foldloop(root: Path, *args: str) -> None:
+    from foldloop.up import foldloop_command
+
+    subprocess.run([*foldloop_command(), *args], env=store_env(root), cwd=root, check=True)
+
+
+def base_store(config: CurveConfig) -> Path:
+    """The store every arm is copied from: garments and the stage-1 checkpoint (made once)."""
+    root = config.out / "base"
+    if (root / "ready").exists():
+        return root
+    root.mkdir(parents=True, exist_ok=True)
+    foldloop(root, "db", "upgrade")
+    foldloop(root, "sim", "garments")
+    foldloop(root, "pretrain", "--category", config.category, "--episodes", str(config.pretrain_episodes),
+             "--minutes", str(config.pretrain_minutes), "--eval-episodes", "0")
+    (root / "ready").touch()
+    return root
+
+
+def arm_store(config: CurveConfig, arm: str) -> Path:
+    """The arm's own copy of the base store (copied once, then kept)."""
+    root = config.out / arm
+    if not (root / "copied").exists():
+        base = base_store(config)
+        root.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(base / "foldloop.db", root / "foldloop.db")
+        shutil.copytree(base / "blobs", root / "blobs", dirs_exist_ok=True)
+        (root / "copied").touch()
+    return root
+
+
+def open_store(root: Path):  # -> (Database, BlobStore)
+    from store.blobs import LocalBlobStore
+    from store.db import Database
+
+    return Database(f"sqlite:///{root / 'foldloop.db'}"), LocalBlobStore(root / "blobs")
+
+
+# ---- one step ------------------------------------------------------------------------------
+
+
+def collect(db, blobs, config: CurveConfig, step: int) -> None:  # noqa: ANN001
+    """This step's round with the current checkpoint, run (or finished) by a worker here."""
+    from sqlalchemy import select
+
+    from robot_worker.worker import Worker, WorkerConfig
+    from store.enums import Backend, GarmentCategory, Split
+    from store.models import CollectionRound, Garment
+    from store.rounds import RoundSpec, start_round
+
+    name = f"curve step {step}"
+    category = GarmentCategory(config.category)
+    with db.session() as session:
+        round_id = session.scalar(select(CollectionRound.id).where(CollectionRound.name == name))
+        garments = list(session.scalars(select(Garment.id).where(Garment.category == category,
+                                                                 Garment.split == Split.train)))
+    if round_id is None:
+        round_id = start_round(db, RoundSpec(category=category, garment_ids=garments,
+                                             target_episodes=config.episodes_per_step, backend=Backend.sim,
+                                             name=name, seed=config.seed * 1000 + step), actor="bench").id
+    Worker(db, blobs, WorkerConfig(backend=Backend.sim, worker_id=f"curve-{step}", round_id=round_id,
+                                   once=True)).run()
+
+
+@contextmanager
+def web(root: Path) -> Iterator[str]:
+    """``foldloop web`` on the arm's store, on a free port, until the block ends."""
+    from foldloop.up import Child, foldloop_command
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    process = subprocess.Popen([*foldloop_command(), "web", "--port", str(port), "--no-viewer"],
+                               env=store_env(root), cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not Child("web", [], wait_for=("127.0.0.1", port)).ready():
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"foldloop web did not start (exit {process.poll()})")
+            time.sleep(0.5)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+
+
+def annotate(root: Path, db, config: CurveConfig, oracle: str, wanted: int) -> int:  # noqa: ANN001
+    """Up to ``wanted`` answers from the simulated annotator over HTTP; how many it gave."""
+    from foldloop.up import annotator_token
+    from learner.sim_annotator import AnnotatorConfig, SimAnnotator
+
+    _, token = annotator_token(db)
+    with web(root) as url:
+        summary = SimAnnotator(AnnotatorConfig(url=url, token=token, oracle=oracle, noise=config.noise,
+                                               cant_tell=config.cant_tell, max_samples=wanted,
+                                               stop_when_empty=True, audit_every=0, seed=config.seed)).run()
+    for line in summary.lines():
+        log.info("%s: %s", oracle, line)
+    return summary.annotated
+
+
+def learn(db, blobs, config: CurveConfig, root: Path, feedback: bool):  # noqa: ANN001
+    """The learner's own training step; the ablation weighs only the demonstration loss."""
+    from learner.daemon import STAGE2_TRAIN, LearnerConfig, train_once
+    from store.enums import GarmentCategory
+
+    settings = STAGE2_TRAIN if feedback else dataclasses.replace(STAGE2_TRAIN, demo_weight=1.0, feedback_weight=0.0)
+    learner = LearnerConfig(GarmentCategory(config.category), min_new=1, train=settings,
+                            state_dir=root / "learner")
+    return train_once(db, blobs, learner, train_config=settings)
+
+
+def evaluation(config: CurveConfig):  # -> SimEvalConfig
+    from learner.sim_eval import SimEvalConfig
+
+    return SimEvalConfig(episodes=config.eval_episodes, seed=10_000 + config.seed)
+
+
+def bootstrap(values: list[float], rng: np.random.Generator, draws: int = 2000) -> tuple[float, float, float]:
+    """Mean and the 95 % percentile-bootstrap interval over evaluation episodes."""
+    data = np.asarray(values, dtype=float)
+    means = rng.choice(data, (draws, len(data))).mean(axis=1)
+    return float(data.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def point(scores: dict[str, Any], feedback: int, version: int | None, seconds: float, seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    per = scores["per_episode"]
+    values = {"coverage": per["coverage"], "iou": per["iou"], "success": [float(s) for s in per["success"]]}
+    return {"feedback": feedback, "version": version, "seconds": round(seconds, 1),
+            **{name: bootstrap(values[name], rng) for name in METRICS}}
+
+
+def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
+    """The arm's curve, resuming from ``curve.json``: one point before feedback, one per step."""
+    from learner.sim_eval import evaluate, evaluate_checkpoint, held_out_garments
+    from robot_worker.decide import ExpertDecider
+    from store.checkpoints import current_checkpoint
+    from store.enums import GarmentCategory
+
+    root = arm_store(config, arm)
+    path = root / "curve.json"
+    points: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    db, blobs = open_store(root)
+    category = GarmentCategory(config.category)
+    steps = 0 if arm == "expert" else config.steps
+    for step in tqdm(range(len(points), steps + 1), desc=arm, initial=len(points), total=steps + 1):
+        started = time.monotonic()
+        feedback = points[-1]["feedback"] if points else 0
+        if step > 0:
+            collect(db, blobs, config, step)
+            if arm in ("rollout", "keypoints"):
+                feedback += annotate(root, db, config, arm, min(config.per_step, config.budget - feedback))
+            else:
+                feedback += config.per_step  # the budget the feedback arms spent at this step
+            learn(db, blobs, config, root, feedback=arm != "ablation")
+        current = current_checkpoint(db, category)
+        if arm == "expert":
+            scores = evaluate(ExpertDecider, held_out_garments(db, category), evaluation(config))
+        else:
+            scores = evaluate_checkpoint(db, blobs, current.version, evaluation(config))
+        points.append(point(scores, feedback, None if arm == "expert" else current.version,
+                            time.monotonic() - started, config.seed + step))
+        path.write_text(json.dumps(points, indent=1))
+    db.dispose()
+    return points
+
+
+# ---- report --------------------------------------------------------------------------------
+
+
+def table(curves: dict[str, list[dict[str, Any]]]) -> str:
+    lines = [f"{'arm':<10} {'feedback':>8} {'version':>7} " + " ".join(f"{name:>21}" for name in METRICS)
+             + f" {'wall s':>8}"]
+    for arm, points in curves.items():
+        for p in points:
+            cells = " ".join(f"{p[name][0]:.3f} [{p[name][1]:.3f},{p[name][2]:.3f}]" for name in METRICS)
+            lines.append(f"{arm:<10} {p['feedback']:>8} {str(p['version']):>7} {cells} {p['seconds']:>8.0f}")
+    return "\n".join(lines)
+
+
+def plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 4), constrained_layout=True)
+    for axis, name in zip(axes, METRICS):
+        for arm, points in curves.items():
+            if arm == "expert":
+                mean, low, high = points[0][name]
+                axis.axhspan(low, high, color="grey", alpha=0.2)
+                axis.axhline(mean, color="grey", linestyle="--", label="expert")
+                continue
+            x = [p["feedback"] for p in points]
+            mean = np.array([p[name][0] for p in points])
+            error = np.array([[p[name][0] - p[name][1], p[name][2] - p[name][0]] for p in points]).T
+            axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm)
+        axis.set_xlabel("feedback samples")
+        axis.set_title({"coverage": "coverage after unfolding", "iou": "IoU after unfolding",
+                        "success": "success (both folds, <= 10 steps)"}[name])
+        axis.set_ylim(0, 1)
+    axes[0].legend()
+    figure.savefig(path, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("var/bench/learning_curve"))
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, of {', '.join(ARMS)}")
+    for field in dataclasses.fields(CurveConfig):
+        if field.name not in ("out",):
+            parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
+    args = parser.parse_args()
+    arms = [arm for arm in args.arms.split(",") if arm]
+    unknown = sorted(set(arms) - set(ARMS))
+    if unknown:
+        parser.error(f"unknown arm {', '.join(unknown)}; choose from {', '.join(ARMS)}")
+    values = {field.name: getattr(args, field.name) for field in dataclasses.fields(CurveConfig)}
+    config = CurveConfig(**{**values, "out": args.out.resolve()})
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    curves = {arm: run_arm(config, arm) for arm in arms}
+    print(table(curves))
+    plot(curves, config.out / "curve.png")
+    (config.out / "curve.json").write_text(json.dumps(curves, indent=1))
+    print(f"wrote {config.out / 'curve.png'} and {config.out / 'curve.json'}")
+
+
+if __name__ == "__main__":
+    main()
