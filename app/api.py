@@ -38,7 +38,7 @@ from policy.types import POINT_ACTIONS, Prediction
 from store.enums import ActionType, AnnotationAction
 from store.errors import InvalidInput, NotFound
 from store.leasing import annotation_by_key, backlog, lease_next_sample, release_lease, renew_lease, submit_annotation
-from store.models import Annotation, Lease, Sample, utcnow
+from store.models import Annotation, Episode, Lease, Sample, utcnow
 from store.payloads import POINT_COUNTS, POINT_NAMES, parse_annotation
 from store.samples import load_arrays
 
@@ -68,11 +68,11 @@ def live_lease(token: str, user_id: int) -> Lease:
 
 
 def leased_sample(token: str) -> tuple[Lease, Sample]:
-    """The caller's live lease for ``token`` and its sample, episode and garment loaded (the one
-    "load it or refuse" of the views that show a leased sample); LeaseError when not theirs."""
+    """The caller's live lease for ``token`` and its sample, episode, round and garment loaded
+    (the one "load it or refuse" of the views that show a leased sample); LeaseError when not theirs."""
     lease = live_lease(token, current_user.id)
     with database().session() as session:
-        row = session.get(Sample, lease.sample_id, options=[joinedload(Sample.episode)])
+        row = session.get(Sample, lease.sample_id, options=[joinedload(Sample.episode).joinedload(Episode.round)])
     assert row is not None  # the lease's foreign key guarantees it
     return lease, row
 

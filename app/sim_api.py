@@ -21,10 +21,9 @@ from typing import Any
 
 import numpy as np
 from flask import Blueprint, current_app, jsonify, request
-from flask_login import current_user
 
 from app import store_of
-from app.api import ANNOTATORS, live_lease
+from app.api import ANNOTATORS, leased_sample
 from app.auth import role_required
 from store.enums import Backend
 from store.errors import Conflict, InvalidInput
@@ -81,16 +80,12 @@ def sample():
     """Ground truth of the caller's leased sample: garment template, episode seed and recipe,
     the step's camera and metrics, and the requested arrays."""
     wanted = _wanted_arrays()
-    lease = live_lease(request.headers.get("X-Lease-Token", ""), current_user.id)
-    database, blobs = store_of(current_app)
-    with database.session() as session:
-        row = session.get(Sample, lease.sample_id)
-        assert row is not None  # the lease's foreign key guarantees it
-        truth = _simulated(row)
+    _, row = leased_sample(request.headers.get("X-Lease-Token", ""))
+    truth = _simulated(row)
     missing = [name for name in wanted if name not in row.blobs]
     if missing:
         raise Conflict(f"sample {row.id} has no array named {', '.join(missing)}")
-    arrays = load_arrays(blobs, row, wanted)
+    arrays = load_arrays(store_of(current_app)[1], row, wanted)
     return jsonify(
         sample_id=row.id,
         step=row.step,

@@ -44,7 +44,7 @@ from typing import Any, Literal, Protocol
 import click
 import numpy as np
 
-from store.enums import ActionType, ComparisonLabel
+from store.enums import ActionType, ComparisonLabel, SkipReason
 from store.errors import FoldLoopError
 
 log = logging.getLogger(__name__)
@@ -432,7 +432,7 @@ class SimAnnotator:
             return False
         token, sample_id = lease["token"], int(lease["sample_id"])
         if sample_id in self._unanswerable:
-            self.client.post("/api/skip", {"token": token})
+            self._release(token, SkipReason.cant_judge)
             return False  # only samples it cannot answer are left for it
         started = time.monotonic()
         try:
@@ -447,7 +447,7 @@ class SimAnnotator:
             log.warning("sample %d skipped: %s", sample_id, error)
             self._unanswerable.add(sample_id)
             self.summary.skipped += 1
-            self._release(token)
+            self._release(token, SkipReason.cant_judge)
             return True
         except KeyboardInterrupt:  # stopped mid-answer: give the sample back for someone else
             self._release(token)
@@ -485,9 +485,11 @@ class SimAnnotator:
         self.summary.cant_tell += sum(label is ComparisonLabel.cant_tell for label in submitted)
         self.summary.agreed += sum(label is truth for label, truth in zip(submitted, truths))
 
-    def _release(self, token: str) -> None:
+    def _release(self, token: str, reason: SkipReason | None = None) -> None:
+        """Give the leased sample back: a skip with its reason (so the queue hands this annotator
+        other samples first), or, with no reason, only the lease (stopped mid-answer)."""
         try:
-            self.client.post("/api/skip", {"token": token})
+            self.client.post("/api/skip", {"token": token} if reason is None else {"token": token, "reason": reason.value})
         except ApiError as error:  # an expired lease needs no release
             log.info("lease not released: %s", error)
 
