@@ -38,11 +38,11 @@ def _worker(db, tmp_path: Path, replay: Path, name: str, *args: str) -> subproce
     return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _wait_for(predicate, timeout: float) -> None:
+def _wait_for(predicate, timeout: float, every: float = 0.2) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
         assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.2)
+        time.sleep(every)
 
 
 def _count_samples(db, episode_id: int) -> int:
@@ -74,19 +74,25 @@ def test_worker_processes_share_a_round(any_db, blobs, tmp_path):
 
 
 def _worker_mid_episode(db, blobs, tmp_path: Path, name: str):
-    """(worker process, round, its episode id, recordings) once the worker has logged a step."""
+    """(worker process, round, its episode id, recordings) once the worker has logged a step,
+    frozen (SIGSTOP) there: a replayed step takes well under a second on a quiet machine, so an
+    unfrozen worker could finish its whole episode before the test's signal arrives. Send the
+    signal under test, then SIGCONT."""
     replay = _recordings(tmp_path, frames=8)
     publish_tiny(db, blobs)
     collection_round = start(db, make_garment(db), episodes=1, backend=Backend.replay)
     (episode_id,) = [e.id for e in _episodes(db, collection_round.id)]
     worker = _worker(db, tmp_path, replay, name, "--max-steps", "8")
-    _wait_for(lambda: _count_samples(db, episode_id) >= 1, timeout=120)
+    _wait_for(lambda: _count_samples(db, episode_id) >= 1, timeout=120, every=0.01)
+    worker.send_signal(signal.SIGSTOP)
+    [episode] = _episodes(db, collection_round.id)
+    assert episode.status is EpisodeStatus.running, "the worker finished its episode before it could be stopped"
     return worker, collection_round, episode_id, replay
 
 
 def test_a_killed_workers_episode_is_given_back_and_finished_by_another(db, blobs, tmp_path):
     doomed, collection_round, episode_id, replay = _worker_mid_episode(db, blobs, tmp_path, "doomed")
-    doomed.send_signal(signal.SIGKILL)
+    doomed.send_signal(signal.SIGKILL)  # a stopped process dies of SIGKILL at once
     doomed.wait(timeout=10)
     kept = _count_samples(db, episode_id)
     time.sleep(2.5)  # longer than the survivor's --silent-after
@@ -103,6 +109,7 @@ def test_a_killed_workers_episode_is_given_back_and_finished_by_another(db, blob
 def test_sigterm_finishes_the_step_in_flight_and_gives_the_episode_back(db, blobs, tmp_path):
     worker, collection_round, _, _ = _worker_mid_episode(db, blobs, tmp_path, "polite")
     worker.send_signal(signal.SIGTERM)
+    worker.send_signal(signal.SIGCONT)
     log = worker.communicate(timeout=60)[0]
     assert worker.returncode == 0 and "got SIGTERM: finishing the step in flight" in log, log
     assert "Traceback" not in log
