@@ -8,7 +8,6 @@ sha256 catches truncated or altered blobs before torch sees them.
 
 from __future__ import annotations
 
-import importlib.metadata
 import io
 import json
 import struct
@@ -22,6 +21,7 @@ from policy.config import UFONetConfig
 from policy.ufonet import UFONet
 from store.blobs import sha256_hex
 from store.errors import InvalidInput
+from store.version import __version__
 
 MAGIC = b"FOLDLOOP-UFONET\n"
 FORMAT_VERSION = 1
@@ -29,11 +29,8 @@ _LENGTH = struct.Struct(">Q")
 
 
 def code_version() -> str:
-    """The installed foldloop version: recorded so a checkpoint says which code trained it."""
-    try:
-        return importlib.metadata.version("foldloop")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
+    """The installed foldloop version (``store.version``): recorded so a checkpoint says which code trained it."""
+    return __version__
 
 
 @dataclass(frozen=True)
