@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from learner.datasets import DemonstrationDataset, FeedbackDataset, make_loader
 from learner.hybrid import HybridObjective, HybridWeights
+from policy import keys
 from policy.ufonet import UFONet
 
 log = logging.getLogger(__name__)
@@ -149,7 +150,7 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
     state = {"model": objective.model, "optimizer": optimizer, "step": 0, "key": state_key or {}, "elapsed": 0.0}
     resumed = _resume(fabric, state, state_path)
     sums: dict[str, float] = defaultdict(float)
-    counted = 0
+    counted = samples = 0
     data_seconds = 0.0
     run_start = time.monotonic()
     start = run_start - state["elapsed"]
@@ -161,6 +162,7 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
         demo_batch = next(demo_iter) if demo_iter is not None else None
         feedback_batch = next(feedback_iter) if feedback_iter is not None else None
         data_seconds += time.monotonic() - fetched
+        samples += sum(len(b[keys.XYZ]) for b in (demo_batch, feedback_batch) if b is not None)
         losses = objective(demo_batch, feedback_batch)
         optimizer.zero_grad(set_to_none=True)
         fabric.backward(losses["total"])
@@ -184,7 +186,7 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
     bar.close()
     _sync_buffers(fabric, model)
     seconds = time.monotonic() - start
-    samples = counted * config.batch_size * sum(x is not None for x in (demo_iter, feedback_iter)) * fabric.world_size
+    samples *= fabric.world_size
     run_seconds = time.monotonic() - run_start
     return TrainResult(steps=state["step"], seconds=seconds, data_seconds=data_seconds,
                        losses={name: value / max(counted, 1) for name, value in sums.items()},
