@@ -11,8 +11,9 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   (``robot_worker.sim.expert.expert_action``), in the store's point order.
 - Each fling-pair comparison: by the expected outcome of both pairs, either from a fork of the
   simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
-  result, cached per pair within a sample) or from the keypoint proxy (``keypoints``: closeness
-  of both grasps to the shoulders, ``fling_pair_score``). Within a margin the pairs are "equal".
+  result, cached per pair within a sample) or from the keypoint proxy (``keypoints``: how wide
+  across the garment, in ground-truth NOCS x, the two grasps are, ``fling_pair_score``). Within
+  a margin the pairs are "equal".
 - "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
   expert's own pair beats, by the same oracle, each pair that a "yes" stands for
   (``store.questions.best_vs_all``).
@@ -52,7 +53,7 @@ log = logging.getLogger(__name__)
 OracleKind = Literal["rollout", "keypoints"]
 # rollout: R_CA rewards (units of metrics.REWARD_SCALE) closer than this are "equal"
 ROLLOUT_EQUAL_MARGIN = 0.25
-# keypoints: summed NOCS (x, y) distances to the shoulders closer than this are "equal"
+# keypoints: grasp widths across the garment (NOCS x, 0 to 1) closer than this are "equal"
 KEYPOINT_EQUAL_MARGIN = 0.03
 SIM_ARRAYS = "sim_state,xyz,rgb,nocs,vertex,image,depth,mask"
 RETRY_STATUSES = frozenset({502, 503, 504})
@@ -237,8 +238,9 @@ class RolloutOracle:
 
 
 class KeypointOracle:
-    """The cheap proxy: how close (in ground-truth NOCS) both grasps are to the shoulders,
-    the semantic points people prefer to fling by (``fling_pair_score``)."""
+    """The cheap proxy: how far apart across the garment (ground-truth NOCS x of the observed
+    points nearest each grasp) the pair holds it (``fling_pair_score``, which says how often it
+    disagrees with the physics)."""
 
     margin = KEYPOINT_EQUAL_MARGIN
 

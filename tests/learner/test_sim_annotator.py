@@ -185,7 +185,7 @@ def test_rollout_answers_like_the_expert_and_the_simulated_outcome(served: Serve
     assert first["label"] == ("first_better" if a > b else "second_better")
 
 
-def test_keypoints_labels_follow_the_shoulder_proxy_and_a_person_says_cant_tell(served: Served) -> None:
+def test_keypoints_labels_follow_the_width_proxy(served: Served) -> None:
     logged = log_sim_sample(served.db, served.blobs)
     summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="keypoints",
                                            audit_every=0, stop_when_empty=True, seed=0)).run()
