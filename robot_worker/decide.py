@@ -15,6 +15,7 @@ import numpy as np
 
 from policy.policy import Policy
 from policy.types import Observation, Prediction
+from policy.ufonet import UNFOLDING_ACTIONS
 from robot_worker.rig import Action, Frame, Rig
 from store.enums import ActionType
 
@@ -166,7 +167,7 @@ class ModelDecider:
             action_type = ActionType.fold1
         elif stage != Stage.unfolding:
             action_type = ActionType(stage)
-        elif action_type not in (ActionType.fling, ActionType.drag, ActionType.pick_and_place):
+        elif action_type not in UNFOLDING_ACTIONS:
             action_type = ActionType.fling  # the unfolding head chose among these; be explicit
         exploratory = False
         if action_type is ActionType.fling:

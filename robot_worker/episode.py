@@ -17,6 +17,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from policy.ufonet import UNFOLDING_ACTIONS as UNFOLDING  # the unfolding head's choices
 from robot_worker.decide import Decider, Decision, OutOfWorkspace, Stage, drag_into_reach
 from robot_worker.rig import Frame, GroundTruth, Outcome, Rig, RigStopped, execute
 from store.enums import ActionType, EpisodeStatus
@@ -24,7 +25,6 @@ from store.errors import InvalidInput
 
 log = logging.getLogger(__name__)
 
-UNFOLDING = (ActionType.fling, ActionType.drag, ActionType.pick_and_place)
 _NEXT = {Stage.fold1: Stage.fold2, Stage.fold2: Stage.done}
 
 
