@@ -35,6 +35,8 @@ from typing import IO
 
 import click
 
+from store.enums import GarmentCategory
+
 log = logging.getLogger(__name__)
 
 STABLE_SECONDS = 60.0  # a child that ran this long before crashing gets a fresh restart budget
@@ -204,12 +206,12 @@ def foldloop_command() -> list[str]:
 
 @dataclass(frozen=True)
 class UpConfig:
-    """What runs: ``workers`` simulator workers, the learner for ``category``, the web app on
-    ``host:port`` and optionally the simulated annotator; ``*_args`` are extra options of each
-    role's own command (``foldloop worker --help`` and so on), passed through unchanged."""
+    """What runs: ``workers`` simulator workers, the learner for ``category`` and the web app on
+    ``host:port`` (the simulated annotator runs when ``children`` is given its token); ``*_args``
+    are extra options of each role's own command (``foldloop worker --help`` and so on), passed
+    through unchanged."""
 
     workers: int = 1
-    with_sim_annotator: bool = False
     category: str = "long_sleeve"
     host: str = "127.0.0.1"
     port: int = 5000
@@ -302,7 +304,7 @@ def _split(_context: click.Context, _parameter: click.Parameter, value: str) -> 
 @click.command()
 @click.option("--workers", type=click.IntRange(0, 64), default=1, show_default=True, help="Simulator workers.")
 @click.option("--with-sim-annotator", is_flag=True, help="Also run the simulated annotator against the web app.")
-@click.option("--category", type=click.Choice(["long_sleeve", "short_sleeve"]), default="long_sleeve",
+@click.option("--category", type=click.Choice([c.value for c in GarmentCategory]), default="long_sleeve",
               show_default=True, help="The garment category the learner fine-tunes.")
 @click.option("--host", default="127.0.0.1", show_default=True, help="Where the web app listens.")
 @click.option("--port", default=5000, show_default=True, type=click.IntRange(1, 65535))
@@ -321,8 +323,7 @@ def up(workers: int, with_sim_annotator: bool, category: str, host: str, port: i
     child processes on this machine; Ctrl-C stops them all."""
     from store.db import open_database
 
-    config = UpConfig(workers, with_sim_annotator, category, host, port, viser_port, worker_args, learner_args,
-                      annotator_args)
+    config = UpConfig(workers, category, host, port, viser_port, worker_args, learner_args, annotator_args)
     database = open_database()
     if prepare:
         prepare_store(database, category, lambda line: click.echo(f"up | {line}"))

@@ -95,7 +95,7 @@ def test_sigterm_stops_every_child_even_one_that_ignores_ctrl_c(tmp_path) -> Non
 
 
 def test_the_system_is_the_same_commands_a_lab_runs_with_the_token_kept_out_of_argv() -> None:
-    listed = children(UpConfig(workers=2, with_sim_annotator=True, port=5050), "secret-token")
+    listed = children(UpConfig(workers=2, port=5050), "secret-token")
     assert [child.name for child in listed] == ["web", "worker-0", "worker-1", "learner", "annotator"]
     assert listed[0].argv[-6:] == ["--host", "127.0.0.1", "--port", "5050", "--viser-port", "8080"]
     assert listed[1].argv[-2:] == ["--backend", "sim"] and listed[3].argv[-1] == "long_sleeve"
