@@ -185,7 +185,7 @@ def learn(db, blobs, config: CurveConfig, root: Path, feedback: bool):  # noqa: 
     settings = STAGE2_TRAIN if feedback else dataclasses.replace(STAGE2_TRAIN, demo_weight=1.0, feedback_weight=0.0)
     learner = LearnerConfig(GarmentCategory(config.category), min_new=1, train=settings,
                             state_dir=root / "learner")
-    return train_once(db, blobs, learner, train_config=settings)
+    return train_once(db, blobs, learner)  # trains with learner.train
 
 
 def evaluation(config: CurveConfig):  # -> SimEvalConfig
