@@ -213,5 +213,4 @@ def test_an_empty_round_has_nothing_to_export_and_says_so(client, auth, accounts
     assert "Nothing to export yet" in page and "export.mcap" not in page
     response = client.get("/rounds/1/export.mcap", headers=JSON)
     assert response.status_code == 409 and "round 1 has no samples yet" in response.get_json()["error"]
-    assert client.get("/favicon.ico").status_code in (200, 404)  # browsers follow the page's icon link instead
     assert 'rel="icon" href="/static/favicon.svg"' in page and client.get("/static/favicon.svg").status_code == 200
