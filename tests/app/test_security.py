@@ -17,7 +17,7 @@ from app import create_app
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus, RoundStatus
-from store.models import CollectionRound, Lease, LoginFailure, Sample, User
+from store.models import CollectionRound, Lease, LoginFailure, Sample
 
 INT32_MAX = 2**31 - 1
 

@@ -30,9 +30,8 @@ from factories import make_accounts, make_garment, make_samples
 from reliability.world import scaled
 from sqlalchemy import func, select
 
-from bench.http_annotation import AnnotatorClient, Tally, audit, run_clients
+from bench.http_annotation import Tally, audit, run_clients
 from store.accounts import create_token
-from store.db import Database
 from store.enums import LeaseStatus
 from store.models import Lease, Sample
 
