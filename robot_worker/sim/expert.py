@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_worker.rig import Frame
+from robot_worker.rig import Frame, execute  # runs an ExpertAction too (action_type, points in the store's order)
 from robot_worker.sim.garment import (
     GarmentMesh,
     GarmentTemplate,
@@ -274,18 +274,6 @@ def expert_action(rig: SimRig, obs: Frame, folds_done: int) -> ExpertAction:
     if rig.metrics().coverage >= SMOOTH_COVERAGE:
         return fold_action(rig, obs, ActionType.fold1)
     return _drag_if_needed(rig, obs, _pull(rig, obs) or _fling(rig, obs))
-
-
-def execute(rig: SimRig, action: ExpertAction) -> Outcome | None:
-    """Run an expert action on the rig (done runs nothing)."""
-    p = action.points  # the store's order: [left pick, right pick, left place, right place]
-    if action.action_type is ActionType.fling:
-        return rig.fling(p[0], p[1])
-    if action.action_type is ActionType.drag:
-        return rig.drag(p[0], p[2], p[1], p[3])
-    if action.action_type in (ActionType.fold1, ActionType.fold2, ActionType.pick_and_place):
-        return rig.pick_and_place(p[0], p[2], p[1], p[3])
-    return None
 
 
 def run_expert_episode(rig: SimRig, max_steps: int = 12, smooth_by: int = MAX_UNFOLD_STEPS) -> list[StepRecord]:
