@@ -5,7 +5,7 @@ everything the rig's camera gave, from which that observation and the logged sam
 
 A rig is anything with the methods of ``Rig`` (a structural protocol, the shape of LeRobot's
 ``robots/robot.py``): ``robot_worker.sim.rig.SimRig`` is one, ``robot_worker.replay.ReplayRig``
-another, and ``tests/robot_worker/mock_rig.py`` a third that the episode loop is tested against.
+another, and ``tests/mocks/mock_rig.py`` a third that the episode loop is tested against.
 
 What a lab implements for its own dual-arm rig (a class with these methods, nothing to inherit):
 
@@ -72,11 +72,6 @@ class Action:
         if len(points) != want or not np.all(np.isfinite(points)):
             raise ValueError(f"{self.action_type.value} needs {want} finite world-frame points, got {points.tolist()}")
         object.__setattr__(self, "points", points)
-
-    @property
-    def picks(self) -> np.ndarray:
-        """(2, 3) the left and right grasp points (empty for done)."""
-        return self.points[:2]
 
 
 class RigStopped(Exception):
