@@ -11,7 +11,7 @@ from policy import keys
 from policy.checkpoint import load_checkpoint
 from policy.config import UFONetConfig
 from policy.preprocess import sample_points
-from policy.types import Observation, Prediction, pick_place_fields
+from policy.types import Observation, Prediction, best_safe_pair, pick_place_fields
 from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
 
 
@@ -69,7 +69,7 @@ class Policy:
         unsafe = dist < cfg.min_pair_distance
         np.fill_diagonal(unsafe, True)
         masked = {name: _mask_diagonal(out[name]) for name in (keys.R_C, keys.R_A, keys.R_CA)}
-        best = _best_pair(masked[keys.R_CA], unsafe, dist)
+        best = best_safe_pair(masked[keys.R_CA], unsafe, dist)
         return Prediction(
             action_type=actions[int(np.argmax(probs))].value,
             action_probabilities={a.value: float(p) for a, p in zip(actions, probs)},
@@ -96,13 +96,3 @@ def _mask_diagonal(m: np.ndarray) -> np.ndarray:
     out = ((m + m.T) / 2).astype(np.float32)
     np.fill_diagonal(out, np.nan)
     return out
-
-
-def _best_pair(r_ca: np.ndarray, unsafe: np.ndarray, dist: np.ndarray) -> tuple[int, int]:
-    """Highest-R_CA safe pair (i < j); if none is safe, the widest pair."""
-    upper = np.triu(np.ones_like(unsafe), k=1)
-    score = np.where(upper & ~unsafe, r_ca, -np.inf)
-    if not np.isfinite(score).any():
-        score = np.where(upper, dist, -np.inf)
-    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-    return int(i), int(j)

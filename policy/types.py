@@ -206,6 +206,17 @@ class Prediction:
         return cls(**values, point_nocs=arrays.get(PRED_NOCS), point_index=arrays.get(PRED_INDEX))
 
 
+def best_safe_pair(r_ca: np.ndarray, unsafe: np.ndarray, dist: np.ndarray) -> tuple[int, int]:
+    """``Prediction.best_pair``'s rule: the highest-R_CA safe pair (i < j); if none is safe, the widest.
+    Here, not in ``policy.policy``, so code that builds predictions need not import torch."""
+    upper = np.triu(np.ones_like(unsafe), k=1)
+    score = np.where(upper & ~unsafe, r_ca, -np.inf)
+    if not np.isfinite(score).any():
+        score = np.where(upper, dist, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    return int(i), int(j)
+
+
 def _check_pair_matrix(name: str, m: np.ndarray) -> None:
     """A pair score matrix is symmetric (a pair is unordered) with a NaN diagonal (no self-pairs)."""
     if not np.isnan(np.diag(m)).all():

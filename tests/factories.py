@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from policy.policy import _best_pair
-from policy.types import POINT_ACTIONS, Prediction, pick_place_fields
+from policy.types import POINT_ACTIONS, Prediction, best_safe_pair, pick_place_fields
 from store.accounts import create_user
 from store.blobs import BlobStore
 from store.db import Database
@@ -97,7 +96,7 @@ def prediction(xyz: np.ndarray, rng: np.random.Generator, k: int = 8) -> dict:
     unsafe = (dist < UNSAFE_PAIR_DISTANCE_M) | np.eye(k, dtype=bool)
     for matrix in (r_c, r_a, r_ca):
         np.fill_diagonal(matrix, np.nan)
-    i, j = _best_pair(r_ca, unsafe, dist)  # the policy's own rule, widest-pair fallback included
+    i, j = best_safe_pair(r_ca, unsafe, dist)  # the policy's own rule, widest-pair fallback included
     points = xyz[rng.choice(len(xyz), (len(POINT_ACTIONS), 2, 2))]  # (action, pick/place, arm, xyz)
     return Prediction(
         action_type=ActionType.fling.value,

@@ -12,8 +12,8 @@ from torch import nn
 
 from policy import keys
 from policy.config import TINY
-from policy.policy import Policy, _best_pair
-from policy.types import POINT_ACTIONS, Observation
+from policy.policy import Policy
+from policy.types import POINT_ACTIONS, Observation, best_safe_pair
 from policy.ufonet import PairScorer, UFONet
 
 
@@ -135,9 +135,9 @@ def test_best_pair_is_the_safe_pair_of_highest_r_ca_else_the_widest():
     unsafe = np.eye(4, dtype=bool)
     unsafe[0, 1] = unsafe[1, 0] = True  # the top-scoring pair is too close for two arms
     dist = np.array([[0, 0.1, 0.3, 0.2], [0.1, 0, 0.25, 0.4], [0.3, 0.25, 0, 0.35], [0.2, 0.4, 0.35, 0]])
-    assert _best_pair(r_ca, unsafe, dist) == (1, 3)
-    assert _best_pair(-r_ca, unsafe, dist) == (2, 3)  # now the pair (2, 3) scores highest
-    assert _best_pair(r_ca, np.ones((4, 4), bool), dist) == (1, 3)  # all unsafe: the widest, 0.4 m
+    assert best_safe_pair(r_ca, unsafe, dist) == (1, 3)
+    assert best_safe_pair(-r_ca, unsafe, dist) == (2, 3)  # now the pair (2, 3) scores highest
+    assert best_safe_pair(r_ca, np.ones((4, 4), bool), dist) == (1, 3)  # all unsafe: the widest, 0.4 m
 
 
 def test_diagonal_is_unsafe_even_with_no_minimum_distance(tiny_model, cloud):
