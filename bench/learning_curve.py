@@ -227,10 +227,11 @@ def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
         feedback = points[-1]["feedback"] if points else 0
         if step > 0:
             collect(db, blobs, config, step)
+            wanted = min(config.per_step, config.budget - feedback)
             if arm in ("rollout", "keypoints"):
-                feedback += annotate(root, db, config, arm, min(config.per_step, config.budget - feedback))
+                feedback += annotate(root, db, config, arm, wanted)
             else:
-                feedback += config.per_step  # the budget the feedback arms spent at this step
+                feedback += wanted  # the budget the feedback arms spent at this step
             learn(db, blobs, config, root, feedback=arm != "ablation")
         current = current_checkpoint(db, category)
         if arm == "expert":
