@@ -1,5 +1,6 @@
 from factories import make_samples
 
+from app.dashboard import PLOTS
 from store.accounts import create_token
 from store.enums import EpisodeStatus
 from store.leasing import lease_next_sample, submit_annotation
@@ -7,12 +8,15 @@ from store.rounds import finish_episode
 
 # each plot and what it says while the database holds nothing for it
 EMPTY = {"rounds": b"no finished episodes yet", "checkpoints": b"no finished episodes yet",
-         "annotations": b"no annotations in the last 48 hours", "throughput": b"no annotations in the last 7 days"}
+         "annotations": b"no annotations in the last 48 hours", "throughput": b"no annotations in the last 7 days",
+         "learning-losses": b"no checkpoint trained by the learner yet",
+         "learning-scores": b"no checkpoint trained by the learner yet"}
 
 
 def test_plots_without_data_say_so(client, auth, accounts):
     auth.login("operator")
     page = client.get("/dashboard/").data
+    assert set(EMPTY) == set(PLOTS)  # a new plot is tested here too
     for name, message in EMPTY.items():
         assert f"/dashboard/plots/{name}.svg".encode() in page
         response = client.get(f"/dashboard/plots/{name}.svg")
