@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from learner.datasets import DemonstrationDataset, SplitRule, demo_records
 from learner.evaluation import demo_scores
-from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
+from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider, sim_garments
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes
 from policy.config import get_config
@@ -37,7 +37,7 @@ from store.checkpoints import add_checkpoint, publish_checkpoint
 from store.db import Database
 from store.enums import Backend, CheckpointStatus, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus, Split
 from store.errors import Conflict, InvalidInput
-from store.models import Checkpoint, CollectionRound, Episode, Garment
+from store.models import Checkpoint, CollectionRound, Episode
 from store.rounds import RoundSpec, change_round, start_round
 
 log = logging.getLogger(__name__)
@@ -85,16 +85,6 @@ class PretrainConfig:
         return f"pretrain {self.category.value}"
 
 
-def _training_garments(db: Database, category: GarmentCategory) -> list[int]:
-    with db.session() as session:
-        ids = list(session.scalars(select(Garment.id).where(
-            Garment.category == category, Garment.split == Split.train, Garment.template_params.is_not(None))
-            .order_by(Garment.id)))
-    if not ids:
-        raise InvalidInput(f"no simulated {category.value} training garments: run `foldloop sim garments`")
-    return ids
-
-
 def _pretrain_round(db: Database, config: PretrainConfig) -> CollectionRound | None:
     """The pretrain round still to run (resumed if paused), a new one for the episodes missing,
     or None when enough expert episodes are already collected."""
@@ -112,7 +102,8 @@ def _pretrain_round(db: Database, config: PretrainConfig) -> CollectionRound | N
     missing = config.episodes - done
     if missing <= 0:
         return None
-    return start_round(db, RoundSpec(category=config.category, garment_ids=_training_garments(db, config.category),
+    garment_ids = [garment.id for garment in sim_garments(db, config.category, Split.train)]
+    return start_round(db, RoundSpec(category=config.category, garment_ids=garment_ids,
                                      target_episodes=missing, backend=Backend.sim, policy=RoundPolicy.expert,
                                      name=config.round_name, seed=config.seed + done), actor=ACTOR)
 

@@ -65,15 +65,21 @@ class SimEvalConfig:
         return asdict(self)
 
 
-def held_out_garments(db: Database, category: GarmentCategory) -> list[tuple[str, GarmentTemplate]]:
-    """The simulator's test-split garments of ``category`` (by id): never trained on."""
+def sim_garments(db: Database, category: GarmentCategory, split: Split) -> list[Any]:
+    """(id, name, template_params) of the simulator's garments (those with a template) of
+    ``category`` in ``split``, by id; ``InvalidInput`` when there are none."""
     with db.session() as session:
-        rows = session.execute(select(Garment.name, Garment.template_params).where(
-            Garment.category == category, Garment.split == Split.test, Garment.template_params.is_not(None))
+        rows = session.execute(select(Garment.id, Garment.name, Garment.template_params).where(
+            Garment.category == category, Garment.split == split, Garment.template_params.is_not(None))
             .order_by(Garment.id)).all()
     if not rows:
-        raise InvalidInput(f"no simulated {category.value} test garments to evaluate on: run `foldloop sim garments`")
-    return [(name, GarmentTemplate.from_params(params)) for name, params in rows]
+        raise InvalidInput(f"no simulated {category.value} {split.value} garments: run `foldloop sim garments`")
+    return list(rows)
+
+
+def held_out_garments(db: Database, category: GarmentCategory) -> list[tuple[str, GarmentTemplate]]:
+    """The simulator's test-split garments of ``category`` (by id): never trained on."""
+    return [(name, GarmentTemplate.from_params(params)) for _, name, params in sim_garments(db, category, Split.test)]
 
 
 def evaluate(make_decider: Callable[[Rig], Decider], garments: list[tuple[str, GarmentTemplate]],
