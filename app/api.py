@@ -265,7 +265,6 @@ def sample():
         candidate_words=[nocs_words(nocs) for nocs in (row.prediction or {}).get("candidates_nocs") or []],
         suggested_points=offered,
         withheld_points=withheld,
-        point_counts={action.value: count for action, count in POINT_COUNTS.items()},
         lease_expires_at=lease.expires_at.isoformat(),
     )
 
