@@ -14,9 +14,10 @@ from sqlalchemy import select
 
 from foldloop.cli import main
 from robot_worker.episode import EpisodeConfig
+from robot_worker.rig import ACTION_POINT_COUNTS
 from robot_worker.worker import Refused, Worker, WorkerConfig
 from store.checkpoints import add_checkpoint, publish_checkpoint
-from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
+from store.enums import ActionType, Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
 from store.models import CollectionRound, Episode, Sample, WorkerHeartbeat
 from store.rounds import change_round
 
@@ -91,8 +92,9 @@ def test_an_expert_round_logs_demonstrations_in_the_stores_point_order(db, blobs
         assert sample.prediction is None and sample.checkpoint_version is None
         assert sample.annotations_needed == 0  # demonstrations train directly, nobody annotates them
         points = np.array(sample.action_points).reshape(-1, 3)
-        if len(points) == 4:  # (left pick, right pick, left place, right place): left at smaller x
-            assert points[0, 0] <= points[1, 0]
+        # fling (left, right) or (left pick, right pick, left place, right place): left at smaller x
+        assert len(points) == ACTION_POINT_COUNTS[sample.action_type]
+        assert sample.action_type is ActionType.done or points[0, 0] <= points[1, 0]
     vertex = blobs.get_array(samples[0].blobs["vertex"])
     assert blobs.get_array(samples[0].blobs["sim_state"]).shape[1] == 3 and vertex.dtype == np.int32
 
