@@ -185,8 +185,8 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
                *, train_config: TrainConfig | None = None) -> Outcome | None:
     """Fine-tune the current checkpoint on everything up to the newest annotation, gate the
     candidate against the current one on the same held-out data, and publish or reject it."""
-    fabric = fabric or make_fabric(config.train)
     settings = train_config or config.train
+    fabric = fabric or make_fabric(settings)
     current = current_checkpoint(db, config.category)
     if current is None:
         log.info("no published %s checkpoint yet: run `foldloop pretrain` first", config.category.value)
