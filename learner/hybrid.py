@@ -85,8 +85,8 @@ def _masked_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor])
         m = batch[HAS_POINTS] > 0.5
         losses["action_points"] = action_points_loss(out[keys.ACTION_POINTS][m], batch[keys.POINTS_TARGET][m],
                                                      batch[keys.ACTION][m])
-    if keys.SIM_R_C_TARGET in batch and bool((batch[HAS_REWARD] > 0.5).any()):
-        m = batch[HAS_REWARD] > 0.5
+    m = batch[HAS_REWARD] > 0.5 if keys.SIM_R_C_TARGET in batch else None
+    if m is not None and bool(m.any()):
         losses["reward_c"] = reward_regression_loss(out[keys.SIM_R_C][m], batch[keys.SIM_R_C_TARGET][m])
         losses["reward_a"] = reward_regression_loss(out[keys.SIM_R_A][m], batch[keys.SIM_R_A_TARGET][m])
     return losses
