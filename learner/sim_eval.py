@@ -36,7 +36,7 @@ from store.models import Checkpoint, Garment
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# score name -> how much worse than the parent it may be before a rollback
+# the scores a checkpoint is compared with its parent on (SimEvalConfig.tolerance: how much lower it may be)
 SIM_SCORES = ("coverage_after_unfolding", "iou_after_unfolding", "success_rate")
 
 
