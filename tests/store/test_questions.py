@@ -42,8 +42,14 @@ def test_sixteen_distinct_comparisons_of_safe_top_ranked_pairs(predicted):
 
 
 def test_ranked_pairs_are_sorted_by_r_ca_in_their_better_orientation(predicted):
-    r_ca = predicted["r_ca"]
+    # the policy now logs an exactly symmetric R_CA, where either orientation scores the same;
+    # the store reads predictions as logged, and one logged before that can favour one orientation
+    skew = np.random.default_rng(0).normal(0, 0.5, (8, 8))
+    r_ca = [[None if value is None else value + skew[j, k] for k, value in enumerate(row)]
+            for j, row in enumerate(predicted["r_ca"])]
+    predicted = {**predicted, "r_ca": r_ca}
     ranked = questions.ranked_pairs(predicted)
+    assert any(j > k for j, k in ranked) and any(j < k for j, k in ranked)
     scores = [r_ca[j][k] for j, k in ranked]
     assert scores == sorted(scores, reverse=True)
     assert all(r_ca[j][k] >= r_ca[k][j] for j, k in ranked)
