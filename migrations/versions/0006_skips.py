@@ -8,6 +8,8 @@ Create Date: 2026-12-16 10:50:00
 from alembic import op
 import sqlalchemy as sa
 
+import store.models
+
 
 revision = '0006'
 down_revision = '0005'
@@ -24,7 +26,7 @@ def upgrade() -> None:
         sa.Column('lease_id', sa.Integer(), nullable=True),
         sa.Column('reason', sa.Enum('cant_judge', 'bad_cloud', 'robot_error', name='skipreason', native_enum=False,
                                     create_constraint=True, length=32), nullable=False),
-        sa.Column('created_at', sa.DateTime(), nullable=False),
+        sa.Column('created_at', store.models.UTCDateTime(), nullable=False),
         sa.ForeignKeyConstraint(['lease_id'], ['leases.id']),
         sa.ForeignKeyConstraint(['sample_id'], ['samples.id'], ondelete='CASCADE'),
         sa.ForeignKeyConstraint(['user_id'], ['users.id']),
