@@ -21,8 +21,11 @@ def test_login_refuses_bad_credentials(client, auth, accounts, username, passwor
 
 def test_disabled_user_loses_session(client, auth, accounts, db):
     auth.login("annotator0")
+    assert client.get("/api/whoami").status_code == 200
     set_active(db, "annotator0", False)
-    assert client.get("/", headers={"Accept": "application/json"}).status_code == 302
+    # "/" redirects logged-in and anonymous callers alike: where it sends them tells them apart
+    assert client.get("/").headers["Location"].endswith("/auth/login")
+    assert client.get("/api/whoami", headers={"Accept": "application/json"}).status_code == 401
 
 
 def test_unknown_bearer_token_gets_json_401(client, accounts):
