@@ -68,8 +68,9 @@ def _load_user(user_id: str) -> SessionUser | None:
         return None  # the token wins; Flask-Login then asks the request loader
     with database().session() as session:
         user = session.get(User, int(user_id))
-    # a disabled account loses its open sessions on the next request, a logged-out one all of them
-    if user is None or not user.active or not security.session_is_current(user):
+    # a disabled account loses its open sessions on the next request, a logged-out one all of
+    # them: session_is_current checks both
+    if user is None or not security.session_is_current(user):
         return None
     return SessionUser.of(user)
 
