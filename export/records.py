@@ -2,7 +2,7 @@
 
 The writer builds each record from its rows (``of``), the channel's JSON Schema is the model's
 ``model_json_schema()``, and the reader validates every message with the same model before the
-importer builds rows from it (``columns``), so the three can never disagree on a field.
+importer builds rows from it (``row_values``), so the three can never disagree on a field.
 
 Plain pydantic (no torch at import): the reader, and so ``export.dataset``, stay light.
 """
