@@ -122,7 +122,7 @@ def _steps(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.random.Gen
         reason = stop()
         if reason is not None:
             return _result(EpisodeStatus.aborted, False, after, state.executed, reason)
-        frame, before = rig.observe(), rig.metrics()
+        frame, before = rig.observe(), after  # nothing has moved the garment since it was measured
         if len(frame.points_xyz) < config.min_points:
             return _result(EpisodeStatus.failed, False, before, state.executed, "the garment left the camera's view")
         cloth = np.array(rig.positions, dtype=np.float32) if isinstance(rig, HasClothState) else None
