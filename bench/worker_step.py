@@ -21,7 +21,6 @@ import os
 import statistics
 import tempfile
 import time
-import uuid
 from collections import defaultdict
 from pathlib import Path
 
@@ -30,6 +29,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 import robot_worker.worker as worker_module  # noqa: E402
+from bench.store_throughput import _fresh  # noqa: E402 - a migrated empty SQLite or PostgreSQL database
 from policy import PRESETS, Observation, Policy, UFONet, checkpoint_bytes  # noqa: E402
 from robot_worker.episode import EpisodeConfig  # noqa: E402
 from robot_worker.sim.garment import garment_set  # noqa: E402
@@ -39,11 +39,8 @@ from store.blobs import LocalBlobStore  # noqa: E402
 from store.checkpoints import add_checkpoint, publish_checkpoint  # noqa: E402
 from store.db import Database  # noqa: E402
 from store.enums import Backend, GarmentCategory, Split  # noqa: E402
-from store.migrate import upgrade  # noqa: E402
 from store.models import Garment  # noqa: E402
 from store.rounds import RoundSpec, start_round  # noqa: E402
-
-POSTGRES = os.environ.get("FOLDLOOP_BENCH_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
 
 class Clock:
@@ -78,38 +75,10 @@ class TimedRig:
         return self.rig.positions
 
 
-def _database(kind: str, folder: Path) -> Database:
-    if kind == "sqlite":
-        url = f"sqlite:///{folder / 'bench.db'}"
-    else:
-        from sqlalchemy import create_engine, text
-
-        name = f"foldloop_bench_{uuid.uuid4().hex[:8]}"
-        admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
-        with admin.connect() as connection:
-            connection.execute(text(f'CREATE DATABASE "{name}"'))
-        admin.dispose()
-        url = POSTGRES.rsplit("/", 1)[0] + "/" + name
-    upgrade(url)
-    return Database(url)
-
-
-def _drop(db: Database) -> None:
-    if db.dialect != "postgresql":
-        return
-    from sqlalchemy import create_engine, text
-
-    name = db.url.rsplit("/", 1)[1]
-    db.dispose()
-    admin = create_engine(POSTGRES, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
-
-
 def run(config_name: str, kind: str, episodes: int, steps: int, spacing: float) -> dict[str, float]:
     clock, folder = Clock(), Path(tempfile.mkdtemp(prefix="worker_step_"))
-    db, blobs = _database(kind, folder), LocalBlobStore(folder / "blobs")
+    url, drop = _fresh(kind, folder)
+    db, blobs = Database(url), LocalBlobStore(folder / "blobs")
     template = garment_set("short_sleeve", "train", 1)[0]
     with db.transaction() as session:
         garment = Garment(name="bench", category=GarmentCategory.short_sleeve, split=Split.train, width_m=0.6,
@@ -152,7 +121,8 @@ def run(config_name: str, kind: str, episodes: int, steps: int, spacing: float) 
     split["predict direct"] = statistics.median(direct)
     split["fling direct"] = rig.fling(frame.points_xyz[frame.points_xyz[:, 0].argmin()].astype(float),
                                       frame.points_xyz[frame.points_xyz[:, 0].argmax()].astype(float)).wall_seconds
-    _drop(db)
+    db.dispose()
+    drop()
     return split
 
 
