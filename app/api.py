@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -227,11 +228,13 @@ def suggested_points(sample: Sample, cloud: np.ndarray | None) -> tuple[dict[str
     return offered, withheld
 
 
-def _wanted_arrays() -> list[str]:
-    wanted = [name for name in request.args.get("arrays", "xyz,rgb").split(",") if name]
-    unknown = sorted(set(wanted) - set(WIRE_ARRAYS))
+def wanted_arrays(known: Iterable[str], default: str) -> list[str]:
+    """The arrays the query's ``?arrays=`` names (comma-separated, ``default`` when it is
+    absent), or InvalidInput naming those not in ``known``."""
+    wanted = [name for name in request.args.get("arrays", default).split(",") if name]
+    unknown = sorted(set(wanted) - set(known))
     if unknown:
-        raise InvalidInput(f"unknown array {', '.join(unknown)}; choose from {', '.join(WIRE_ARRAYS)}")
+        raise InvalidInput(f"unknown array {', '.join(unknown)}; choose from {', '.join(known)}")
     return wanted
 
 
@@ -240,7 +243,7 @@ def _wanted_arrays() -> list[str]:
 def sample():
     """The leased sample: its cloud, the executed action, the model's prediction, the
     comparisons to judge (same for every call with this lease) and the suggested points."""
-    wanted = _wanted_arrays()
+    wanted = wanted_arrays(WIRE_ARRAYS, "xyz,rgb")
     lease, row = leased_sample(request.headers.get("X-Lease-Token", ""))
     # the cloud is read for the checks of the offered points even when it is not sent
     checked = ["xyz"] if "xyz" in row.blobs and "xyz" not in wanted else []

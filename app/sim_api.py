@@ -23,10 +23,10 @@ import numpy as np
 from flask import Blueprint, current_app, jsonify, request
 
 from app import store_of
-from app.api import ANNOTATORS, leased_sample
+from app.api import ANNOTATORS, leased_sample, wanted_arrays
 from app.auth import role_required
 from store.enums import Backend
-from store.errors import Conflict, InvalidInput
+from store.errors import Conflict
 from store.models import Sample
 from store.samples import load_arrays
 
@@ -42,14 +42,6 @@ def encode_npy(array: np.ndarray) -> str:
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
     return base64.b64encode(buffer.getvalue()).decode()
-
-
-def _wanted_arrays() -> list[str]:
-    wanted = [name for name in request.args.get("arrays", DEFAULT_ARRAYS).split(",") if name]
-    unknown = sorted(set(wanted) - set(SIM_ARRAYS))
-    if unknown:
-        raise InvalidInput(f"unknown array {', '.join(unknown)}; choose from {', '.join(SIM_ARRAYS)}")
-    return wanted
 
 
 def _simulated(row: Sample) -> dict[str, Any]:
@@ -79,7 +71,7 @@ def _simulated(row: Sample) -> dict[str, Any]:
 def sample():
     """Ground truth of the caller's leased sample: garment template, episode seed and recipe,
     the step's camera and metrics, and the requested arrays."""
-    wanted = _wanted_arrays()
+    wanted = wanted_arrays(SIM_ARRAYS, DEFAULT_ARRAYS)
     _, row = leased_sample(request.headers.get("X-Lease-Token", ""))
     truth = _simulated(row)
     missing = [name for name in wanted if name not in row.blobs]
