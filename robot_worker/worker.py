@@ -153,7 +153,9 @@ class Worker:
         self.make_rig = make_rig or self._rig
         self.checkpoints = CheckpointCache(db, blobs)
         self.stopping = threading.Event()
-        self.state, self.episode_id, self.step, self.version = "starting", None, None, None
+        # (state, episode id, step) as one tuple: the heartbeat thread reads it whole, never half-updated
+        self.status: tuple[str, int | None, int | None] = ("starting", None, None)
+        self.version: int | None = None
         self.refusals: dict[int, str] = {}
         self.results: list[EpisodeResult] = []
 
@@ -196,7 +198,7 @@ class Worker:
         self.stopping.set()
 
     def _set(self, state: str, episode_id: int | None = None, step: int | None = None) -> None:
-        self.state, self.episode_id, self.step = state, episode_id, step
+        self.status = (state, episode_id, step)
 
     def _heartbeats(self) -> None:
         while not self.stopping.wait(self.config.heartbeat_seconds):
@@ -204,10 +206,11 @@ class Worker:
 
     def _beat(self) -> None:
         message = self.checkpoints.problem or "; ".join(self.refusals.values())
+        state, episode_id, step = self.status
         try:
-            heartbeat(self.db, self.config.worker_id, state=self.state, hostname=socket.gethostname(),
-                      pid=os.getpid(), backend=self.config.backend, episode_id=self.episode_id,
-                      checkpoint_version=self.version, step=self.step, message=message)
+            heartbeat(self.db, self.config.worker_id, state=state, hostname=socket.gethostname(),
+                      pid=os.getpid(), backend=self.config.backend, episode_id=episode_id,
+                      checkpoint_version=self.version, step=step, message=message)
         except Exception as error:  # noqa: BLE001 - a missed beat must not kill the worker
             log.warning("heartbeat failed: %s", error)
 
