@@ -107,8 +107,8 @@ def lease():
     """The next sample for this annotator in the configured queue order, gold mixed in. A
     retry with the same idempotency key gets the same lease; an annotator holds at most
     MAX_LIVE_LEASES live leases (their oldest are given back first)."""
-    body = request.get_json(silent=True) or {}
-    view = str(body["view"]) if isinstance(body, dict) and body.get("view") else None
+    body = request.get_json(silent=True) or {}  # no body, or an object: the edge refuses any other JSON
+    view = str(body["view"]) if body.get("view") else None
     if view is not None:
         _viewer().check_owner(view, current_user.id)  # refuse before anything is written
     config = current_app.config
@@ -119,7 +119,7 @@ def lease():
         gold_rate=float(config["GOLD_RATE"]),
         lease_seconds=int(config["LEASE_SECONDS"]),
         max_live=int(config["MAX_LIVE_LEASES"]),
-        idempotency_key=_text(body, "idempotency_key") if isinstance(body, dict) and "idempotency_key" in body else None,
+        idempotency_key=_text(body, "idempotency_key") if "idempotency_key" in body else None,
     )
     if grant is None:
         return jsonify(lease=None, progress=progress(current_user.id))
