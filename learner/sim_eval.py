@@ -25,13 +25,18 @@ from robot_worker.episode import UNFOLDING, EpisodeConfig, Step, run_episode
 from robot_worker.rig import Rig
 from robot_worker.sim.garment import GarmentTemplate
 from robot_worker.sim.rig import SimRig
-from store import audit
 from store.blobs import BlobStore
-from store.checkpoints import current_checkpoint, load_checkpoint_bytes, retire_checkpoint, rollback
+from store.checkpoints import (
+    current_checkpoint,
+    get_checkpoint,
+    load_checkpoint_bytes,
+    record_metrics,
+    replace_checkpoint,
+)
 from store.db import Database
 from store.enums import CheckpointStatus, GarmentCategory, Split
 from store.errors import InvalidInput
-from store.models import Checkpoint, Garment
+from store.models import Garment
 
 log = logging.getLogger(__name__)
 
@@ -121,25 +126,18 @@ def model_decider(policy: Policy, version: int | None) -> Callable[[Rig], Decide
 def evaluate_checkpoint(db: Database, blobs: BlobStore, version: int, config: SimEvalConfig) -> dict[str, Any]:
     """Evaluate checkpoint ``version`` on its category's held-out garments and record the scores
     on the checkpoint (``validation_metrics["sim"]``) with an audit event, in one transaction."""
-    with db.session() as session:
-        category = session.scalar(select(Checkpoint.category).where(Checkpoint.version == version))
+    category = get_checkpoint(db, version).category
     model = load_checkpoint(load_checkpoint_bytes(db, blobs, version)).model
     scores = {**evaluate(model_decider(Policy(model), version), held_out_garments(db, category), config),
               "config": config.to_dict()}
-    with db.transaction() as session:
-        checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version).with_for_update())
-        checkpoint.validation_metrics = {**(checkpoint.validation_metrics or {}), "sim": scores}
-        audit.record(session, ACTOR, "checkpoint.sim_eval", "checkpoint", version,
-                     **{name: scores[name] for name in SIM_SCORES})
+    record_metrics(db, version, "sim", scores, actor=ACTOR, **{name: scores[name] for name in SIM_SCORES})
     log.info("checkpoint v%d in simulation: %s", version, ", ".join(f"{n} {scores[n]:.3f}" for n in SIM_SCORES))
     return scores
 
 
 def _sim_scores(db: Database, blobs: BlobStore, version: int, config: SimEvalConfig) -> dict[str, Any]:
     """The recorded evaluation of ``version`` under this config, evaluating it if there is none."""
-    with db.session() as session:
-        metrics = session.scalar(select(Checkpoint.validation_metrics).where(Checkpoint.version == version)) or {}
-    recorded = metrics.get("sim")
+    recorded = (get_checkpoint(db, version).validation_metrics or {}).get("sim")
     if recorded is not None and recorded.get("config") == config.to_dict():
         return recorded
     return evaluate_checkpoint(db, blobs, version, config)
@@ -162,18 +160,12 @@ def check_current(db: Database, blobs: BlobStore, category: GarmentCategory, con
     parent_version = current.parent_version
     if parent_version is None:
         return None
-    with db.session() as session:
-        status = session.scalar(select(Checkpoint.status).where(Checkpoint.version == parent_version))
-    if status is not CheckpointStatus.published:
+    if get_checkpoint(db, parent_version).status is not CheckpointStatus.published:
         return None  # a retired or rejected parent is no place to go back to
     reasons = worse_by(child, _sim_scores(db, blobs, parent_version, config), config.tolerance)
     if not reasons:
         return None
-    rollback(db, parent_version, actor=ACTOR)
-    retire_checkpoint(db, current.version, actor=ACTOR)
-    with db.transaction() as session:
-        audit.record(session, ACTOR, "checkpoint.sim_rollback", "checkpoint", current.version,
-                     back_to=parent_version, reasons=reasons)
+    replace_checkpoint(db, current.version, parent_version, actor=ACTOR, reasons=reasons)
     log.warning("checkpoint v%d rolled back to v%d: worse in simulation (%s)", current.version, parent_version,
                 "; ".join(reasons))
     return parent_version

@@ -104,32 +104,71 @@ def reject_checkpoint(db: Database, version: int, *, actor: str, reason: str, us
         return checkpoint
 
 
+def _make_current(session: Session, version: int, actor: str, user_id: int | None) -> Checkpoint:
+    checkpoint = _get(session, version)
+    if checkpoint.status is not CheckpointStatus.published:
+        raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}; only published ones can be current")
+    previous = _point_at(session, checkpoint)
+    if previous == version:
+        raise Conflict(f"checkpoint v{version} is already current for {checkpoint.category.value}")
+    audit.record(session, actor, "checkpoint.rollback", "checkpoint", version, user_id=user_id,
+                 category=checkpoint.category.value, replaces=previous)
+    log.info("checkpoint v%d made current again for %s (was v%s)", version, checkpoint.category.value, previous)
+    return checkpoint
+
+
+def _retire(session: Session, version: int, actor: str, user_id: int | None) -> Checkpoint:
+    checkpoint = _get(session, version)
+    if checkpoint.status is not CheckpointStatus.published:
+        raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}, not published")
+    pointer = session.get(CurrentCheckpoint, checkpoint.category)
+    if pointer is not None and pointer.checkpoint_id == checkpoint.id:
+        raise Conflict(f"checkpoint v{version} is current; roll back to another one first")
+    checkpoint.status = CheckpointStatus.retired
+    audit.record(session, actor, "checkpoint.retire", "checkpoint", version, user_id=user_id)
+    return checkpoint
+
+
 def rollback(db: Database, version: int, *, actor: str, user_id: int | None = None) -> Checkpoint:
     """Make an earlier published checkpoint current again (also serves to promote one)."""
     with db.transaction() as session:
-        checkpoint = _get(session, version)
-        if checkpoint.status is not CheckpointStatus.published:
-            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}; only published ones can be current")
-        previous = _point_at(session, checkpoint)
-        if previous == version:
-            raise Conflict(f"checkpoint v{version} is already current for {checkpoint.category.value}")
-        audit.record(session, actor, "checkpoint.rollback", "checkpoint", version, user_id=user_id,
-                     category=checkpoint.category.value, replaces=previous)
-        log.info("checkpoint v%d made current again for %s (was v%s)", version, checkpoint.category.value, previous)
-        return checkpoint
+        return _make_current(session, version, actor, user_id)
 
 
 def retire_checkpoint(db: Database, version: int, *, actor: str, user_id: int | None = None) -> Checkpoint:
     """Take a published checkpoint out of service; the current one cannot be retired."""
     with db.transaction() as session:
+        return _retire(session, version, actor, user_id)
+
+
+def replace_checkpoint(db: Database, worse: int, back_to: int, *, actor: str, **why: Any) -> Checkpoint:
+    """Make ``back_to`` current again and retire ``worse``, with an audit event saying why, in one
+    transaction: a learner killed half-way leaves either both done or neither (done in three, it
+    could leave the worse one published but out of service, with no word of why)."""
+    with db.transaction() as session:
+        checkpoint = _make_current(session, back_to, actor, None)
+        _retire(session, worse, actor, None)
+        audit.record(session, actor, "checkpoint.sim_rollback", "checkpoint", worse, back_to=back_to, **why)
+        return checkpoint
+
+
+def get_checkpoint(db: Database, version: int) -> Checkpoint:
+    """The checkpoint row of ``version`` (read only), or NotFound."""
+    with db.session() as session:
+        checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
+        if checkpoint is None:
+            raise NotFound(f"no checkpoint version {version}")
+        return checkpoint
+
+
+def record_metrics(db: Database, version: int, name: str, scores: dict[str, Any], *, actor: str,
+                   **summary: Any) -> Checkpoint:
+    """Add one named set of scores to a checkpoint's validation metrics (e.g. ``"sim"``, from an
+    evaluation after it was published), with an audit event carrying ``summary``."""
+    with db.transaction() as session:
         checkpoint = _get(session, version)
-        if checkpoint.status is not CheckpointStatus.published:
-            raise Conflict(f"checkpoint v{version} is {checkpoint.status.value}, not published")
-        pointer = session.get(CurrentCheckpoint, checkpoint.category)
-        if pointer is not None and pointer.checkpoint_id == checkpoint.id:
-            raise Conflict(f"checkpoint v{version} is current; roll back to another one first")
-        checkpoint.status = CheckpointStatus.retired
-        audit.record(session, actor, "checkpoint.retire", "checkpoint", version, user_id=user_id)
+        checkpoint.validation_metrics = {**(checkpoint.validation_metrics or {}), name: scores}
+        audit.record(session, actor, f"checkpoint.{name}_eval", "checkpoint", version, **summary)
         return checkpoint
 
 

@@ -9,7 +9,7 @@ from learner.datasets import SplitRule
 from learner.pretrain import PretrainConfig, _pretrain_round, collect, pretrain
 from learner.sim_eval import SimEvalConfig, check_current, worse_by
 from learner.train import TrainConfig
-from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint
+from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint, record_metrics
 from store.enums import CheckpointStatus, RoundPolicy, RoundStatus
 from store.errors import Conflict
 from store.models import AuditEvent, Checkpoint
@@ -38,10 +38,8 @@ def test_stage1_on_a_handful_of_expert_episodes_beats_the_untrained_network(db, 
 
 
 def _record_sim(db, version: int, score: float) -> None:
-    with db.transaction() as session:
-        row = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
-        row.validation_metrics = {"sim": {"coverage_after_unfolding": score, "iou_after_unfolding": score,
-                                          "success_rate": score, "config": SIM.to_dict()}}
+    record_metrics(db, version, "sim", {"coverage_after_unfolding": score, "iou_after_unfolding": score,
+                                        "success_rate": score, "config": SIM.to_dict()}, actor="test")
 
 
 def _child_of(db, blobs, parent: int) -> int:

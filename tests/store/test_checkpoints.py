@@ -10,13 +10,15 @@ from store.checkpoints import (
     current_checkpoint,
     load_checkpoint_bytes,
     publish_checkpoint,
+    record_metrics,
     reject_checkpoint,
+    replace_checkpoint,
     retire_checkpoint,
     rollback,
 )
 from store.enums import CheckpointStatus, GarmentCategory
 from store.errors import Conflict, NotFound
-from store.models import AuditEvent
+from store.models import AuditEvent, Checkpoint
 
 LONG, SHORT = GarmentCategory.long_sleeve, GarmentCategory.short_sleeve
 
@@ -71,3 +73,25 @@ def test_illegal_transitions_are_refused(any_db, blobs):
     assert reject_checkpoint(any_db, 2, actor="l", reason="worse").status is CheckpointStatus.rejected
     with pytest.raises(NotFound):
         publish_checkpoint(any_db, 99, actor="l")
+
+
+def test_replacing_a_worse_checkpoint_is_all_or_nothing(any_db, blobs):
+    for data in (b"weights-1", b"weights-2", b"weights-3"):
+        publish_checkpoint(any_db, _add(any_db, blobs, data).version, actor="learner")
+    with pytest.raises(NotFound, match="version 9"):  # the worse one is unknown: the current stays as it was
+        replace_checkpoint(any_db, 9, 2, actor="learner", reasons=["r"])
+    assert current_checkpoint(any_db, LONG).version == 3
+    replace_checkpoint(any_db, 3, 2, actor="learner", reasons=["coverage 0.2 vs parent 0.8"])
+    assert current_checkpoint(any_db, LONG).version == 2
+    with any_db.session() as session:
+        retired = session.scalar(select(Checkpoint).where(Checkpoint.version == 3))
+        actions = list(session.scalars(select(AuditEvent.action).where(AuditEvent.object_id == "3")))
+    assert retired.status is CheckpointStatus.retired and "checkpoint.sim_rollback" in actions
+
+
+def test_recorded_metrics_join_the_ones_already_there(any_db, blobs):
+    version = _add(any_db, blobs, b"weights-1").version
+    record_metrics(any_db, version, "sim", {"success_rate": 0.5}, actor="learner", success_rate=0.5)
+    with any_db.session() as session:
+        row = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
+    assert row.validation_metrics == {"coverage": 0.8, "sim": {"success_rate": 0.5}}
