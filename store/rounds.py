@@ -257,6 +257,10 @@ def finish_episode(
         episode.checkpoint_version = checkpoint_version
         episode.finished_at = now
         session.flush()
+        # Lock the round (after the episode: the order give_back uses) so that two workers finishing
+        # its last episodes at once run this count one after the other; without it, each counts the
+        # other's episode as still running and the round stays running for ever (write skew).
+        session.get(CollectionRound, episode.round_id, with_for_update=True)
         open_left = session.scalar(
             select(func.count(Episode.id)).where(
                 Episode.round_id == episode.round_id,

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import pytest
+from conftest import make_database
 from factories import make_garment
+
+from sqlalchemy import event
+from sqlalchemy.orm import Session
 
 from store.checkpoints import add_checkpoint, publish_checkpoint
 from store.enums import Backend, EpisodeStatus, GarmentCategory, InitRecipe, RoundPolicy, RoundStatus
@@ -61,6 +68,31 @@ def test_round_is_done_when_its_last_episode_finishes(any_db):
     _finish(any_db, second, "b")
     with any_db.session() as session:
         assert session.get(CollectionRound, collection_round.id).status is RoundStatus.done
+
+
+def test_two_workers_finishing_the_last_episodes_at_once_end_the_round(request, tmp_path):
+    """PostgreSQL runs both finishes side by side (SQLite serialises writers): each has written its
+    own episode before either counts what is left, so neither may count the other's as running."""
+    postgres = make_database("postgresql", tmp_path, request)
+    collection_round = _round(postgres, episodes=2)
+    episodes = [claim_next_episode(postgres, "a"), claim_next_episode(postgres, "b")]
+    both_written = threading.Barrier(2, timeout=20)
+    waited = threading.local()
+
+    def hold_until_both_wrote(session, _context):
+        if not getattr(waited, "done", False):
+            waited.done = True
+            both_written.wait()
+
+    event.listen(Session, "after_flush", hold_until_both_wrote)
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(_finish, [postgres, postgres], episodes, ["a", "b"]))
+    finally:
+        event.remove(Session, "after_flush", hold_until_both_wrote)
+    with postgres.session() as session:
+        assert session.get(CollectionRound, collection_round.id).status is RoundStatus.done
+    postgres.dispose()
 
 
 def test_abort_stops_pending_episodes(any_db):
