@@ -213,8 +213,11 @@ def rounds_group() -> None:
 @click.option("--exploration", type=float, default=0.05, show_default=True)
 @click.option("--backend", type=click.Choice([backend.value for backend in Backend]), default="sim", show_default=True)
 @click.option("--seed", type=int, default=None)
+@click.option("--wait-for-checkpoint", is_flag=True,
+              help="With --checkpoint latest: start even though none is published yet; workers wait for one.")
 def rounds_start(name: str, category: str, garment_names: tuple[str, ...], episodes: int, policy: str,
-                 checkpoint: str, exploration: float, backend: str, seed: int | None) -> None:
+                 checkpoint: str, exploration: float, backend: str, seed: int | None,
+                 wait_for_checkpoint: bool) -> None:
     """Start a collection round; workers claim its episodes. The store checks the round."""
     database = _db()
     garment_category = GarmentCategory(category)
@@ -235,6 +238,7 @@ def rounds_start(name: str, category: str, garment_names: tuple[str, ...], episo
     spec = rounds.RoundSpec(
         name=name, category=garment_category, garment_ids=ids, target_episodes=episodes, backend=Backend(backend),
         policy=RoundPolicy(policy), pinned_checkpoint_version=pinned, exploration_rate=exploration, seed=seed,
+        require_published=not wait_for_checkpoint,
     )
     collection_round = rounds.start_round(database, spec, actor="cli")
     click.echo(f"round {collection_round.id} running: {episodes} episodes of {category} on {len(ids)} garments"

@@ -88,12 +88,13 @@ def test_bootstrap_creates_accounts_once_and_reprints_them(run, tmp_path):
 
 def test_a_round_started_from_the_cli_shows_in_status(run):
     run("garments", "add", "ls-1", "--category", "long_sleeve", "--width", "0.7", "--length", "0.8")
-    result = run("rounds", "start", "--category", "long_sleeve", "--episodes", "4", "--seed", "3")
+    result = run("rounds", "start", "--category", "long_sleeve", "--episodes", "4", "--seed", "3",
+                 "--wait-for-checkpoint")
     assert result.exit_code == 0 and "4 episodes" in result.output
     status = run("status").output
     assert "1 running" in status and "4 pending" in status and "none published yet" in status
     assert "is paused" in run("rounds", "pause", "1").output
-    run("rounds", "start", "--category", "long_sleeve", "--episodes", "1")
+    run("rounds", "start", "--category", "long_sleeve", "--episodes", "1", "--wait-for-checkpoint")
     listed = run("rounds", "list").output.splitlines()
     assert [line.split()[1] for line in listed] == ["2", "1"]  # newest first, as the console lists them
 
@@ -102,6 +103,7 @@ def test_a_round_started_from_the_cli_shows_in_status(run):
     ("args", "message"),
     [
         (["--checkpoint", "99"], "checkpoint v99 is not a published checkpoint"),
+        ([], 'no checkpoint of long_sleeve is published yet, so "latest" has nothing to run'),
         (["--episodes", "0"], "episodes must be between 1 and"),
         (["--policy", "expert", "--backend", "real"], "scripted expert runs only in the simulator"),
     ],
