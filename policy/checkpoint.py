@@ -24,7 +24,10 @@ from store.errors import InvalidInput
 from store.version import __version__
 
 MAGIC = b"FOLDLOOP-UFONET\n"
-FORMAT_VERSION = 1
+# 2: the points head predicts drag and pick-and-place points beside fold1/fold2, R_CA's weight is
+# alignment_weight (it weighted the other head in 1), and the backbone is spconv only. A format-1
+# checkpoint would load into the wrong heads, so it is refused by name instead.
+FORMAT_VERSION = 2
 _LENGTH = struct.Struct(">Q")
 
 

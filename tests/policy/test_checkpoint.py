@@ -1,11 +1,14 @@
 import dataclasses
 import hashlib
+import json
+import struct
 
 import numpy as np
 import pytest
 import torch
 
 from policy.checkpoint import (
+    MAGIC,
     checkpoint_bytes,
     load_checkpoint,
     read_header,
@@ -52,3 +55,10 @@ def test_corrupt_or_foreign_bytes_are_refused(tiny_model):
         load_checkpoint(bytes(data))
     with pytest.raises(InvalidInput, match="bad magic"):
         load_checkpoint(b"PK\x03\x04 a zip file")
+
+
+def test_a_checkpoint_of_an_older_format_is_refused_by_name():
+    """Format 1 had two fold heads only and the R_CA weight on the other head: loading it would mislead."""
+    header = json.dumps({"format": 1, "config": {}}).encode()
+    with pytest.raises(InvalidInput, match="checkpoint format 1; this code reads 2"):
+        load_checkpoint(MAGIC + struct.pack(">Q", len(header)) + header + b"weights")
