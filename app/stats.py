@@ -32,6 +32,7 @@ from sqlalchemy import select
 from store.db import Database
 from store.enums import ComparisonLabel
 from store.models import Annotation, Sample, User
+from store.standing import standing
 
 # the categories of Cohen's kappa; ComparisonLabel.cant_tell is deliberately not one of them
 KAPPA_LABELS: tuple[str, ...] = (
@@ -210,8 +211,7 @@ def flags_for(stats: AnnotatorStats, thresholds: Thresholds) -> list[str]:
 def _current_annotations(db: Database) -> tuple[list[Annotation], dict[int, Annotation], dict[int, User]]:
     """Every annotation no other row supersedes, the gold references by sample, and users."""
     with db.session() as session:
-        superseded = set(session.scalars(select(Annotation.supersedes_id).where(Annotation.supersedes_id.is_not(None))))
-        annotations = [a for a in session.scalars(select(Annotation).order_by(Annotation.id)) if a.id not in superseded]
+        annotations = list(session.scalars(select(Annotation).where(standing()).order_by(Annotation.id)))
         gold = session.execute(
             select(Sample.id, Sample.gold_annotation_id).where(Sample.is_gold.is_(True))
         ).all()

@@ -50,6 +50,7 @@ from export.schemas import (
 )
 from store.errors import InvalidInput
 from store.questions import FlingChoices, check_candidate_indices
+from store.standing import standing_of
 
 _PROTOBUF_CLASSES = {
     cls.DESCRIPTOR.full_name: cls
@@ -97,8 +98,7 @@ class ExportedSample:
     @property
     def current_annotations(self) -> list[AnnotationRecord]:
         """The annotations no later edit supersedes: the answers that count for training."""
-        superseded = {annotation.supersedes_id for annotation in self.annotations}
-        return [annotation for annotation in self.annotations if annotation.annotation_id not in superseded]
+        return standing_of(self.annotations, lambda annotation: annotation.annotation_id)
 
 
 def read_info(path: str | Path) -> ExportInfo:

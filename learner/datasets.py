@@ -33,6 +33,7 @@ from store.blobs import BlobStore
 from store.db import Database
 from store.enums import ActionType, AnnotationAction, Backend, ComparisonLabel, GarmentCategory, RoundPolicy, Split
 from store.models import Annotation, CollectionRound, Episode, Garment, Sample
+from store.standing import standing
 
 Part = Literal["train", "validation"]
 
@@ -158,14 +159,13 @@ def feedback_records(db: Database, category: GarmentCategory, rule: SplitRule,
     sample are all kept; "invalid" answers (an unusable sample) and ``cant_tell`` comparisons are
     left out. Comparisons are as stored: the best-vs-all answer already expanded (one "first
     better" comparison of the annotator's pair against each predicted pair)."""
-    superseded = select(Annotation.supersedes_id).where(Annotation.supersedes_id.is_not(None))
     query = (
         select(Annotation, Sample, Episode.id, Garment.split)
         .join(Sample, Annotation.sample_id == Sample.id)
         .join(Episode, Sample.episode_id == Episode.id)
         .join(CollectionRound, Episode.round_id == CollectionRound.id)
         .join(Garment, Episode.garment_id == Garment.id)
-        .where(CollectionRound.category == category, Annotation.id.not_in(superseded),
+        .where(CollectionRound.category == category, standing(),
                Annotation.action != AnnotationAction.invalid)
         .order_by(Annotation.id)
     )
