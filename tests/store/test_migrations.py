@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
+from factories import make_garment
+from sqlalchemy import select
 
-from store.migrate import current_revision, upgrade
-from store.models import Base
+from store.enums import Backend, GarmentCategory, InitRecipe
+from store.migrate import alembic_config, current_revision, upgrade
+from store.models import Base, Episode
+from store.rounds import RoundSpec, start_round
 
 
 def test_migrated_schema_matches_the_models(any_db):
@@ -19,3 +24,20 @@ def test_upgrade_is_idempotent(any_db):
     before = current_revision(any_db.url)
     upgrade(any_db.url)
     assert current_revision(any_db.url) == before is not None
+
+
+def test_episodes_written_under_the_old_recipe_name_are_renamed(any_db):
+    """A store from before the rename holds ``corner_pick_place``, which the simulator refuses."""
+    garment = make_garment(any_db)
+    spec = RoundSpec(name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id],
+                     target_episodes=40, backend=Backend.sim, seed=1)
+    start_round(any_db, spec, actor="test")
+    command.downgrade(alembic_config(any_db.url), "0006")
+    assert "corner_pick_place" in _recipe_kinds(any_db)
+    upgrade(any_db.url)
+    assert _recipe_kinds(any_db) == {recipe.value for recipe in InitRecipe}
+
+
+def _recipe_kinds(db) -> set[str]:
+    with db.engine.connect() as connection:
+        return {recipe["kind"] for recipe in connection.scalars(select(Episode.init_recipe))}
