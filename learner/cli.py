@@ -60,7 +60,6 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
     from learner.pretrain import pretrain as run_pretrain
     from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
     from policy.config import get_config
-    from policy.policy import Policy
     from policy.ufonet import UFONet
     from store.blobs import open_blob_store
     from store.db import open_database
@@ -84,7 +83,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
         click.echo("held-out garments: " + _sim_line(result.sim))
         if baselines:
             garments = held_out_garments(db, config.category)
-            untrained = evaluate(model_decider(Policy(UFONet(get_config(config_name))), None), garments, sim)
+            untrained = evaluate(model_decider(UFONet(get_config(config_name)), None), garments, sim)
             click.echo("untrained network: " + _sim_line(untrained))
             click.echo("scripted expert:   " + _sim_line(expert_baseline(db, config.category, sim)))
 

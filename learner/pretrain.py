@@ -27,7 +27,6 @@ from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_d
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes
 from policy.config import get_config
-from policy.policy import Policy
 from policy.ufonet import UFONet
 from robot_worker.decide import ExpertDecider
 from robot_worker.episode import EpisodeConfig
@@ -194,7 +193,7 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
     scores, untrained = demo_scores(model, validation), demo_scores(_initial_model(config), validation)
     sim = None
     if config.sim_eval is not None:
-        sim = evaluate(model_decider(Policy(model), None), held_out_garments(db, config.category), config.sim_eval)
+        sim = evaluate(model_decider(model, None), held_out_garments(db, config.category), config.sim_eval)
         sim["config"] = config.sim_eval.to_dict()
     summary = {"stage": 1, "annotation_watermark": 0, "demonstrations": len(demos["train"]),
                "held_out": {"demonstrations": len(demos["validation"])},

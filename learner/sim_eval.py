@@ -5,12 +5,22 @@ The episodes run through the worker's own episode loop (``robot_worker.episode.r
 on the test-split garments, with exploration off and nothing logged to the store, so an
 evaluation never becomes training data. Scores: mean coverage and IoU when unfolding ended
 (after the last unfolding action), and the success rate (unfolded and both folds taken).
+
+An evaluation is a fixed measurement, so it runs in a fresh process of its own, torch on one
+thread. spconv's CPU sparse convolution is not bitwise repeatable within a process: the same
+input through the same network, after other inputs went through it, came out ~1e-6..1e-4
+different (on one thread too; spconv issues 584 and 679), and on several threads torch's own
+kernels add more. A place point micrometres off changes the cloth's chaotic fall, so the same
+checkpoint on the same seeds scored coverage 0.31 in one arm of the learning curve and 0.27 in
+the next. A fresh process runs the same forward passes in the same order every time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
+import multiprocessing
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -18,8 +28,9 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from policy.checkpoint import load_checkpoint
+from policy.checkpoint import checkpoint_bytes, load_checkpoint
 from policy.policy import Policy
+from policy.ufonet import UFONet
 from robot_worker.decide import Decider, ModelDecider
 from robot_worker.episode import UNFOLDING, EpisodeConfig, Step, run_episode
 from robot_worker.rig import Rig
@@ -89,8 +100,24 @@ def held_out_garments(db: Database, category: GarmentCategory) -> list[tuple[str
 
 def evaluate(make_decider: Callable[[Rig], Decider], garments: list[tuple[str, GarmentTemplate]],
              config: SimEvalConfig) -> dict[str, Any]:
-    """Run ``config.episodes`` episodes, garment ``i % len`` with seed ``seed + i``."""
-    coverage, iou, success = [], [], []
+    """Run ``config.episodes`` episodes, garment ``i % len`` with seed ``seed + i``, in a fresh
+    process (``make_decider`` must pickle): the same decider, garments and config give the same
+    figures in every call, whatever the calling process ran before."""
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        scores = pool.apply(_episodes, (make_decider, garments, config))
+    for i, (name, seed, reason) in enumerate(scores.pop("reasons")):
+        log.info("sim evaluation episode %d (%s, seed %d): coverage %.3f, IoU %.3f, %s", i, name, seed,
+                 scores["per_episode"]["coverage"][i], scores["per_episode"]["iou"][i], reason)
+    return scores
+
+
+def _episodes(make_decider: Callable[[Rig], Decider], garments: list[tuple[str, GarmentTemplate]],
+              config: SimEvalConfig) -> dict[str, Any]:
+    """``evaluate``'s episodes, in its process; "reasons" says how each episode ended."""
+    import torch
+
+    torch.set_num_threads(1)
+    coverage, iou, success, reasons = [], [], [], []
     for i in range(config.episodes):
         name, template = garments[i % len(garments)]
         if config.sim_spacing is not None:
@@ -104,12 +131,11 @@ def evaluate(make_decider: Callable[[Rig], Decider], garments: list[tuple[str, G
         coverage.append(float(unfolded.coverage))
         iou.append(float(unfolded.iou))
         success.append(bool(result.success))
-        log.info("sim evaluation episode %d (%s, seed %d): coverage %.3f, IoU %.3f, %s", i, name,
-                 config.seed + i, coverage[-1], iou[-1], result.reason)
+        reasons.append((name, config.seed + i, result.reason))
     return {"coverage_after_unfolding": float(np.mean(coverage)), "iou_after_unfolding": float(np.mean(iou)),
             "success_rate": float(np.mean(success)), "episodes": config.episodes,
             "garments": sorted({name for name, _ in garments[: config.episodes]}), "seed": config.seed,
-            "per_episode": {"coverage": coverage, "iou": iou, "success": success}}
+            "per_episode": {"coverage": coverage, "iou": iou, "success": success}, "reasons": reasons}
 
 
 def _after_unfolding(steps: list[Step]) -> Any:
@@ -118,17 +144,30 @@ def _after_unfolding(steps: list[Step]) -> Any:
     return unfolding[-1].after if unfolding else None
 
 
-def model_decider(policy: Policy, version: int | None) -> Callable[[Rig], Decider]:
-    """UFONet's decisions without exploration (an evaluation takes the best action)."""
-    return lambda _rig: ModelDecider(policy, version, exploration_rate=0.0)
+def model_decider(model: UFONet | bytes, version: int | None) -> Callable[[Rig], Decider]:
+    """UFONet's decisions without exploration (an evaluation takes the best action), from the
+    network or its checkpoint bytes. It travels to ``evaluate``'s process as those bytes (the
+    network itself does not pickle: spconv's modules hold a module)."""
+    data = model if isinstance(model, bytes) else checkpoint_bytes(model)
+    return functools.partial(_model_decider, data, version)
+
+
+def _model_decider(data: bytes, version: int | None, _rig: Rig) -> Decider:
+    return ModelDecider(_policy(data), version, exploration_rate=0.0)
+
+
+@functools.lru_cache(maxsize=1)
+def _policy(data: bytes) -> Policy:
+    """The checkpoint's network, loaded once per evaluation process."""
+    return Policy(load_checkpoint(data).model)
 
 
 def evaluate_checkpoint(db: Database, blobs: BlobStore, version: int, config: SimEvalConfig) -> dict[str, Any]:
     """Evaluate checkpoint ``version`` on its category's held-out garments and record the scores
     on the checkpoint (``validation_metrics["sim"]``) with an audit event, in one transaction."""
     category = get_checkpoint(db, version).category
-    model = load_checkpoint(load_checkpoint_bytes(db, blobs, version)).model
-    scores = {**evaluate(model_decider(Policy(model), version), held_out_garments(db, category), config),
+    data = load_checkpoint_bytes(db, blobs, version)
+    scores = {**evaluate(model_decider(data, version), held_out_garments(db, category), config),
               "config": config.to_dict()}
     record_metrics(db, version, "sim", scores, actor=ACTOR, **{name: scores[name] for name in SIM_SCORES})
     log.info("checkpoint v%d in simulation: %s", version, ", ".join(f"{n} {scores[n]:.3f}" for n in SIM_SCORES))
