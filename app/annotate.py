@@ -5,6 +5,10 @@ questions, heartbeats the lease, submits and skips through the same endpoints sc
 there is one validation path. The 3D view is the viser client in an iframe (``app.viewer``
 explains how it is bound to this page's user); without a viser server in the process the page
 still works, with the model's points as the only way to answer point questions.
+
+    GET /annotate/view/<view>?after=<version> -> the 3D view's state once it differs from
+        ``version`` (the long poll of ``app.viewer.Viewer.wait_state``): how a click in the
+        iframe reaches the page without polling.
 """
 
 from __future__ import annotations
@@ -12,11 +16,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from urllib.parse import urlsplit
 
-from flask import Blueprint, current_app, render_template, request, url_for
+from flask import Blueprint, current_app, jsonify, render_template, request, url_for
 from flask_login import current_user
 
 from app.auth import role_required
 from store.enums import AnnotationAction
+from store.errors import InvalidInput, NotFound
 from store.skips import REASON_WORDS
 from store.payloads import POINT_NAMES
 from store.questions import COMPARISONS, table_targets
@@ -97,6 +102,21 @@ def index():
             "skip": url_for("api.skip"),
             "check": url_for("api.check"),
             "view": url_for("api.view_state", view_id=view_id) if view_id else None,
+            "view_changes": url_for("annotate.view_changes", view_id=view_id) if view_id else None,
         },
     }
     return render_template("annotate/index.html", config=config, viewer_url=viewer_url)
+
+
+@bp.get("/view/<view_id>")
+@role_required("annotator", "admin")
+def view_changes(view_id: str):
+    """The long poll of the page's 3D view: answers when the view's version is no longer
+    ``?after=`` (or after ``app.viewer.LONG_POLL_S`` unchanged)."""
+    viewer = current_app.extensions.get("foldloop.viewer")
+    if viewer is None:
+        raise NotFound("this web process runs no 3D view")
+    after = request.args.get("after", type=int)
+    if after is None:
+        raise InvalidInput("'after' (the version of the 3D view the page has, an integer) is required")
+    return jsonify(viewer.wait_state(view_id, current_user.id, after))

@@ -26,8 +26,26 @@ point nearest the ray (``nearest_point``), or, for a place target (the page says
 are), the point where the ray meets the table plane z = 0 (``View.target_point``). Candidate markers are clickable too (a click on one
 snaps to that candidate), and a click on a marker fires both the marker's and the scene's
 callback, so the second report of the same ray is dropped (``View.click``). The page learns
-about picked points by polling ``GET /api/view/<view>`` (a few hundred bytes) and moves
-focus back to itself, so the keyboard keeps working after a click in the iframe.
+about picked points by a long poll (``Viewer.wait_state``, served by ``app.annotate``): its
+request waits until the view changes, so a click reaches the page as soon as viser reports
+it instead of at the next poll. A waiting request holds one of the web server's threads, so at
+most ``MAX_WAITING`` wait at once; beyond that a request answers at once and the page asks again
+after ``BUSY_RETRY_MS``. The page moves focus back to itself, so the keyboard keeps working
+after a click in the iframe.
+
+The view shows a sample only while its user holds a live lease on it: the long poll checks the
+lease every ``LEASE_CHECK_S`` (``lease_held``), and so does a client that connects, so a lease
+that expired, was submitted or was released empties the scene (``View.end_sample``).
+
+On the wire (viser's websocket) a cloud is 6 bytes a point: float16 positions relative to the
+centre of the cloud's bounding box (``wire_points``: within ``wire_error`` of the stored point,
+a fraction of a millimetre for a garment), and its colours reduced to ``CLOUD_COLOURS``
+(``colour_groups``), each group sent as one cloud of a single colour. A click is resolved
+against the full-precision cloud on the server, so the wire's precision only moves the dot a
+person aims at.
+
+Markers and pairs are drawn lifted towards the camera along the line of sight
+(``lifted``), so they show at the pixel of the point they mark and above any fold of the cloth.
 
 Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<k>``,
 ``/sample/<id>/overlay/...``.
@@ -46,15 +64,23 @@ from urllib.parse import parse_qs, quote, urlsplit
 import numpy as np
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from sqlalchemy import select
 
+from policy.keys import PRED_INDEX, PRED_NOCS
 from store import questions
+from store.enums import LeaseStatus
 from store.errors import Forbidden, InvalidInput, NotFound
+from store.models import Lease, Sample, utcnow
+from store.samples import load_arrays
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     import viser
     from websockets.http11 import Request
+
+    from store.blobs import BlobStore
+    from store.db import Database
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +99,18 @@ COLOURS = {
     "candidate": (245, 245, 245),  # white: the model's candidates
 }
 MARKER_RADIUS_M = 0.016
-MARKER_LIFT_M = 0.012  # markers sit above the cloth so a top view shows them
+# markers move this share of the way from their point to the camera: on the same pixel, above folds
+LIFT_FRACTION = 0.15
+# the long poll: how long a request waits for a change, how many wait at once (each holds one of
+# the web server's threads: ``foldloop web`` runs 8), and when a page turned away asks again
+LONG_POLL_S = 20.0
+MAX_WAITING = 4
+BUSY_RETRY_MS = 1000
+LEASE_CHECK_S = 1.0  # how often a waiting request checks that the view's sample is still leased
+CLOUD_COLOURS = 16  # colours of a cloud on the wire (one single-colour cloud each)
+NOCS_CELL_M = 0.02  # a point the model did not see takes the NOCS its neighbours in this top-view cell got
+UNKNOWN_GREY = (150, 150, 150)  # a point with no predicted NOCS near it
+NO_NOCS = "this sample has no predicted NOCS (no model predicted it, or the model kept none)"
 # pair A's labels above their marker, B's below, so two pairs that share a candidate do not
 # print "A L" over "B L"
 LABEL_OFFSETS = {"A": (0.0, 0.03, 0.02), "B": (0.0, -0.03, 0.02)}
@@ -101,6 +138,8 @@ class Overlay(BaseModel):
     show_candidates: bool = False
     # indices of the points that are place targets: a click for one meets the table plane
     table_targets: list[int] = Field(default_factory=list, max_length=4)
+    # the cloud in its camera colours, or by the model's predicted NOCS (as the paper's figures)
+    colour: Literal["rgb", "nocs"] = "rgb"
 
     @field_validator("labels")
     @classmethod
@@ -132,6 +171,64 @@ def nearest_point(xyz: np.ndarray, origin: np.ndarray, direction: np.ndarray) ->
     return int(np.flatnonzero(near)[np.argmin(along[near])])
 
 
+def wire_points(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What viser sends of a cloud's positions: the centre of its bounding box (3,) and the
+    points relative to it as float16 (N, 3), so the rounding depends on the cloud's size, not
+    on where it lies on the table. xyz (N, 3) in the world frame."""
+    centre = (xyz.min(axis=0) + xyz.max(axis=0)) / 2
+    return centre.astype(np.float64), (xyz - centre).astype(np.float16)
+
+
+def wire_error(xyz: np.ndarray) -> float:
+    """Metres a point of ``wire_points`` lies at most from the stored point, per axis: float16
+    keeps 11 significant bits, so half a unit of the last place is 2^-11 of the largest offset."""
+    centre, _ = wire_points(xyz)
+    return float(np.abs(xyz - centre).max()) * 2.0**-11
+
+
+def colour_groups(rgb: np.ndarray, groups: int = CLOUD_COLOURS, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud's colours reduced to at most ``groups`` (k-means from colours spread over the
+    brightness range): the palette (G, 3) uint8 and each point's entry in it (N,). rgb (N, 3) uint8."""
+    colours = rgb.astype(np.float32)  # (N, 3)
+    order = np.argsort(colours.sum(axis=1))
+    palette = colours[order[np.linspace(0, len(order) - 1, min(groups, len(order))).astype(int)]]  # (G, 3)
+    for _ in range(iterations):
+        labels = np.argmin(((colours[:, None, :] - palette[None]) ** 2).sum(axis=-1), axis=1)  # (N,)
+        counts = np.bincount(labels, minlength=len(palette))  # (G,)
+        sums = np.stack([np.bincount(labels, colours[:, c], minlength=len(palette)) for c in range(3)], axis=1)
+        palette = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], palette)
+    return np.clip(palette.round(), 0, 255).astype(np.uint8), labels
+
+
+def spread_nocs(xyz: np.ndarray, index: np.ndarray, point_nocs: np.ndarray) -> np.ndarray:
+    """The predicted NOCS of every cloud point (N, 3): the points the model saw (rows ``index``
+    (M,) of xyz (N, 3), NOCS ``point_nocs`` (M, 3)) their own, every other point the mean of
+    the seen points in its NOCS_CELL_M top-view cell; NaN where that cell has none."""
+    cells = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / NOCS_CELL_M).astype(np.int64)  # (N, 2)
+    keys = cells[:, 0] * (cells[:, 1].max() + 1) + cells[:, 1]  # (N,)
+    seen = keys[index]  # (M,)
+    counts = np.bincount(seen, minlength=keys.max() + 1)
+    sums = np.stack([np.bincount(seen, point_nocs[:, c], minlength=keys.max() + 1) for c in range(3)], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nocs = (sums / counts[:, None])[keys]  # (N, 3), NaN in empty cells
+    nocs[index] = point_nocs
+    return nocs.astype(np.float32)
+
+
+def nocs_colours(nocs: np.ndarray) -> np.ndarray:
+    """NOCS (N, 3) in [0, 1] as colours (N, 3) uint8, x -> red, y -> green, z -> blue; grey where NaN."""
+    known = np.isfinite(nocs).all(axis=1)
+    colours = np.tile(np.array(UNKNOWN_GREY, np.uint8), (len(nocs), 1))
+    colours[known] = (np.clip(nocs[known], 0, 1) * 255).round().astype(np.uint8)
+    return colours
+
+
+def lifted(points: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """Points (..., 3) moved LIFT_FRACTION of the way to the camera at ``eye`` (3,): the same
+    pixel in the camera's view, but in front of the cloth around them."""
+    return points + LIFT_FRACTION * (np.asarray(eye) - points)
+
+
 @dataclass
 class View:
     """One annotation page's 3D view; all fields are guarded by ``lock``."""
@@ -143,14 +240,42 @@ class View:
     sample_id: int | None = None
     xyz: np.ndarray | None = None  # (N, 3) float32 world frame
     rgb: np.ndarray | None = None  # (N, 3) uint8
+    nocs: np.ndarray | None = None  # (N, 3) float32 predicted NOCS of each point (NaN: unknown), if any
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # (K, 3)
     overlay: Overlay = field(default_factory=Overlay)
     points: list[Point] = field(default_factory=list)
     version: int = 0
     last_click: tuple[tuple[float, ...], float, bool] | None = None  # (ray, time, snapped)
-    nodes: dict[str, Any] = field(default_factory=dict)  # "sample", "overlay" frames
+    eye: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # (3,) camera, as last seen
+    nodes: dict[str, Any] = field(default_factory=dict)  # "sample", "overlay" frames, "notice" label
     candidate_nodes: list[Any] = field(default_factory=list)
     lock: threading.RLock = field(default_factory=threading.RLock)
+    changed: threading.Condition = field(init=False)  # notified at every new version (the long poll)
+
+    def __post_init__(self) -> None:
+        self.changed = threading.Condition(self.lock)
+
+    def bump(self) -> None:
+        """A new version of what the page sees; wakes the page's waiting request."""
+        with self.changed:  # view.lock, re-entered where the caller holds it
+            self.version += 1
+            self.changed.notify_all()
+
+    def end_sample(self, why: str) -> None:
+        """Stop showing the sample (its lease ended): the scene is emptied and says why."""
+        if self.client is not None:
+            for name in ("sample", "notice"):
+                if name in self.nodes:
+                    self.nodes.pop(name).remove()
+            self.nodes.pop("overlay", None)  # removed with their parent
+            self.nodes.pop("cloud", None)
+            self.nodes["notice"] = self.client.scene.add_label("/notice", why, position=(0.0, 0.0, 0.0))
+            self.client.flush()
+        self.candidate_nodes = []
+        self.sample_id = self.xyz = self.rgb = self.nocs = None
+        self.candidates = np.zeros((0, 3), np.float32)
+        self.points, self.overlay, self.last_click = [], Overlay(), None
+        self.bump()
 
     def click(self, ray: tuple[float, ...], point: Point, *, snapped: bool) -> bool:
         """Add a picked point; False when the click is a duplicate or no point is wanted.
@@ -171,7 +296,7 @@ class View:
         else:
             return False
         self.last_click = (ray, now, snapped)
-        self.version += 1
+        self.bump()
         return True
 
     def target_point(self, index: int, origin: np.ndarray, direction: np.ndarray) -> Point | None:
@@ -194,6 +319,7 @@ class View:
         a bad click next to its point as it is made instead of at submit."""
         problems = (questions.point_problems(self.points, self.xyz, self.overlay.table_targets)
                     if self.points and self.xyz is not None else [])
+        nocs = self.overlay.colour == "nocs" and self.nocs is not None
         return {
             "view": self.id,
             "version": self.version,
@@ -201,6 +327,8 @@ class View:
             "sample_id": self.sample_id,
             "points": [list(point) for point in self.points],
             "problems": problems,
+            "colour": "nocs" if nocs else "rgb",
+            "colour_note": NO_NOCS if self.overlay.colour == "nocs" and not nocs and self.sample_id is not None else None,
         }
 
 
@@ -222,14 +350,23 @@ class Viewer:
     """The views of one web process and the viser server that draws them."""
 
     def __init__(self, server: viser.ViserServer, secret_key: str, *, bind_seconds: int = BIND_SECONDS,
-                 session_user: Callable[[str], int | None] | None = None) -> None:
+                 session_user: Callable[[str], int | None] | None = None,
+                 lease_held: Callable[[int, int], bool] | None = None,
+                 nocs_of: Callable[[int, np.ndarray], np.ndarray | None] | None = None,
+                 max_waiting: int = MAX_WAITING) -> None:
         """``session_user`` maps a handshake's Cookie header to the user of its current login
-        session (``app.security.cookie_session_user``); None skips that check."""
+        session (``app.security.cookie_session_user``); None skips that check. ``lease_held(user
+        id, sample id)`` says whether that user holds a live lease on that sample; None skips
+        that check. ``nocs_of(sample id, xyz)`` gives the predicted NOCS of each point (N, 3)
+        or None (``nocs_loader``). At most ``max_waiting`` long polls wait at once."""
         handshake_request(server, -1)  # fail now, not at the first client, on a viser that hides it
         self.server = server
         self._serializer = URLSafeTimedSerializer(secret_key, salt=BIND_SALT)
         self._bind_seconds = bind_seconds
         self._session_user = session_user
+        self._lease_held = lease_held
+        self._nocs_of = nocs_of
+        self._waiting = threading.BoundedSemaphore(max_waiting)
         self._views: dict[str, View] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connected)
@@ -302,9 +439,10 @@ class Viewer:
         with view.lock:
             view.client, view.nodes, view.candidate_nodes = client, {}, []
             client.scene.on_click()(lambda event: self._scene_click(view, event))
+            self._check_lease(view)
             self._draw_sample(view)
             self._draw_overlay(view)
-            view.version += 1
+            view.bump()
         log.info("viser client %d bound to view %s (user %d)", client.client_id, view.id, view.user_id)
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
@@ -314,7 +452,7 @@ class Viewer:
             with view.lock:
                 view.client = None
                 view.nodes, view.candidate_nodes = {}, []
-                view.version += 1
+                view.bump()
 
     # --- what the page asks for ---------------------------------------------------------
 
@@ -341,6 +479,7 @@ class Viewer:
                     view.client.scene.add_label("/closed", "logged out", position=(0.0, 0.0, 0.0))
                 view.client, view.nodes, view.candidate_nodes = None, {}, []
                 view.xyz = view.rgb = view.sample_id = None
+                view.bump()  # a page waiting on this view hears of it now
         return len(mine)
 
     def check_owner(self, view_id: str, user_id: int) -> None:
@@ -359,22 +498,29 @@ class Viewer:
             raise ValueError(f"xyz, rgb must be (N, 3) and candidates (K, 3): {xyz.shape}, {rgb.shape}, {candidates.shape}")
         view = self._own(view_id, user_id)
         with view.lock:
-            if "sample" in view.nodes:
-                view.nodes.pop("sample").remove()
-            view.nodes.pop("overlay", None)  # removed with its parent
+            for name in ("sample", "notice"):
+                if name in view.nodes:
+                    view.nodes.pop(name).remove()
+            view.nodes.pop("overlay", None)  # removed with their parent
+            view.nodes.pop("cloud", None)
             view.sample_id, view.xyz, view.rgb, view.candidates = sample_id, xyz, rgb, candidates
+            view.nocs = self._nocs_of(sample_id, xyz) if self._nocs_of is not None else None
             view.points, view.overlay, view.last_click = [], Overlay(), None
-            view.version += 1
+            view.bump()
             self._draw_sample(view)
 
     def set_overlay(self, view_id: str, user_id: int, overlay: Overlay) -> dict[str, Any]:
         """Take the page's points (undo, accepting the model's points) and what to draw."""
         view = self._own(view_id, user_id)
         with view.lock:
+            recolour = overlay.colour != view.overlay.colour
             view.overlay = overlay
             if [list(p) for p in view.points] != [list(p) for p in overlay.points]:
                 view.points = list(overlay.points)
-                view.version += 1
+                view.bump()
+            if recolour and view.client is not None and "sample" in view.nodes:
+                with view.client.atomic():
+                    self._draw_cloud(view)
             self._draw_overlay(view)
             return view.state()
 
@@ -383,10 +529,37 @@ class Viewer:
         with view.lock:
             return view.state()
 
+    def wait_state(self, view_id: str, user_id: int, after: int, *, timeout: float = LONG_POLL_S) -> dict[str, Any]:
+        """The long poll: the view's state once its version is no longer ``after`` (a click,
+        a connection, a new or ended sample), or after ``timeout`` seconds unchanged. While it
+        waits it checks every LEASE_CHECK_S that the sample is still leased. When MAX_WAITING
+        requests already wait it answers at once, with ``retry_ms`` for the page's next try."""
+        view = self._own(view_id, user_id)
+        if not self._waiting.acquire(blocking=False):
+            with view.lock:
+                return {**view.state(), "retry_ms": BUSY_RETRY_MS}
+        try:
+            deadline = time.monotonic() + timeout
+            with view.lock:
+                while view.version == after and (left := deadline - time.monotonic()) > 0:
+                    view.changed.wait(min(left, LEASE_CHECK_S))
+                    self._check_lease(view)
+                return view.state()
+        finally:
+            self._waiting.release()
+
+    def _check_lease(self, view: View) -> None:
+        """End the view's sample when its user no longer holds a live lease on it (caller holds view.lock)."""
+        if view.sample_id is not None and self._lease_held is not None \
+                and not self._lease_held(view.user_id, view.sample_id):
+            log.info("3D view %s: the lease on sample %d ended", view.id, view.sample_id)
+            view.end_sample("the lease on this sample ended")
+
     # --- clicks -------------------------------------------------------------------------
 
     def _scene_click(self, view: View, event: Any) -> None:
         with view.lock:
+            view.eye = np.asarray(event.ray_origin, np.float64)  # where the person looks from now
             if view.xyz is None or view.overlay.capacity == 0:
                 return
             point = view.target_point(len(view.points), np.asarray(event.ray_origin), np.asarray(event.ray_direction))
@@ -412,31 +585,45 @@ class Viewer:
         if client is None or view.xyz is None:
             return
         root = f"/sample/{view.sample_id}"
+        centre = view.xyz.mean(axis=0)
+        extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
+        # straight down from high enough that the garment fills most of viser's 75° view
+        view.eye = np.array([centre[0], centre[1] - 0.02, 0.1 + 0.6 * extent], np.float64)
         with client.atomic():
             view.nodes["sample"] = client.scene.add_frame(root, show_axes=False)
-            client.scene.add_point_cloud(f"{root}/cloud", points=view.xyz, colors=view.rgb,
-                                         point_size=0.005, point_shape="circle", precision="float16")
+            self._draw_cloud(view)
             view.candidate_nodes = []
-            for k, candidate in enumerate(view.candidates):
+            for k, candidate in enumerate(lifted(view.candidates.astype(np.float64), view.eye)):
                 marker = client.scene.add_icosphere(f"{root}/candidates/{k}", radius=MARKER_RADIUS_M * 0.6,
-                                                    color=COLOURS["candidate"], visible=False,
-                                                    position=tuple(candidate + (0, 0, MARKER_LIFT_M)))
+                                                    color=COLOURS["candidate"], visible=False, position=tuple(candidate))
                 marker.on_click(lambda event, k=k: self._candidate_click(view, k, event))
                 view.candidate_nodes.append(marker)
-            centre = view.xyz.mean(axis=0)
-            extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
             client.camera.up_direction = (0.0, 0.0, 1.0)
-            # straight down from high enough that the garment fills most of viser's 75° view
-            client.camera.position = (float(centre[0]), float(centre[1]) - 0.02, 0.1 + 0.6 * extent)
+            client.camera.position = tuple(view.eye)
             client.camera.look_at = (float(centre[0]), float(centre[1]), 0.0)
         client.flush()
+
+    def _draw_cloud(self, view: View) -> None:
+        """The cloud as CLOUD_COLOURS single-colour clouds (``wire_points``, ``colour_groups``),
+        in the colours the overlay asks for; replaces the one drawn before."""
+        client, root = view.client, f"/sample/{view.sample_id}/cloud"
+        if "cloud" in view.nodes:
+            view.nodes.pop("cloud").remove()
+        offset, points = wire_points(view.xyz)
+        view.nodes["cloud"] = client.scene.add_frame(root, show_axes=False, position=tuple(offset))
+        nocs = view.overlay.colour == "nocs" and view.nocs is not None
+        palette, groups = colour_groups(nocs_colours(view.nocs) if nocs else view.rgb)
+        for g, colour in enumerate(palette):
+            members = points[groups == g]
+            if len(members):
+                client.scene.add_point_cloud(f"{root}/{g}", points=members, colors=tuple(int(c) for c in colour),
+                                             point_size=0.005, point_shape="circle", precision="float16")
 
     def _draw_overlay(self, view: View) -> None:
         client = view.client
         if client is None or view.sample_id is None:
             return
         root = f"/sample/{view.sample_id}/overlay"
-        lift = np.array([0.0, 0.0, MARKER_LIFT_M])
         scene = client.scene
         with client.atomic():
             if "overlay" in view.nodes:
@@ -445,10 +632,10 @@ class Viewer:
             for i, point in enumerate(view.points):
                 label = view.overlay.labels[i] if i < len(view.overlay.labels) else ""
                 scene.add_icosphere(f"{root}/point{i}", radius=MARKER_RADIUS_M, color=COLOURS["pick"],
-                                    position=tuple(np.asarray(point) + lift))
+                                    position=tuple(lifted(np.asarray(point, np.float64), view.eye)))
                 scene.add_label(f"{root}/point{i}/label", f"{i + 1} {label}".strip(), position=(0.0, 0.0, 0.02))
             for pair in view.overlay.pairs:
-                ends = np.asarray(pair.xyz) + lift  # (2, 3)
+                ends = lifted(np.asarray(pair.xyz, np.float64), view.eye)  # (2, 3)
                 colour = COLOURS[pair.name]
                 scene.add_line_segments(f"{root}/pair{pair.name}", ends[None], colour,
                                         thickness=8.0, thickness_units="screen")
@@ -462,6 +649,33 @@ class Viewer:
         client.flush()
 
 
+def lease_holder(db: Database) -> Callable[[int, int], bool]:
+    """``Viewer``'s ``lease_held`` for a store: whether a user holds a live, unexpired lease on a sample."""
+
+    def held(user_id: int, sample_id: int) -> bool:
+        with db.session() as session:
+            return session.scalar(select(Lease.id).where(
+                Lease.user_id == user_id, Lease.sample_id == sample_id, Lease.status == LeaseStatus.live,
+                Lease.expires_at > utcnow()).limit(1)) is not None
+
+    return held
+
+
+def nocs_loader(db: Database, blobs: BlobStore) -> Callable[[int, np.ndarray], np.ndarray | None]:
+    """``Viewer``'s ``nocs_of`` for a store: the predicted NOCS the worker kept with a sample
+    (``policy.keys.PREDICTION_ARRAYS``) spread over its whole cloud, or None when it kept none."""
+
+    def nocs_of(sample_id: int, xyz: np.ndarray) -> np.ndarray | None:
+        with db.session() as session:
+            row = session.get(Sample, sample_id)
+        if row is None or not {PRED_NOCS, PRED_INDEX} <= set(row.blobs):
+            return None
+        arrays = load_arrays(blobs, row, [PRED_NOCS, PRED_INDEX])
+        return spread_nocs(xyz, arrays[PRED_INDEX].astype(np.int64), arrays[PRED_NOCS])
+
+    return nocs_of
+
+
 def start_viewer(app: Any, host: str, port: int) -> Viewer:
     """Start the viser server beside the web app and register it as the app's 3D view."""
     import viser
@@ -469,7 +683,9 @@ def start_viewer(app: Any, host: str, port: int) -> Viewer:
     server = viser.ViserServer(host=host, port=port, label="FoldLoop", verbose=False)
     from app.security import cookie_session_user
 
-    viewer = Viewer(server, app.config["SECRET_KEY"], session_user=cookie_session_user(app))
+    db, blobs = app.extensions["foldloop.store"]
+    viewer = Viewer(server, app.config["SECRET_KEY"], session_user=cookie_session_user(app),
+                    lease_held=lease_holder(db), nocs_of=nocs_loader(db, blobs))
     app.extensions["foldloop.viewer"] = viewer
     log.info("3D view (viser) on %s:%d", host, viewer.port)
     return viewer

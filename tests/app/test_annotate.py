@@ -2,6 +2,7 @@
 
 import json
 import re
+import threading
 import time
 
 import numpy as np
@@ -10,11 +11,15 @@ from factories import PASSWORD, make_samples
 
 from app import create_app
 from app.annotate import ACTION_KEYS, nocs_words
-from app.viewer import Overlay, View, Viewer, handshake_request, nearest_point
+from app.viewer import (BUSY_RETRY_MS, Overlay, View, Viewer, colour_groups, handshake_request, lease_holder,
+                        nearest_point, nocs_colours, nocs_loader, spread_nocs, wire_error, wire_points)
+from policy.keys import PRED_INDEX, PRED_NOCS
 from store.enums import AnnotationAction
 from store.models import Sample
 from store.errors import Forbidden
+from store.leasing import lease_next_sample, release_lease, submit_annotation
 from store.payloads import POINT_COUNTS
+from store.samples import SampleFields, load_arrays, log_sample
 
 
 @pytest.fixture(scope="module")
@@ -273,3 +278,225 @@ def test_the_sample_names_each_candidate_in_words(client, auth, accounts, db, ap
     _, sample = _lease_and_fetch(client)
     assert sample["candidate_words"] == [nocs_words(nocs) for nocs in row.prediction["candidates_nocs"]]
     assert len(sample["candidate_words"]) == 8
+
+
+# --- the 3D view on the wire: a cloud, a click pushed to the page, a lease that ends -------------
+
+
+@pytest.fixture
+def fresh_viser():
+    """A viser server of the test's own, so no other test's Viewer answers its clients."""
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+class BoundClient:
+    """A viser client as the page's iframe is: bound to a view by its token; counts what it receives."""
+
+    def __init__(self, viewer: Viewer, token: str) -> None:
+        import msgspec
+        import viser
+        from viser._messages import ViewerCameraMessage
+        from websockets.sync.client import connect
+
+        self.websocket = connect(f"ws://127.0.0.1:{viewer.port}/?bind={token}",
+                                 subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        # viser counts a client as connected at its first camera message, as the browser sends it
+        camera = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 1.0), fov=1.3, near=0.01,
+                                     far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
+                                     up_direction=(0.0, 0.0, 1.0))
+        self.websocket.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+
+    def received(self, quiet_s: float = 1.0) -> list[bytes]:
+        """Every frame until none came for ``quiet_s`` seconds."""
+        frames = []
+        while True:
+            try:
+                frames.append(self.websocket.recv(timeout=quiet_s))
+            except TimeoutError:
+                return frames
+
+    def close(self) -> None:
+        self.websocket.close()
+
+
+def _size(frames: list[bytes]) -> int:
+    return sum(len(frame) for frame in frames)
+
+
+def _messages(frames: list[bytes]) -> bytes:
+    """The msgpack part of viser's frames, decompressed (viser 1.1.1's wire format: the
+    sizes of the msgpack part, then it zstd-compressed, then the raw arrays)."""
+    import zstandard
+
+    return b"".join(zstandard.ZstdDecompressor().decompress(frame[16:16 + int.from_bytes(frame[8:16], "little")],
+                                                            max_output_size=int.from_bytes(frame[:8], "little"))
+                    for frame in frames)
+
+
+def _until(condition, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def _shirt(points: int, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    from factories import tshirt_cloud
+
+    xyz, rgb = tshirt_cloud(np.random.default_rng(0), points)
+    return xyz + np.float32([shift, 0.0, 0.0]), rgb
+
+
+def test_a_cloud_of_20k_points_is_under_150_kb_on_the_wire(fresh_viser):
+    viewer = Viewer(fresh_viser, "secret")
+    view_id, token = viewer.open_view(user_id=1)
+    client = BoundClient(viewer, token)
+    try:
+        _until(lambda: viewer.state(view_id, 1)["connected"])
+        client.received(quiet_s=0.5)  # the empty scene of a new client
+        xyz, rgb = _shirt(20_000)
+        viewer.show(view_id, 1, 7, xyz, rgb, np.zeros((8, 3), np.float32))
+        sent = _size(client.received())
+    finally:
+        client.close()
+    assert 6 * 20_000 < sent < 150_000, sent  # 6 bytes a point: float16 positions, colours by group
+
+
+def test_a_point_on_the_wire_lies_within_its_stated_error_and_a_click_on_it_maps_back():
+    """wire_points keeps every point within wire_error (a fraction of a millimetre for a
+    garment), wherever on the table the garment lies; a click ray through a dot as the browser
+    draws it picks a stored point within a dot's size (5 mm) of that line of sight."""
+    xyz, _ = _shirt(20_000, shift=3.0)  # 3 m off the origin: world-frame float16 would be 1 mm off
+    centre, wire = wire_points(xyz)
+    drawn = wire.astype(np.float64) + centre  # (N, 3) what the browser draws
+    assert wire.dtype == np.float16
+    assert np.abs(drawn - xyz).max() <= wire_error(xyz) < 0.0005
+    eye = np.array([3.0, -0.02, 0.5])
+    for aimed in drawn[:: 997]:
+        direction = aimed - eye
+        picked = xyz[nearest_point(xyz, eye, direction)].astype(np.float64)
+        offset = picked - eye
+        across = np.linalg.norm(offset - (offset @ direction) / (direction @ direction) * direction)
+        assert across < 0.005
+
+
+def test_a_clouds_colours_are_reduced_to_groups_close_to_them():
+    _, rgb = _shirt(20_000)
+    palette, groups = colour_groups(rgb)
+    assert len(palette) <= 16 and groups.shape == (20_000,)
+    error = np.abs(palette[groups].astype(int) - rgb.astype(int)).max(axis=1)
+    assert np.median(error) <= 8  # of 255: the shading a person sees is kept
+
+
+def test_a_click_reaches_the_waiting_page_at_once(fresh_viser, monkeypatch):
+    """The long poll answers when the click lands, not at its next check of the lease."""
+    import app.viewer as viewer_module
+
+    monkeypatch.setattr(viewer_module, "LEASE_CHECK_S", 60.0)
+    viewer = Viewer(fresh_viser, "secret")
+    view_id, _ = viewer.open_view(user_id=1)
+    xyz, rgb = _shirt(2000)
+    viewer.show(view_id, 1, 7, xyz, rgb, np.zeros((0, 3), np.float32))
+    viewer.set_overlay(view_id, 1, Overlay(capacity=2))
+    view = viewer._own(view_id, 1)
+    before = viewer.state(view_id, 1)["version"]
+    answers = []
+    waiter = threading.Thread(target=lambda: answers.append(viewer.wait_state(view_id, 1, before, timeout=30)))
+    start = time.monotonic()
+    waiter.start()
+    time.sleep(0.2)  # let it wait (were the click first, it would answer at once all the same)
+    with view.lock:
+        view.click((0.0, 0.0, 1.0, 0.0, 0.0, -1.0), tuple(map(float, xyz[0])), snapped=False)
+    waiter.join(timeout=30)
+    assert answers and answers[0]["points"] == [list(map(float, xyz[0]))]
+    assert time.monotonic() - start < 10  # not the 30 s timeout
+
+
+def test_at_most_max_waiting_requests_wait_and_the_others_are_told_when_to_ask_again(fresh_viser):
+    viewer = Viewer(fresh_viser, "secret", max_waiting=1)
+    view_id, _ = viewer.open_view(user_id=1)
+    version = viewer.state(view_id, 1)["version"]
+    first = threading.Thread(target=lambda: viewer.wait_state(view_id, 1, version, timeout=30))
+    first.start()
+    turned_away = []
+    _until(lambda: turned_away.append(viewer.wait_state(view_id, 1, version, timeout=0.05)) or
+           "retry_ms" in turned_away[-1])
+    assert turned_away[-1]["retry_ms"] == BUSY_RETRY_MS
+    view = viewer._own(view_id, 1)
+    with view.lock:
+        view.bump()  # the first waiter answers
+    first.join(timeout=30)
+    assert not first.is_alive()
+
+
+@pytest.mark.parametrize("ending", ["released", "submitted", "expired"])
+def test_the_view_stops_showing_a_sample_when_its_lease_ends(db, app_blobs, accounts, fresh_viser, ending):
+    make_samples(db, app_blobs, 1, points=2000)
+    viewer = Viewer(fresh_viser, "secret", lease_held=lease_holder(db))
+    user = accounts.annotators[0].id
+    grant = lease_next_sample(db, user, lease_seconds=2 if ending == "expired" else 600)
+    view_id, token = viewer.open_view(user_id=user)
+    client = BoundClient(viewer, token)
+    try:
+        _until(lambda: viewer.state(view_id, user)["connected"])
+        xyz, rgb = _shirt(20_000)
+        viewer.show(view_id, user, grant.sample_id, xyz, rgb, np.zeros((0, 3), np.float32))
+        version = viewer.state(view_id, user)["version"]
+        assert viewer.wait_state(view_id, user, version - 1)["sample_id"] == grant.sample_id  # still leased
+        client.received(quiet_s=0.5)
+        if ending == "released":
+            release_lease(db, grant.token, user)
+        elif ending == "submitted":
+            submit_annotation(db, app_blobs, grant.token, user, {"action": "done"}, "key-1")
+        state = viewer.wait_state(view_id, user, version, timeout=30)
+        assert state["sample_id"] is None and state["points"] == []
+        assert b"the lease on this sample ended" in _messages(client.received(quiet_s=0.5))
+    finally:
+        client.close()
+    # a client that connects now (the iframe reloaded) gets no cloud
+    late = BoundClient(viewer, token)
+    try:
+        assert _size(late.received()) < 20_000  # the 20k-point cloud alone is 120 kB
+    finally:
+        late.close()
+
+
+def test_every_point_takes_the_predicted_nocs_of_the_points_the_model_saw_near_it():
+    xyz = np.array([[0.0, 0.0, 0.0], [0.005, 0.005, 0.0], [0.5, 0.5, 0.0], [0.011, 0.0, 0.0]], np.float32)
+    nocs = spread_nocs(xyz, np.array([0, 3]), np.array([[0.2, 0.4, 0.6], [0.4, 0.6, 0.8]], np.float32))
+    assert nocs[0] == pytest.approx([0.2, 0.4, 0.6]) and nocs[3] == pytest.approx([0.4, 0.6, 0.8])  # seen: their own
+    assert nocs[1] == pytest.approx([0.3, 0.5, 0.7])  # unseen, in their 2 cm cell: its mean
+    assert np.isnan(nocs[2]).all()  # nothing seen near it: grey on screen
+    assert nocs_colours(nocs).tolist() == [[51, 102, 153], [76, 128, 179], [150, 150, 150], [102, 153, 204]]
+
+
+def test_the_cloud_is_coloured_by_predicted_nocs_on_request_or_the_view_says_why_not(db, app_blobs, fresh_viser):
+    """With a sample the worker logged with its predicted NOCS (as robot_worker.decide does),
+    asking for NOCS colours redraws the cloud in them; a sample without says so."""
+    [plain] = make_samples(db, app_blobs, 1, points=2000)
+    xyz = load_arrays(app_blobs, plain, ["xyz"])["xyz"]
+    index = np.arange(0, len(xyz), 5, dtype=np.int32)
+    predicted = np.clip(xyz[index] + 0.5, 0, 1).astype(np.float32)  # (M, 3) some NOCS of the seen points
+    arrays = {name: load_arrays(app_blobs, plain, [name])[name] for name in plain.blobs}
+    fields = SampleFields(camera=plain.camera, prediction=plain.prediction, action_type=plain.action_type,
+                          action_points=plain.action_points)
+    kept = log_sample(db, app_blobs, plain.episode_id, 1, {**arrays, PRED_NOCS: predicted, PRED_INDEX: index}, fields)
+    viewer = Viewer(fresh_viser, "secret", nocs_of=nocs_loader(db, app_blobs))
+    view_id, token = viewer.open_view(user_id=1)
+    client = BoundClient(viewer, token)
+    try:
+        _until(lambda: viewer.state(view_id, 1)["connected"])
+        for row, colour, note in ((kept, "nocs", None), (plain, "rgb", "no predicted NOCS")):
+            viewer.show(view_id, 1, row.id, xyz, load_arrays(app_blobs, row, ["rgb"])["rgb"], np.zeros((0, 3)))
+            client.received(quiet_s=0.5)
+            state = viewer.set_overlay(view_id, 1, Overlay(colour="nocs"))
+            assert state["colour"] == colour and (note or "") in (state["colour_note"] or "")
+            redrawn = _size(client.received(quiet_s=0.5))
+            assert redrawn > 6 * len(xyz)  # the cloud again, in the colours asked for
+        assert viewer.set_overlay(view_id, 1, Overlay())["colour_note"] is None
+    finally:
+        client.close()

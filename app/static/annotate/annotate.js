@@ -1,6 +1,7 @@
 // The annotation page: a keyboard-driven walk through one sample at a time.
 // Every call goes through the JSON API (app/api.py); the 3D view is the viser iframe, whose
-// picked points this page polls from /api/view/<view> (app/viewer.py explains the binding).
+// picked points reach this page by a long poll of /annotate/view/<view> (app/viewer.py explains
+// the binding and the long poll).
 "use strict";
 
 (function () {
@@ -19,12 +20,13 @@
   let s = null; // the sample being answered, see fresh()
   let busy = false;
   let viewVersion = -1;
+  let colourBy = "rgb"; // the cloud's colours: the camera's, or the model's predicted NOCS (key c)
   let heartbeat = null;
 
   function fresh(lease, sample) {
     return {
       lease, sample, step: "action", action: null, reason: "", points: [], problems: [], answers: [], skipFrom: null,
-      refusal: null, bestUnasked: null,
+      refusal: null, bestUnasked: null, pairsShown: "both",
       bestVsAll: null, key: crypto.randomUUID(), started: performance.now(),
     };
   }
@@ -33,7 +35,8 @@
     const response = await fetch(url, {
       credentials: "same-origin",
       ...options,
-      headers: { "Content-Type": "application/json", "X-CSRFToken": csrf, ...(options.headers || {}) },
+      headers: { "Content-Type": "application/json", Accept: "application/json", "X-CSRFToken": csrf,
+                 ...(options.headers || {}) },
     });
     const body = await response.json().catch(() => ({ error: `HTTP ${response.status}` }));
     if (!response.ok) throw new Error(body.error || `HTTP ${response.status}`);
@@ -87,7 +90,7 @@
   }
 
   function overlay() {
-    const empty = { points: [], labels: [], capacity: 0, pairs: [], show_candidates: false };
+    const empty = { points: [], labels: [], capacity: 0, pairs: [], show_candidates: false, colour: colourBy };
     if (!s) return empty;
     if (s.step === "points") {
       return { ...empty, points: s.points, labels: POINT_LABELS[s.action] || [], capacity: needed(),
@@ -95,7 +98,8 @@
     }
     if (s.step.startsWith("compare")) {
       const { A, B } = shownPairs(Number(s.step.slice(7)));
-      return { ...empty, pairs: [{ name: "A", xyz: A.xyz }, { name: "B", xyz: B.xyz }] };
+      const pairs = [{ name: "A", xyz: A.xyz }, { name: "B", xyz: B.xyz }];
+      return { ...empty, pairs: pairs.filter((p) => s.pairsShown === "both" || p.name === s.pairsShown) };
     }
     if (s.step === "best") {
       return { ...empty, pairs: [{ name: "A", xyz: s.points }], show_candidates: true };
@@ -116,27 +120,41 @@
   // connected null: no sample leased, so the view has nothing to show
   function showViewState(state) {
     $("view-status").textContent = state.connected === null ? "3D view: no sample to show"
-      : (state.connected ? "3D view: connected" : "3D view: connecting…");
+      : (!state.connected ? "3D view: connecting…"
+        : (state.sample_id === null ? "3D view: connected, no sample (its lease ended)" : "3D view: connected"));
     $("view-status").dataset.connected = state.connected ? "yes" : "no";
+    $("view-colour").textContent = state.colour_note ? `c: ${state.colour_note}`
+      : (state.colour === "nocs" ? "coloured by the model's predicted NOCS (c: camera colours)" : "");
+    $("view-colour").classList.toggle("problem", Boolean(state.colour_note));
     $("view-status").dataset.sample = state.sample_id ?? "";
   }
 
-  async function pollView() {
-    if (cfg.view && s && !busy) {
-      try {
-        const state = await api(cfg.urls.view);
-        showViewState(state);
-        if (state.version !== viewVersion && state.sample_id === s.sample.sample_id && s.step === "points") {
-          viewVersion = state.version;
+  const sleep = (ms) => new Promise((done) => setTimeout(done, ms));
+
+  // The 3D view's changes, pushed: each request waits on the server until the view is no longer
+  // at viewVersion (a click, a connection, a new or an ended sample), so a click shows here as
+  // soon as viser reports it. A server with every waiting slot taken answers at once with retry_ms.
+  async function watchView() {
+    for (;;) {
+      let state;
+      try { state = await api(`${cfg.urls.view_changes}?after=${viewVersion}`); } catch (error) {
+        await sleep(1000); // the server restarting, or the page's session gone: ask again later
+        continue;
+      }
+      if (busy) { await sleep(50); continue; } // a request of the page is in flight: apply after it
+      showViewState(s ? state : { connected: null });
+      if (state.version > viewVersion) {
+        viewVersion = state.version;
+        if (s && state.sample_id === s.sample.sample_id && s.step === "points") {
           const grew = state.points.length > s.points.length;
           s.points = state.points;
           s.problems = state.problems || [];
           root.focus(); // take the keyboard back from the iframe after a click
           if (grew && s.points.length === needed() && !s.problems.some(Boolean)) pointsDone(); else render();
         }
-      } catch (error) { /* transient: the next poll retries */ }
+      }
+      if (state.retry_ms) await sleep(state.retry_ms);
     }
-    setTimeout(pollView, s && s.step === "points" ? 200 : 1000);
   }
 
   // the points are complete: ask the server whether it would take them (and whether
@@ -226,9 +244,11 @@
       const i = Number(step.slice(7));
       const { A, B } = shownPairs(i);
       title = `3 · Which fling pair is better? (${i + 1}/${total})`;
-      body = `<p class="pair"><span class="swatch A"></span>A: ${pairText(A)}</p>` +
-        `<p class="pair"><span class="swatch B"></span>B: ${pairText(B)}</p><ul class='keys'>` +
-        li("1", "A is better") + li("2", "B is better") + li("3", "equal") + li("4", "can't tell") + "</ul>";
+      const hidden = (name) => (s.pairsShown === "both" || s.pairsShown === name ? "" : " hidden-pair");
+      body = `<p class="pair${hidden("A")}"><span class="swatch A"></span>A: ${pairText(A)}</p>` +
+        `<p class="pair${hidden("B")}"><span class="swatch B"></span>B: ${pairText(B)}</p><ul class='keys'>` +
+        li("1", "A is better") + li("2", "B is better") + li("3", "equal") + li("4", "can't tell") +
+        li("v", `flip the view: ${{ both: "both pairs", A: "only A", B: "only B" }[s.pairsShown]} shown`) + "</ul>";
       stepText = `comparison ${i + 1}/${total}`;
     } else if (step === "best") {
       title = "4 · Is your pair better than every predicted pair?";
@@ -342,6 +362,7 @@
     if (step === "skip" && SKIP_REASONS[key]) skip(SKIP_REASONS[key]);
     else if (key === "s" && step !== "skip") { s.skipFrom = step; go("skip"); }
     else if (key === "Backspace" || key === "Escape") back();
+    else if (key === "c" && cfg.view) { colourBy = colourBy === "rgb" ? "nocs" : "rgb"; syncView(); }
     else if (step === "action" && ACTIONS[key]) {
       s.action = ACTIONS[key];
       s.points = [];
@@ -359,6 +380,11 @@
         syncView();
       } else back();
     } else if (step.startsWith("compare") && ["1", "2", "3", "4"].includes(key)) answer(Number(step.slice(7)), key);
+    else if (step.startsWith("compare") && key === "v") {
+      s.pairsShown = { both: "A", A: "B", B: "both" }[s.pairsShown]; // both -> A only -> B only -> both
+      render();
+      syncView();
+    }
     else if (step === "best" && (key === "y" || key === "n")) { s.bestVsAll = key === "y"; forward(); }
     else if (step === "review" && key === "Enter") submit();
     else handled = false;
@@ -389,5 +415,5 @@
   });
 
   next();
-  pollView();
+  if (cfg.view) watchView();
 })();
