@@ -2,7 +2,7 @@
 
 A person judges a sample by looking at it; the simulated annotator (``learner.sim_annotator``)
 judges it by rebuilding the simulator at the moment of the step: the garment's template
-parameters, the cloth's vertex positions when the camera saw it (``sim_state``), and the
+parameters (and the grid step the worker ran it with, when it overrode the garment's), the cloth's vertex positions when the camera saw it (``sim_state``), and the
 ground-truth NOCS and mesh vertex of every observed point. This route hands those over for the
 caller's *leased* sample only, so the simulated annotator takes the same path through the queue
 as a person, and it is refused for samples that are not from the simulator.
@@ -62,7 +62,8 @@ def _simulated(row: Sample) -> dict[str, Any]:
             "category": episode.garment.category.value,
             "template_params": episode.garment.template_params,
         },
-        "episode": {"id": episode.id, "seed": episode.seed, "init_recipe": episode.init_recipe},
+        "episode": {"id": episode.id, "seed": episode.seed, "init_recipe": episode.init_recipe,
+                    "sim_spacing": episode.sim_spacing},
     }
 
 

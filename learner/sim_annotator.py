@@ -27,6 +27,7 @@ oracle (with ``keypoints``, on every ``audit_every``-th sample it also runs the 
 from __future__ import annotations
 
 import base64
+import dataclasses
 import http.client
 import io
 import json
@@ -177,13 +178,15 @@ def rebuild(truth: dict[str, Any]) -> SimSample:
     # a simulated camera is fixed by its image size, focal length and height above the table
     camera = Camera(width=int(fields["width"]), height_px=int(fields["height"]), focal=float(intrinsics[0, 0]),
                     height=float(extrinsics[2, 3]))
-    rig = SimRig(GarmentTemplate.from_params(truth["garment"]["template_params"]), int(truth["episode"]["seed"]),
-                 camera=camera)
+    template = GarmentTemplate.from_params(truth["garment"]["template_params"])
+    if truth["episode"].get("sim_spacing") is not None:  # the worker ran it with --sim-spacing
+        template = dataclasses.replace(template, spacing=float(truth["episode"]["sim_spacing"]))
+    rig = SimRig(template, int(truth["episode"]["seed"]), camera=camera)
     state = arrays["sim_state"]
     if state.shape != rig.positions.shape:
         raise Unanswerable(f"sample {truth['sample_id']}: its cloth state has {len(state)} vertices but garment "
-                           f"{truth['garment']['name']}'s template builds {len(rig.positions)} (a worker that "
-                           f"overrides the cloth's grid step does not record it)")
+                           f"{truth['garment']['name']}'s template builds {len(rig.positions)} at grid step "
+                           f"{template.spacing} m")
     rig.cloth.set_state(state)
     frame = Frame(rgb=arrays["image"], depth=arrays["depth"], mask=arrays["mask"], points_xyz=arrays["xyz"],
                   points_rgb=arrays["rgb"], points_nocs=arrays["nocs"], points_vertex=arrays["vertex"],

@@ -234,7 +234,8 @@ class Worker:
                     raise
                 continue
             self.refusals.pop(collection_round.id, None)
-            episode = claim_next_episode(self.db, self.config.worker_id, collection_round.id)
+            spacing = self.config.sim_spacing if self.config.backend is Backend.sim else None
+            episode = claim_next_episode(self.db, self.config.worker_id, collection_round.id, sim_spacing=spacing)
             if episode is not None:
                 return self._claimed(episode, make_decider, collection_round.policy)
         return None

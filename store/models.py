@@ -209,6 +209,9 @@ class Episode(Base):
     # how the initial state is made, e.g. {"kind": "random_lift", "height": 0.7}
     init_recipe: Mapped[dict[str, Any]] = mapped_column(default=dict)
     seed: Mapped[int]
+    # the cloth grid step (m) the simulator ran with when the worker overrode it (--sim-spacing),
+    # recorded at the claim: rebuilding the garment for a sample needs the same mesh; None: its own
+    sim_spacing: Mapped[Optional[float]]
     status: Mapped[EpisodeStatus] = mapped_column(_enum(EpisodeStatus), default=EpisodeStatus.pending)
     success: Mapped[Optional[bool]]
     final_coverage: Mapped[Optional[float]]

@@ -199,9 +199,11 @@ def change_round(db: Database, round_id: int, verb: str, *, actor: str, user_id:
         return collection_round
 
 
-def claim_next_episode(db: Database, worker_id: str, round_id: int | None = None) -> Episode | None:
+def claim_next_episode(db: Database, worker_id: str, round_id: int | None = None, *,
+                       sim_spacing: float | None = None) -> Episode | None:
     """Give this worker the next pending episode of a running round (the given one, or the
-    oldest running round), or None when there is nothing to do."""
+    oldest running round), or None when there is nothing to do. ``sim_spacing``: the cloth grid
+    step the worker's simulator overrides the garment's with, recorded on the episode."""
     now = utcnow()
     with db.transaction() as session:
         candidate = (
@@ -217,7 +219,7 @@ def claim_next_episode(db: Database, worker_id: str, round_id: int | None = None
         claimed = session.execute(
             update(Episode)
             .where(Episode.id == candidate.scalar_subquery(), Episode.status == EpisodeStatus.pending)
-            .values(status=EpisodeStatus.running, worker_id=worker_id, claimed_at=now)
+            .values(status=EpisodeStatus.running, worker_id=worker_id, claimed_at=now, sim_spacing=sim_spacing)
             .returning(Episode.id)
         ).scalar_one_or_none()
         if claimed is None:

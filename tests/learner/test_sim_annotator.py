@@ -3,6 +3,7 @@ samples logged from real SimRig frames as the worker logs them (TEAM.md contract
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import threading
 from collections.abc import Iterator
@@ -115,17 +116,19 @@ def flinging_state(template: object, first_seed: int) -> tuple[int, SimRig, obje
     raise AssertionError(f"no random-lift state from seed {first_seed} on is unfolded by a fling")
 
 
-def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED) -> Logged:
+def log_sim_sample(db: Database, blobs: LocalBlobStore, seed: int = SEED, spacing: float | None = None) -> Logged:
     """A round on a simulator garment and one step logged from a real SimRig frame as a worker
-    logs it; the episode records the rig's seed and recipe."""
-    template = garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0]
+    logs it; the episode records the rig's seed and recipe, and ``spacing`` when the worker's
+    simulator overrides the garment's grid step (``--sim-spacing``)."""
+    stored = garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0]
+    template = stored if spacing is None else dataclasses.replace(stored, spacing=spacing)
     with db.transaction() as session:
         garment = Garment(name=f"sim-ls-{seed}", category=GarmentCategory.long_sleeve, split=Split.train,
-                          width_m=0.7, length_m=0.8, template_params=template.params)
+                          width_m=0.7, length_m=0.8, template_params=stored.params)
         session.add(garment)
     start_round(db, RoundSpec(category=garment.category, garment_ids=[garment.id], target_episodes=1,
                               backend=Backend.sim, seed=seed), actor="test")
-    claimed = claim_next_episode(db, "sim-test")
+    claimed = claim_next_episode(db, "sim-test", sim_spacing=spacing)
     assert claimed is not None
     rig_seed, rig, frame = flinging_state(template, seed)
     with db.transaction() as session:
@@ -208,6 +211,16 @@ def test_keypoints_labels_follow_the_width_proxy(served: Served) -> None:
     beaten = [proxy(annotation.action_points) - proxy(candidates[list(pair)]) >= 0.03
               for pair in ranked_pairs(logged.sample.prediction)]
     assert annotation.best_vs_all is all(beaten)
+
+
+def test_a_sample_logged_with_a_worker_grid_step_is_answered(served: Served) -> None:
+    spacing = 0.05  # not the garment's own ~2 cm: the mesh, and so the logged cloth state, is another size
+    assert garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0].spacing != spacing
+    logged = log_sim_sample(served.db, served.blobs, spacing=spacing)
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="keypoints",
+                                           stop_when_empty=True, seed=0)).run()
+    assert (summary.annotated, summary.skipped) == (1, 0)
+    assert _annotation(served.db, logged.sample.id).action.value == "fling"
 
 
 def test_a_person_errs_and_hesitates_at_the_configured_rates() -> None:
