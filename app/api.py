@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
-from sqlalchemy import func, select
 from sqlalchemy.orm import joinedload
 
 from app import database, store_of
@@ -38,9 +37,10 @@ from store import leasing, questions, skips
 from policy.types import POINT_ACTIONS, Prediction
 from store.enums import ActionType, AnnotationAction
 from store.errors import InvalidInput, NotFound
-from store.leasing import annotation_by_key, backlog, lease_next_sample, release_lease, renew_lease, submit_annotation
-from store.models import Annotation, Episode, Lease, Sample, utcnow
-from store.payloads import POINT_COUNTS, POINT_NAMES, parse_annotation
+from store.leasing import (annotation_by_key, annotator_progress, lease_next_sample, release_lease, renew_lease,
+                           submit_annotation)
+from store.models import Episode, Lease, Sample, utcnow
+from store.payloads import POINT_COUNTS, parse_annotation
 from store.samples import load_arrays
 
 bp = Blueprint("api", __name__, url_prefix="/api")
@@ -72,21 +72,23 @@ def leased_sample(token: str) -> tuple[Lease, Sample]:
     """The caller's live lease for ``token`` and its sample, episode, round and garment loaded
     (the one "load it or refuse" of the views that show a leased sample); LeaseError when not theirs."""
     lease = live_lease(token, current_user.id)
+    return lease, _sample_of(lease)
+
+
+def _sample_of(lease: Lease) -> Sample:
+    """The lease's sample with its episode, round and garment loaded."""
     with database().session() as session:
         row = session.get(Sample, lease.sample_id, options=[joinedload(Sample.episode).joinedload(Episode.round)])
     assert row is not None  # the lease's foreign key guarantees it
-    return lease, row
+    return row
 
 
 def progress(user_id: int) -> dict[str, int]:
     """What the page shows beside the questions: answers today, and the backlog's samples this
     annotator has not answered yet."""
     midnight = dt.datetime.combine(utcnow().date(), dt.time(), tzinfo=dt.timezone.utc)
-    with database().session() as session:
-        done_today = session.scalar(
-            select(func.count(Annotation.id)).where(Annotation.user_id == user_id, Annotation.created_at >= midnight)
-        )
-    return {"done_today": int(done_today or 0), "queue": backlog(database(), user_id=user_id).samples_waiting}
+    done_today, queue = annotator_progress(database(), user_id, since=midnight)
+    return {"done_today": done_today, "queue": queue}
 
 
 @bp.get("/whoami")
@@ -157,12 +159,8 @@ def skip():
     operators, and the sample goes to the back of this annotator's queue; without one (the
     page closed) the sample is only given back."""
     body = _body()
-    token = _text(body, "token")
     reason = skips.parse_reason(body["reason"]) if "reason" in body else None
-    lease = live_lease(token, current_user.id)
-    sample_id = release_lease(database(), token, current_user.id)
-    if reason is not None:
-        skips.record_skip(database(), sample_id, current_user.id, reason, lease_id=lease.id)
+    sample_id = release_lease(database(), _text(body, "token"), current_user.id, reason=reason)
     return jsonify(sample_id=sample_id, reason=None if reason is None else reason.value)
 
 
@@ -198,16 +196,10 @@ def _model_points(sample: Sample) -> dict[str, list[list[float]]]:
 
 def refusal(sample: Sample, action: str, points: list[list[float]], cloud: np.ndarray | None) -> str | None:
     """Why a submit of ``points`` for ``action`` would be refused (the first point off the
-    garment by its name), or None when the store's checks accept it."""
+    garment by its name), or None when the store's checks accept it: the store's own check,
+    run once."""
     try:
-        answer = parse_annotation({"action": action, "action_points": points})
-        if cloud is not None:
-            names = POINT_NAMES[answer.action]
-            targets = questions.table_targets(answer.action)
-            for name, problem in zip(names, questions.point_problems(answer.action_points, cloud, targets)):
-                if problem is not None:
-                    return f"{name} is {problem}"
-        questions.checked_answer(answer, sample.prediction, cloud)
+        questions.checked_answer(parse_annotation({"action": action, "action_points": points}), sample.prediction, cloud)
     except InvalidInput as error:
         return str(error)
     return None
@@ -319,9 +311,10 @@ def _show_in_view(view_id: str, token: str) -> None:
     """Put the lease's sample in the caller's 3D view (only theirs: the view checks its owner)."""
     viewer = _viewer()
     viewer.check_owner(view_id, current_user.id)
-    lease, row = leased_sample(token)
+    lease = live_lease(token, current_user.id)
     if viewer.sample_of(view_id) == lease.sample_id:
-        return
+        return  # every judgement after the first: the lease is checked, the sample is not read again
+    row = _sample_of(lease)
     arrays = load_arrays(store_of(current_app)[1], row, ["xyz", "rgb"])
     prediction = prediction_of(row)
     candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz

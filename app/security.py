@@ -128,9 +128,9 @@ def cookie_session_user(app: Flask) -> Callable[[str], int | None]:
 def end_sessions(db: Database, user_id: int) -> None:
     """Logout: every session cookie this user holds, anywhere, stops working, their leases
     go back to the queue and their 3D views close."""
-    with db.transaction() as transaction:
+    with db.transaction() as transaction:  # one: never sessions ended with leases still held, nor the reverse
         transaction.execute(update(User).where(User.id == user_id).values(session_version=User.session_version + 1))
-    release_all_leases(db, user_id)
+        release_all_leases(transaction, user_id)
     viewer = current_app.extensions.get("foldloop.viewer")
     if viewer is not None:
         viewer.close_views(user_id)

@@ -21,7 +21,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
-from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy import ColumnElement, and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -29,7 +29,7 @@ from store import questions, skips
 from store.accounts import hash_token
 from store.blobs import BlobStore
 from store.db import Database
-from store.enums import LeaseStatus
+from store.enums import LeaseStatus, SkipReason
 from store.errors import Conflict, InvalidInput, LeaseError, NotFound
 from store.models import Annotation, Lease, Sample, User, utcnow
 from store.payloads import AnnotationPayload, parse_annotation
@@ -62,18 +62,13 @@ def _order_by(order: QueueOrder) -> tuple:
     raise ValueError(f"unknown queue order {order!r}; choose one of {', '.join(QUEUE_ORDERS)}")
 
 
-def _take_one(session: Session, user_id: int, *, gold: bool, order: QueueOrder, now: dt.datetime) -> int | None:
-    """Reserve room on the first eligible sample; return its id or None when there is none.
-    Samples this annotator skipped lately come only after all others (``store.skips``)."""
-    return (_take(session, user_id, gold=gold, order=order, skipped=False, now=now)
-            or _take(session, user_id, gold=gold, order=order, skipped=True, now=now))
-
-
-def _take(session: Session, user_id: int, *, gold: bool, order: QueueOrder, skipped: bool,
-          now: dt.datetime) -> int | None:
-    # the first pass keeps the plain filter so the database walks the queue's partial index
+def _candidate(user_id: int, *, gold: bool, order: QueueOrder, skipped: bool, now: dt.datetime):
+    """The first eligible sample of one pass, locked (SKIP LOCKED), as a scalar subquery.
+    Samples this annotator skipped lately are a pass of their own (``store.skips``), the one
+    they skipped longest ago first; the other pass keeps the plain filter so the database walks
+    the queue's partial index."""
     ordering = (skips.skipped_longest_ago(user_id, now), *_order_by(order)) if skipped else _order_by(order)
-    candidate = (
+    return (
         select(Sample.id)
         .where(
             Sample.is_gold.is_(gold),
@@ -90,9 +85,19 @@ def _take(session: Session, user_id: int, *, gold: bool, order: QueueOrder, skip
         .with_for_update(skip_locked=True)
         .scalar_subquery()
     )
+
+
+def _take(session: Session, user_id: int, *, gold_first: bool, order: QueueOrder, now: dt.datetime) -> int | None:
+    """Reserve room on the first eligible sample; its id, or None when there is none. One
+    statement whatever the queue holds: the passes (gold first when ``gold_first``, then the
+    samples not skipped lately, then the skipped ones) are COALESCE's arguments, which both
+    databases evaluate only until one gives a sample, so an empty queue is one round trip."""
+    kinds = (True, False) if gold_first else (False,)
+    passes = [_candidate(user_id, gold=gold, order=order, skipped=skipped, now=now)
+              for gold in kinds for skipped in (False, True)]
     statement = (
         update(Sample)
-        .where(Sample.id == candidate, or_(Sample.is_gold, Sample.has_room))
+        .where(Sample.id == func.coalesce(*passes), or_(Sample.is_gold, Sample.has_room))
         .values(leases_live=Sample.leases_live + 1)
         .returning(Sample.id)
     )
@@ -111,16 +116,32 @@ class Backlog:
     gold_samples: int
 
 
-def backlog(db: Database, *, user_id: int | None = None) -> Backlog:
-    """The annotation backlog as the CLI, the operator console and the annotation page show
-    it; for one annotator (``user_id``) only the waiting samples they have not answered."""
+def _waiting(user_id: int | None) -> list[ColumnElement[bool]]:
+    """The open samples that are not gold; for one annotator, those they have not answered."""
     waiting = [Sample.is_gold.is_(False), Sample.is_open]
     if user_id is not None:
         waiting.append(~exists().where(Annotation.sample_id == Sample.id, Annotation.user_id == user_id))
+    return waiting
+
+
+def annotator_progress(db: Database, user_id: int, *, since: dt.datetime) -> tuple[int, int]:
+    """(answers this annotator gave since ``since``, waiting samples they have not answered):
+    what the annotation page shows beside the questions after every lease and submit, so one
+    query instead of ``backlog``'s three plus a count."""
+    done = select(func.count(Annotation.id)).where(Annotation.user_id == user_id, Annotation.created_at >= since)
+    waiting = select(func.count(Sample.id)).where(*_waiting(user_id))
+    with db.session() as session:
+        row = session.execute(select(done.scalar_subquery(), waiting.scalar_subquery())).one()
+    return int(row[0]), int(row[1])
+
+
+def backlog(db: Database) -> Backlog:
+    """The annotation backlog as the CLI and the operator console show it (an annotator's
+    own share is ``annotator_progress``)."""
     with db.session() as session:
         samples, answers = session.execute(
             select(func.count(Sample.id), func.coalesce(func.sum(Sample.annotations_needed - Sample.annotations_done), 0))
-            .where(*waiting)
+            .where(*_waiting(None))
         ).one()
         return Backlog(
             samples_waiting=samples,
@@ -159,25 +180,25 @@ def lease_next_sample(
     if lease_seconds <= 0:
         raise ValueError(f"lease_seconds must be positive, got {lease_seconds}")
     _order_by(order)  # validate before touching the database
-    expire_leases(db, now=now)
     want_gold = gold_rate > 0 and (rng or random).random() < gold_rate
     for attempt in range(3):
         try:
-            with db.transaction() as session:
+            with db.transaction() as session:  # one transaction: a failure anywhere leaves nothing behind
                 if max_live is not None or idempotency_key is not None:
                     # one lease request per annotator at a time (SQLite's writes are serial already)
                     session.execute(select(User.id).where(User.id == user_id).with_for_update())
+                closing = _expired(session, now or utcnow())
                 if idempotency_key is not None:
                     again = _grant_again(session, user_id, idempotency_key, now or utcnow())
                     if again is not None:
+                        _close(session, closing, now or utcnow())
                         return again
                 if max_live is not None:
-                    _release_oldest(session, user_id, keep=max_live - 1, now=now or utcnow())
-                sample_id = None
-                if want_gold:
-                    sample_id = _take_one(session, user_id, gold=True, order=order, now=now or utcnow())
-                if sample_id is None:
-                    sample_id = _take_one(session, user_id, gold=False, order=order, now=now or utcnow())
+                    expired = {lease_id for lease_id, _ in closing}
+                    own = [row for row in _live_of(session, user_id) if row[0] not in expired]
+                    closing += own[max_live - 1:]  # the annotator's oldest beyond the cap
+                _close(session, closing, now or utcnow())
+                sample_id = _take(session, user_id, gold_first=want_gold, order=order, now=now or utcnow())
                 if sample_id is None:
                     return None
                 # read the clock only now that the sample row is ours, so a lease never
@@ -216,56 +237,47 @@ def _grant_again(session: Session, user_id: int, key: str, now: dt.datetime) -> 
     return LeaseGrant(token, lease.id, lease.sample_id, lease.expires_at)
 
 
-def _release_oldest(session: Session, user_id: int, *, keep: int, now: dt.datetime) -> int:
-    """Give back the annotator's live leases beyond their ``keep`` newest; how many."""
-    live = session.execute(
+def _expired(session: Session, now: dt.datetime) -> list[tuple[int, int]]:
+    """(lease id, sample id) of every live lease past its expiry, locked; SKIP LOCKED, so
+    concurrent lease requests each take the ones no other is closing and never wait."""
+    return [tuple(row) for row in session.execute(
+        select(Lease.id, Lease.sample_id)
+        .where(Lease.status == LeaseStatus.live, Lease.expires_at <= now)
+        .order_by(Lease.id)
+        .with_for_update(skip_locked=True)
+    )]
+
+
+def _live_of(session: Session, user_id: int) -> list[tuple[int, int]]:
+    """(lease id, sample id) of the annotator's live leases, newest first, locked."""
+    return [tuple(row) for row in session.execute(
         select(Lease.id, Lease.sample_id)
         .where(Lease.user_id == user_id, Lease.status == LeaseStatus.live)
         .order_by(Lease.created_at.desc(), Lease.id.desc())
         .with_for_update()
-    ).all()
-    surplus = live[keep:]
-    if surplus:
-        session.execute(
-            update(Lease).where(Lease.id.in_([lease_id for lease_id, _ in surplus]))
-            .values(status=LeaseStatus.released, closed_at=now)
-        )
-        _give_back_room(session, Counter(sample_id for _, sample_id in surplus))
-        log.info("gave back %d live leases of user %d", len(surplus), user_id)
-    return len(surplus)
+    )]
 
 
-def release_all_leases(db: Database, user_id: int, *, now: dt.datetime | None = None) -> int:
-    """Give back every live lease of this annotator (they logged out); how many."""
-    with db.transaction() as session:
-        return _release_oldest(session, user_id, keep=0, now=now or utcnow())
+def _close(session: Session, leases: list[tuple[int, int]], now: dt.datetime) -> None:
+    """Release these (lease id, sample id) leases and give their room back. All of a
+    transaction's leases are closed in one call, so it updates sample rows once, in id order:
+    two lease requests never lock two samples in opposite orders (a deadlock on PostgreSQL)."""
+    if not leases:
+        return
+    session.execute(
+        update(Lease).where(Lease.id.in_([lease_id for lease_id, _ in leases]))
+        .values(status=LeaseStatus.released, closed_at=now)
+    )
+    _give_back_room(session, Counter(sample_id for _, sample_id in leases))
+    log.info("released %d leases (expired, or beyond their annotator's cap)", len(leases))
 
 
-def expire_leases(db: Database, *, now: dt.datetime | None = None) -> int:
-    """Return the room of every lease past its expiry to the pool; the number released.
-    Rows are locked in id order with SKIP LOCKED so concurrent callers never deadlock."""
-    now = now or utcnow()
-    expired_exists = exists().where(Lease.status == LeaseStatus.live, Lease.expires_at <= now)
-    with db.session() as session:  # a read first, so the common case takes no write lock
-        if not session.scalar(select(expired_exists)):
-            return 0
-    with db.transaction() as session:
-        expired = session.execute(
-            select(Lease.id, Lease.sample_id)
-            .where(Lease.status == LeaseStatus.live, Lease.expires_at <= now)
-            .order_by(Lease.id)
-            .with_for_update(skip_locked=True)
-        ).all()
-        if not expired:
-            return 0
-        session.execute(
-            update(Lease)
-            .where(Lease.id.in_([lease_id for lease_id, _ in expired]))
-            .values(status=LeaseStatus.released, closed_at=now)
-        )
-        _give_back_room(session, Counter(sample_id for _, sample_id in expired))
-        log.info("expired %d leases", len(expired))
-        return len(expired)
+def release_all_leases(session: Session, user_id: int, *, now: dt.datetime | None = None) -> int:
+    """Give back every live lease of this annotator (they logged out), in the caller's
+    transaction (the logout's, which also ends their sessions); how many."""
+    leases = _live_of(session, user_id)
+    _close(session, leases, now or utcnow())
+    return len(leases)
 
 
 def _give_back_room(session: Session, per_sample: Counter[int]) -> None:
@@ -351,16 +363,23 @@ def renew_lease(
     return expires_at
 
 
-def release_lease(db: Database, token: str, user_id: int, *, now: dt.datetime | None = None) -> int:
-    """Give a sample back unanswered (skip, or the page closed); the sample's id."""
+def release_lease(db: Database, token: str, user_id: int, *, reason: SkipReason | None = None,
+                  now: dt.datetime | None = None) -> int:
+    """Give a sample back unanswered; the sample's id. With a ``reason`` it is a skip, kept in
+    the same transaction (``store.skips``), so a lease is never given back without its skip
+    record, nor a skip recorded for a lease still held; without one (the page closed) the
+    sample is only given back."""
     now = now or utcnow()
     with db.transaction() as session:
         closed = _close_live_lease(session, token, user_id, LeaseStatus.released, now)
         if closed is None:
             raise _lease_problem(session, token, user_id, now)
-        _give_back_room(session, Counter([closed[1]]))
-        log.info("released lease %d of sample %d", *closed)
-        return closed[1]
+        lease_id, sample_id = closed
+        _give_back_room(session, Counter([sample_id]))
+        if reason is not None:
+            skips.record_skip(session, sample_id, user_id, reason, lease_id=lease_id, now=now)
+        log.info("released lease %d of sample %d%s", lease_id, sample_id, "" if reason is None else f" ({reason.value})")
+        return sample_id
 
 
 def submit_annotation(

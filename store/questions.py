@@ -276,9 +276,10 @@ def _check_on_cloud(answer: AnnotationPayload, cloud: np.ndarray | None) -> None
     if cloud is None:
         raise InvalidInput("this sample has no point cloud, so it takes no action points")
     targets = table_targets(answer.action)
-    for point, problem in zip(answer.action_points, point_problems(answer.action_points, cloud, targets)):
-        if problem is not None:
-            raise InvalidInput(f"action point {list(point)} is {problem}")
+    problems = point_problems(answer.action_points, cloud, targets)
+    for name, point, problem in zip(POINT_NAMES[answer.action], answer.action_points, problems):
+        if problem is not None:  # named as the page names it: the first point the store refuses
+            raise InvalidInput(f"{name} is {problem}, at {[round(float(c), 3) for c in point]}")
 
 
 def _check_comparisons(answer: AnnotationPayload, choices: FlingChoices | None) -> None:

@@ -16,6 +16,7 @@ import datetime as dt
 from collections.abc import Iterable
 
 from sqlalchemy import ColumnElement, distinct, exists, func, select
+from sqlalchemy.orm import Session
 
 from store.db import Database
 from store.enums import SkipReason
@@ -41,14 +42,14 @@ def parse_reason(value: object) -> SkipReason:
         raise InvalidInput(f"unknown skip reason {value!r}; choose one of {choices}") from None
 
 
-def record_skip(db: Database, sample_id: int, user_id: int, reason: SkipReason, *, lease_id: int | None = None,
+def record_skip(session: Session, sample_id: int, user_id: int, reason: SkipReason, *, lease_id: int | None = None,
                 now: dt.datetime | None = None) -> Skip:
-    """Keep that this annotator skipped this sample and why (its lease is given back by the caller)."""
-    with db.transaction() as session:
-        skip = Skip(sample_id=sample_id, user_id=user_id, lease_id=lease_id, reason=reason, created_at=now or utcnow())
-        session.add(skip)
-        session.flush()
-        return skip
+    """Keep that this annotator skipped this sample and why, in the caller's transaction: the
+    one that gives the lease back (``store.leasing.release_lease``)."""
+    skip = Skip(sample_id=sample_id, user_id=user_id, lease_id=lease_id, reason=reason, created_at=now or utcnow())
+    session.add(skip)
+    session.flush()
+    return skip
 
 
 def _recent(user_id: int, now: dt.datetime) -> tuple[ColumnElement[bool], ...]:

@@ -76,3 +76,26 @@ def test_operators_see_skip_reasons_and_flagged_samples(world):
     assert html.status_code == 200
     text = html.get_data(as_text=True)
     assert "skipped: bad cloud, robot error" in text and "flagged" in text
+
+
+def test_an_empty_queue_costs_one_statement_whatever_passes_it_has(world):
+    """The queue's passes (gold first, then the samples not skipped lately, then the skipped
+    ones) are one statement: an annotator who skipped a sample, asking for a lease with gold
+    due when every sample is held by others, costs one UPDATE, not one per pass."""
+    from sqlalchemy import event, select
+
+    from store.leasing import lease_next_sample
+    from store.models import User
+
+    db = world["db"]
+    grant = leased(world, "annotator0")
+    assert call(world, "annotator0", "post", "/api/skip", json={"token": grant["token"], "reason": "bad_cloud"}).status_code == 200
+    with db.session() as session:
+        ids = dict(session.execute(select(User.username, User.id)).all())
+    for _ in world["samples"]:
+        assert lease_next_sample(db, ids["annotator1"]) is not None  # every sample held by someone else
+    takes: list[str] = []
+    event.listen(db.engine, "before_cursor_execute",
+                 lambda _c, _cur, sql, *_: takes.append(sql) if sql.startswith("UPDATE samples SET leases_live") else None)
+    assert lease_next_sample(db, ids["annotator0"], gold_rate=1.0, max_live=1) is None
+    assert len(takes) == 1, takes

@@ -99,6 +99,25 @@ def build_world(db: Database, tmp_path: Path, *, samples: int = 3) -> World:
     return World(app, db, blobs, identities)
 
 
+# what any request may change without writing anything of its own: the token's last use, and
+# the wrong-password log that a refused login is meant to write
+IGNORED_COLUMNS = {("api_tokens", "last_used_at")}
+IGNORED_TABLES = {"login_failures"}
+
+
+def snapshot(db: Database) -> dict[str, list[tuple]]:
+    """Every row of every table (but IGNORED_*), ordered by primary key: what a refused or
+    failed request must leave exactly as it was."""
+    rows = {}
+    with db.session() as session:
+        for table in Base.metadata.sorted_tables:
+            if table.name in IGNORED_TABLES:
+                continue
+            columns = [c for c in table.columns if (table.name, c.name) not in IGNORED_COLUMNS]
+            rows[table.name] = [tuple(row) for row in session.execute(select(*columns).order_by(*table.primary_key))]
+    return rows
+
+
 def row_counts(db: Database) -> dict[str, int]:
     """Rows per table: what a refused request must leave as it was."""
     with db.session() as session:

@@ -12,6 +12,7 @@ from sqlalchemy import func, select, update
 from store.errors import InvalidInput, LeaseError
 from store.leasing import (
     Backlog,
+    annotator_progress,
     backlog,
     lease_next_sample,
     release_lease,
@@ -191,7 +192,8 @@ def test_backlog_is_the_open_samples_that_are_not_gold(pool, blobs):
     assert grant.sample_id == newest and backlog(db).leases_live == 1 and backlog(db).samples_waiting == 3
     submit_annotation(db, blobs, grant.token, alice, FLING, "a")
     assert backlog(db) == Backlog(samples_waiting=3, answers_needed=3, leases_live=0, gold_samples=1)
-    assert backlog(db, user_id=alice).samples_waiting == 2  # she answered the newest already
-    assert backlog(db, user_id=bob).samples_waiting == 3
+    today = utcnow() - dt.timedelta(hours=1)
+    assert annotator_progress(db, alice, since=today) == (1, 2)  # she answered the newest already
+    assert annotator_progress(db, bob, since=today) == (0, 3)
     submit_annotation(db, blobs, lease_next_sample(db, bob).token, bob, FLING, "b")
     assert backlog(db).samples_waiting == 2  # the newest has both its answers
