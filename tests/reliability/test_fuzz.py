@@ -1,4 +1,5 @@
-"""Property-based fuzz (hypothesis, with its shrinking) of every JSON endpoint and form:
+"""Property-based fuzz (hypothesis, with its shrinking) of every JSON endpoint (every route under
+/api/, read from the app's url_map, so a new one is fuzzed by itself) and form:
 wrong types, unknown and missing fields, huge and deep bodies, out-of-range indices and ids,
 NaN / inf coordinates, NUL bytes, own, foreign, expired and made-up lease tokens, missing CSRF.
 
@@ -13,22 +14,23 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import re
 from collections import Counter
 from typing import Any
+from urllib.parse import quote
 
 import pytest
-from reliability.world import World, scaled
+from reliability.world import World, scaled, snapshot
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sqlalchemy import select, update
+from sqlalchemy import update
 
-from store.models import Base, Lease, utcnow
+from store.models import Lease, utcnow
 
 pytestmark = pytest.mark.slow
 
 EXAMPLES_PER_GROUP = 60  # requests per endpoint group and database at scale 1
-IGNORED_COLUMNS = {("api_tokens", "last_used_at")}
-IGNORED_TABLES = {"login_failures"}
+EXAMPLES_PER_ROUTE = 15  # requests per JSON route and database at scale 1
 TALLY: Counter[str] = Counter()
 
 # --- values --------------------------------------------------------------------------------
@@ -40,6 +42,10 @@ numbers = st.one_of(st.integers(-(2**70), 2**70), st.sampled_from([0, -1, 2**31 
 leaf = st.one_of(st.none(), st.booleans(), numbers, st.text(max_size=30), nasty_text)
 json_value = st.recursive(leaf, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner,
                                                                                                max_size=4), max_leaves=10)
+path_values = st.sampled_from(["x", "a" * 300, "0", "2147483648", "%00", "..", "%2F"]) | st.text(
+    st.characters(blacklist_categories=("Cs",), blacklist_characters="/?#"), min_size=1, max_size=20)
+arrays_query = st.sampled_from(["xyz,rgb", "", "xyz", "nope", "xyz,\x00", "sim_state,xyz,nocs,vertex", "image"]) | st.text(
+    max_size=20)
 point = st.lists(numbers | st.sampled_from([0.0, 0.1, -0.1]), min_size=0, max_size=4)
 pair = st.fixed_dictionaries({}, optional={"xyz": st.lists(point, max_size=3) | json_value,
                                            "candidates": st.lists(numbers, max_size=3) | json_value})
@@ -48,8 +54,10 @@ comparison = st.fixed_dictionaries({}, optional={
     "label": st.sampled_from(["first", "second", "equal", "cant_tell", "bogus"]) | json_value,
     "shown_first": st.sampled_from(["first", "second", "third"]), "source": st.sampled_from(["ranking", "best_vs_all", "x"]),
 })
+annotation_actions = st.sampled_from(["fling", "drag", "pick_and_place", "fold1", "fold2", "invalid", "done",
+                                      "nope"]) | json_value
 annotation = st.fixed_dictionaries({}, optional={
-    "action": st.sampled_from(["fling", "drag", "pick_and_place", "fold1", "fold2", "invalid", "done", "nope"]) | json_value,
+    "action": annotation_actions,
     "action_points": st.lists(point, max_size=5) | json_value,
     "invalid_reason": st.text(max_size=50) | nasty_text | json_value,
     "comparisons": st.lists(comparison, max_size=3) | json_value,
@@ -99,28 +107,16 @@ def lease_token(world: World, kind: str) -> str | None:
 # --- the properties ---------------------------------------------------------------------------
 
 
-def snapshot(world: World) -> dict[str, list[tuple]]:
-    """Every row of every table, ordered by primary key."""
-    rows = {}
-    with world.db.session() as session:
-        for table in Base.metadata.sorted_tables:
-            if table.name in IGNORED_TABLES:
-                continue
-            columns = [c for c in table.columns if (table.name, c.name) not in IGNORED_COLUMNS]
-            rows[table.name] = [tuple(row) for row in session.execute(select(*columns).order_by(*table.primary_key))]
-    return rows
-
-
 def check(world: World, method: str, path: str, identity: str, **kwargs: Any) -> int:
     """Send one request; assert no 5xx and, for a refusal, no write."""
-    before = snapshot(world)
+    before = snapshot(world.db)
     response = world.identities[identity].open(method, path, **kwargs)
     status = response.status_code
     TALLY["requests"] += 1
     TALLY[f"{status // 100}xx"] += 1
     assert status < 500, f"{method} {path} -> {status}: {response.get_data(as_text=True)[:300]}"
     if status >= 400:
-        after = snapshot(world)
+        after = snapshot(world.db)
         changed = {table for table in before if before[table] != after[table]}
         assert not changed, f"{method} {path} -> {status} but wrote to {sorted(changed)}"
     return status
@@ -129,33 +125,64 @@ def check(world: World, method: str, path: str, identity: str, **kwargs: Any) ->
 FUZZ = settings(max_examples=scaled(EXAMPLES_PER_GROUP), deadline=None, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
                                        HealthCheck.data_too_large])
+FUZZ_PER_ROUTE = settings(FUZZ, max_examples=scaled(EXAMPLES_PER_ROUTE))
 
 
-@FUZZ
-@given(data=st.data())
-def test_annotation_api(any_world, data):
+# the fields each JSON endpoint reads, so the fuzz sends them (any of them missing) beside
+# unknown ones; ``token`` is a lease token of a drawn kind. A JSON route missing here is fuzzed
+# all the same (unknown fields, any JSON, any query), so a new route is covered by itself.
+def endpoint_fields(token: st.SearchStrategy[Any]) -> dict[str, dict[str, st.SearchStrategy[Any]]]:
+    return {
+        "api.lease": {"view": json_value | nasty_text, "idempotency_key": json_value | nasty_text},
+        "api.heartbeat": {"token": token},
+        "api.skip": {"token": token, "reason": st.sampled_from(["cant_judge", "bad_cloud", "nope"]) | json_value},
+        "api.submit": {"token": token, "idempotency_key": json_value | nasty_text | st.text(min_size=1, max_size=8),
+                       "annotation": annotation | json_value},
+        "api.check": {"token": token, "action": annotation_actions,
+                      "points": st.lists(point, max_size=5) | json_value},
+        "api.view_update": {"token": token, "overlay": json_value},
+    }
+
+
+def json_routes(app) -> list[tuple[str, str, str]]:
+    """(endpoint, method, rule) of every route under /api/, from the app's url_map."""
+    return sorted((rule.endpoint, method, rule.rule) for rule in app.url_map.iter_rules()
+                  if rule.rule.startswith("/api/") for method in rule.methods - {"HEAD", "OPTIONS"})
+
+
+def test_every_json_route_is_fuzzed(world):
+    """The routes the fuzz below walks: the checks and the simulator's sample among them."""
+    walked = {endpoint for endpoint, _, _ in json_routes(world.app)}
+    assert {"api.check", "sim_api.sample", "api.submit", "api.view_update"} <= walked
+    assert set(endpoint_fields(st.none())) <= walked, "endpoint_fields names a route that is gone"
+
+
+def test_json_endpoints(any_world):
+    """Every JSON route (``json_routes``), each with its own run of drawn requests: GETs with
+    drawn query strings and lease-token headers, POSTs with drawn bodies."""
     world = any_world
-    endpoint = data.draw(st.sampled_from(["lease", "heartbeat", "skip", "submit", "sample", "view"]))
-    kind = data.draw(st.sampled_from(TOKEN_KINDS))
-    token = lease_token(world, kind)
-    identity = data.draw(st.sampled_from(["annotator token", "annotator token", "annotator cookie", "operator token"]))
-    token_value = st.just(token) if token is not None else json_value
-    if endpoint == "sample":
-        arrays = data.draw(st.sampled_from(["xyz,rgb", "", "xyz", "nope", "xyz,\x00"]) | st.text(max_size=20))
-        headers = {"X-Lease-Token": token} if token is not None else {}
-        check(world, "GET", "/api/sample", identity, query_string={"arrays": arrays}, headers=headers)
-        return
-    fields = {
-        "lease": {"view": json_value | nasty_text, "idempotency_key": json_value | nasty_text},
-        "heartbeat": {"token": token_value},
-        "skip": {"token": token_value},
-        "submit": {"token": token_value, "idempotency_key": json_value | nasty_text | st.text(min_size=1, max_size=8),
-                   "annotation": annotation | json_value},
-        "view": {"token": token_value, "overlay": json_value},
-    }[endpoint]
-    path = "/api/view/" + data.draw(st.sampled_from(["x", "a" * 300])) if endpoint == "view" else f"/api/{endpoint}"
-    body = data.draw(body_of(fields))
-    check(world, "POST", path, identity, data=json.dumps(body), content_type="application/json")
+    for endpoint, method, rule in json_routes(world.app):
+
+        @FUZZ_PER_ROUTE
+        @given(data=st.data())
+        def fuzz(data: st.DataObject) -> None:
+            token = lease_token(world, data.draw(st.sampled_from(TOKEN_KINDS)))
+            identity = data.draw(st.sampled_from(["annotator token", "annotator token", "annotator cookie",
+                                                  "operator token"]))
+            path = re.sub(r"<[^>]+>", lambda _: quote(data.draw(path_values), safe="%"), rule)
+            headers = {"X-Lease-Token": token} if token is not None else {}
+            if method == "GET":
+                query = data.draw(st.fixed_dictionaries({}, optional={"arrays": arrays_query}) | st.dictionaries(
+                    st.text(max_size=10), st.text(max_size=20) | nasty_text, max_size=2))
+                check(world, method, path, identity, query_string=query, headers=headers)
+                return
+            fields = endpoint_fields(st.just(token) if token is not None else json_value).get(endpoint, {})
+            body = data.draw(body_of(fields))
+            check(world, method, path, identity, data=json.dumps(body), content_type="application/json",
+                  headers=headers)
+
+        fuzz()
+        TALLY[f"route {method} {rule}"] += 1
 
 
 @FUZZ
@@ -191,7 +218,8 @@ def test_console_forms_and_json(any_world, data):
     st.binary(max_size=200).map(lambda b: b.decode("latin-1")),
     st.sampled_from(['{"token": "x', "NaN", "[1e999]", '{"token": "\\u0000"}', '"\\ud800"', "\ufeff{}"]),
     st.integers(2, 3).map(lambda mb: '{"token": "' + "x" * (mb * 1024 * 1024) + '"}'),
-), path=st.sampled_from(["/api/lease", "/api/submit", "/api/heartbeat", "/operate/rounds", "/exam/gold"]))
+), path=st.sampled_from(["/api/lease", "/api/submit", "/api/heartbeat", "/api/check", "/api/skip", "/operate/rounds",
+                         "/exam/gold"]))
 def test_raw_bodies(any_world, raw, path):
     check(any_world, "POST", path, "admin token", data=raw.encode("utf-8", "surrogatepass"),
           content_type="application/json")
