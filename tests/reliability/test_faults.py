@@ -7,9 +7,12 @@ store unwritable.
   random moment within 60 ms after a submit went on the wire, and started again. Afterwards:
   exactly one annotation per acknowledged submit, none unacknowledged beyond those the kills
   cut off, and no live lease left behind.
-- The database behind a TCP relay that the test cuts: requests answer 503 with a JSON message
-  while it is down (never a traceback), and the app reconnects by itself when it is back
-  (pool pre-ping).
+- A PostgreSQL server of the test's own (a throwaway cluster on a free port, never the shared
+  one on 5432) stopped with ``pg_ctl stop -m fast`` and started again while HTTP annotators
+  work: requests answer 503 with a JSON message while it is down (never a traceback), the app
+  reconnects by itself when it is back (pool pre-ping), and nothing acknowledged is lost.
+- The database behind a TCP relay that the test cuts (the network gone, the server up): the
+  same 503 answers and the same reconnection.
 - A read-only blob folder: logging a sample fails with a clear error and writes no row.
 """
 
@@ -17,21 +20,26 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from factories import make_accounts, make_garment, make_samples
 from reliability.world import scaled
-from sqlalchemy import func, select
+from sqlalchemy import create_engine, func, select, text
 
-from bench.http_annotation import Tally, audit, run_clients
+from bench.http_annotation import AnnotatorClient, Tally, audit, run_clients, serve
 from store.accounts import create_token
+from store.blobs import LocalBlobStore
+from store.db import Database
 from store.enums import LeaseStatus
 from store.models import Lease, Sample
 
@@ -95,8 +103,6 @@ def test_sigkill_mid_submit_loses_and_duplicates_nothing(tmp_path, request):
     cycles = 2 * kills + 2
     accounts = make_accounts(db, annotators=CLIENTS)
     blob_dir = tmp_path / "blobs"
-    from store.blobs import LocalBlobStore
-
     make_samples(db, LocalBlobStore(blob_dir), CLIENTS * cycles, points=400)
     tokens = [create_token(db, user.username, "faults")[1] for user in accounts.annotators]
     server = WebProcess(db.url, blob_dir, _free_port(), tmp_path / "web.log")
@@ -143,6 +149,117 @@ def test_sigkill_mid_submit_loses_and_duplicates_nothing(tmp_path, request):
     assert result.annotations == result.acknowledged == CLIENTS * cycles  # one annotation per acknowledged submit
     assert live == 0 and room == 0  # no orphaned lease: a lease whose reply was lost was granted again
     db.dispose()
+
+
+# the PostgreSQL server binaries (initdb, pg_ctl), newest version first
+PG_BINS = sorted(Path("/usr/lib/postgresql").glob("*/bin"), key=lambda path: int(path.parent.name), reverse=True)
+
+
+class ThrowawayPostgres:
+    """A PostgreSQL cluster of the test's own in a temporary folder, on a free loopback port,
+    that the test may stop and start (the shared server on 5432 serves other tests). As root
+    (these machines) the server runs as the ``postgres`` user, since PostgreSQL refuses root."""
+
+    def __init__(self, bin_dir: Path) -> None:
+        self.bin_dir, self.port = bin_dir, _free_port()
+        self.folder = Path(tempfile.mkdtemp(prefix="foldloop-pg-"))  # not under pytest's root-only tmp
+        self.data, self.log = self.folder / "data", self.folder / "server.log"
+        self.as_server = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+        if self.as_server:
+            shutil.chown(self.folder, "postgres")
+        self._run("initdb", "-D", str(self.data), "-U", "postgres", "--auth=trust", "--no-locale", "-E", "UTF8")
+
+    def _run(self, tool: str, *args: str) -> None:
+        done = subprocess.run([*self.as_server, str(self.bin_dir / tool), *args], capture_output=True, text=True,
+                              timeout=180)
+        assert done.returncode == 0, f"{tool} failed: {done.stdout[-600:]} {done.stderr[-600:]}"
+
+    def start(self) -> None:
+        options = f"-p {self.port} -k {self.folder} -c listen_addresses=127.0.0.1 -c fsync=off"
+        self._run("pg_ctl", "start", "-w", "-t", "120", "-D", str(self.data), "-l", str(self.log), "-o", options)
+
+    def stop(self) -> None:
+        self._run("pg_ctl", "stop", "-w", "-t", "120", "-m", "fast", "-D", str(self.data))
+
+    def url(self, database: str) -> str:
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/{database}"
+
+    def remove(self) -> None:
+        if (self.data / "postmaster.pid").exists():
+            self.stop()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+@pytest.fixture
+def own_postgres() -> Iterator[ThrowawayPostgres]:
+    """A migrated ``foldloop`` database on a PostgreSQL server of this test's own."""
+    if not PG_BINS or not (PG_BINS[0] / "pg_ctl").exists():
+        pytest.skip("no PostgreSQL server binaries under /usr/lib/postgresql/*/bin; the relay test stands in")
+    server = ThrowawayPostgres(PG_BINS[0])
+    try:
+        server.start()
+        admin = create_engine(server.url("postgres"), isolation_level="AUTOCOMMIT")
+        with admin.connect() as connection:
+            connection.execute(text('CREATE DATABASE "foldloop"'))
+        admin.dispose()
+        from store.migrate import upgrade
+
+        upgrade(server.url("foldloop"))
+        yield server
+    finally:
+        server.remove()
+
+
+def test_postgres_restart_under_load_gives_503_json_and_loses_nothing(own_postgres, tmp_path):
+    from app import create_app
+
+    url = own_postgres.url("foldloop")
+    db = Database(url)
+    cycles = scaled(4)
+    accounts = make_accounts(db, annotators=CLIENTS)
+    app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(tmp_path / "blobs"), "SECRET_KEY": "faults",
+                      "GOLD_RATE": 0.0})
+    make_samples(db, app.extensions["foldloop.store"][1], CLIENTS * cycles, points=400)
+    tokens = [create_token(db, user.username, "faults")[1] for user in accounts.annotators]
+    server = serve(app)
+    port = server.effective_port
+    tally, probe_tally = Tally(), Tally()
+    probe = AnnotatorClient(port, tokens[0], probe_tally)
+    while_down: list[tuple[int, object]] = []
+    trouble: list[BaseException] = []
+
+    def restarter() -> None:
+        try:
+            deadline = time.monotonic() + 300
+            while tally.cycles < 1 and time.monotonic() < deadline:  # the clients are well under way
+                time.sleep(0.05)
+            own_postgres.stop()
+            while_down.extend(probe.call(method, path, body) for method, path, body in (
+                ("GET", "/api/progress", None), ("GET", "/api/whoami", None), ("POST", "/api/lease", {})))
+            own_postgres.start()
+        except BaseException as error:  # noqa: BLE001 - reported by the test below
+            trouble.append(error)
+
+    chaos = threading.Thread(target=restarter)
+    chaos.start()
+    try:
+        run_clients(port, tokens, cycles, tally, patience_s=30.0)
+    finally:
+        chaos.join()
+        after_restart = probe.call("GET", "/api/progress")
+        server.close()
+        app.extensions["foldloop.store"][0].dispose()
+    result = audit(db, tally)
+    db.dispose()
+    print(f"\nPostgreSQL restart: {tally.cycles} cycles, {result}, errors {dict(tally.errors)}, while down {while_down}")
+    assert not trouble, trouble
+    assert [status for status, _ in while_down] == [503, 503, 503]
+    assert all("database is unavailable" in reply["error"] for _, reply in while_down)  # JSON saying what is wrong
+    assert after_restart[0] == 200  # the app reconnected by itself
+    assert tally.cycles == CLIENTS * cycles  # every client finished its cycles after the restart
+    assert not any(kind == "500" for kind in tally.errors), tally.errors
+    assert result.lost == 0 and result.duplicated == 0
+    assert result.samples_with_two_live_leases == 0 and result.room_mismatches == 0
 
 
 class Relay:
@@ -240,8 +357,6 @@ def test_database_down_gives_503_json_and_the_app_reconnects(tmp_path, request):
 def test_unwritable_blob_store_gives_a_clear_error_and_writes_no_row(db, tmp_path):
     """The blob folder turned into something no write can go through (a file where the
     folder was: unlike a read-only folder, that holds for root too, as on these machines)."""
-    from store.blobs import LocalBlobStore
-
     garment = make_garment(db)
     make_samples(db, LocalBlobStore(tmp_path / "blobs"), 1, points=300, garment=garment)
     with db.session() as session:
