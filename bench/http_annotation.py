@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import event, func, select
 from waitress.server import create_server
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -157,6 +157,30 @@ def run_clients(port: int, tokens: list[str], cycles: int, tally: Tally, views: 
     return time.perf_counter() - start
 
 
+class RoundTrips:
+    """The database round trips the served app makes, by kind, counted on its engine: pool
+    checkouts (each pays a pre-ping), BEGIN, statements, COMMIT and ROLLBACK."""
+
+    KINDS = ("checkout", "begin", "before_cursor_execute", "commit", "rollback")
+
+    def __init__(self, engine: Any) -> None:
+        self.engine, self.counts, self.lock = engine, Counter(), threading.Lock()
+        self.listeners = [(kind, self._counter("statement" if kind == "before_cursor_execute" else kind))
+                          for kind in self.KINDS]
+        for kind, listener in self.listeners:
+            event.listen(engine, kind, listener)
+
+    def _counter(self, name: str) -> Any:
+        def count(*_args: Any) -> None:
+            with self.lock:  # the server's threads all count here
+                self.counts[name] += 1
+        return count
+
+    def stop(self) -> None:
+        for kind, listener in self.listeners:
+            event.remove(self.engine, kind, listener)
+
+
 def serve(app: Any, threads: int = 8) -> Any:
     """The app served by waitress on a free loopback port, in a daemon thread."""
     logging.getLogger("waitress.queue").setLevel(logging.ERROR)  # "task queue depth" is expected under load
@@ -231,7 +255,9 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
         probe.call("GET", "/api/whoami")
     views = [viewer.open_view(user.id)[0] for user in accounts.annotators]
     tally = Tally()
+    trips = RoundTrips(app.extensions["foldloop.store"][0].engine)
     seconds = run_clients(port, tokens, cycles, tally, views)
+    trips.stop()
     after = audit(db, tally)
     server.close()
     viewer.server.stop()
@@ -245,6 +271,9 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
           f"GET /api/whoami p50 {np.median(whoami.seconds['/api/whoami']) * 1000:.2f} ms; errors {dict(tally.errors) or 0}")
     for endpoint, (p50, p99, calls) in percentiles(tally).items():
         print(f"  {endpoint:<24} p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  ({calls} calls)")
+    per_cycle = {kind: count / max(tally.cycles, 1) for kind, count in sorted(trips.counts.items())}
+    print(f"  database round trips per cycle: {sum(per_cycle.values()):.1f} "
+          f"({', '.join(f'{kind} {count:.1f}' for kind, count in per_cycle.items())})")
     print(f"  store afterwards: {after}")
 
 

@@ -8,6 +8,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy import insert
@@ -34,6 +35,8 @@ class ClientResult:
     retried_same: int = 0  # resubmissions with the same key that returned the same annotation
     skipped: int = 0
     ran_dry: bool = False
+    began: float = 0.0  # wall-clock seconds when its cycles began (all clients at once) and ended
+    ended: float = 0.0
 
 
 def seed_pool(db: Database, blobs: LocalBlobStore, samples: int, annotators: int, *, needed: int = 1) -> list[int]:
@@ -56,13 +59,17 @@ def seed_pool(db: Database, blobs: LocalBlobStore, samples: int, annotators: int
     return [user.id for user in users]
 
 
-def run_client(url: str, blob_root: str, user_id: int, cycles: int, seed: int, skip_rate: float = 0.05,
-               retry_rate: float = 0.1) -> ClientResult:
+def run_client(url: str, blob_root: str, user_id: int, cycles: int, seed: int, start: Any = None,
+               skip_rate: float = 0.05, retry_rate: float = 0.1) -> ClientResult:
     """One annotator: ``cycles`` times lease, sometimes skip first, submit, sometimes submit
-    again with the same idempotency key (a double click)."""
+    again with the same idempotency key (a double click). With a ``start`` barrier, the cycles
+    begin when every client is ready (a process takes seconds to start and import)."""
     db, blobs = Database(url), LocalBlobStore(Path(blob_root))
     rng = random.Random(seed)
     result = ClientResult(user_id)
+    if start is not None:
+        start.wait()
+    result.began = time.time()
     try:
         for cycle in range(cycles):
             started = time.perf_counter()
@@ -82,15 +89,18 @@ def run_client(url: str, blob_root: str, user_id: int, cycles: int, seed: int, s
                 again = submit_annotation(db, blobs, grant.token, user_id, ANSWER, key)
                 result.retried_same += again.id == annotation.id
     finally:
+        result.ended = time.time()
         db.dispose()
     return result
 
 
 def run_clients(url: str, blob_root: Path, user_ids: list[int], cycles: int) -> list[ClientResult]:
     """One process per client (not threads: separate connections, pools and GILs, as in
-    production), started together."""
+    production), their cycles started together behind a barrier."""
     import multiprocessing
 
     context = multiprocessing.get_context("spawn")
-    with context.Pool(len(user_ids)) as pool:
-        return pool.starmap(run_client, [(url, str(blob_root), user_id, cycles, index) for index, user_id in enumerate(user_ids)])
+    with context.Manager() as manager, context.Pool(len(user_ids)) as pool:
+        start = manager.Barrier(len(user_ids))
+        return pool.starmap(run_client, [(url, str(blob_root), user_id, cycles, index, start)
+                                         for index, user_id in enumerate(user_ids)])

@@ -16,6 +16,7 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import create_engine, text
 
@@ -49,26 +50,28 @@ def _fresh(backend: str, folder: Path) -> tuple[str, callable]:
     return url, drop
 
 
-def baseline_client(url: str, cycles: int) -> list[float]:
-    """One client committing a single-row write transaction per cycle."""
+def baseline_client(url: str, cycles: int, start: Any) -> tuple[float, float]:
+    """One client committing a single-row write transaction per cycle, once every client is
+    ready (``start``, a barrier); the wall-clock seconds its cycles began and ended."""
     db = Database(url)
-    latencies = []
+    start.wait()
+    began = time.time()
     for cycle in range(cycles):
-        started = time.perf_counter()
         with db.transaction() as session:
             session.add(AuditEvent(actor="bench", action="noop", object_type="bench", object_id=str(cycle)))
-        latencies.append(time.perf_counter() - started)
+    ended = time.time()
     db.dispose()
-    return latencies
+    return began, ended
 
 
 def _run_baseline(url: str, clients: int, cycles: int) -> float:
     import multiprocessing
 
-    started = time.perf_counter()
-    with multiprocessing.get_context("spawn").Pool(clients) as pool:
-        pool.starmap(baseline_client, [(url, cycles)] * clients)
-    return clients * cycles / (time.perf_counter() - started)
+    context = multiprocessing.get_context("spawn")
+    with context.Manager() as manager, context.Pool(clients) as pool:
+        start = manager.Barrier(clients)
+        spans = pool.starmap(baseline_client, [(url, cycles, start)] * clients)
+    return clients * cycles / (max(ended for _, ended in spans) - min(began for began, _ in spans))
 
 
 def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, float]:
@@ -77,9 +80,8 @@ def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, 
         db, blobs = Database(url), LocalBlobStore(folder / f"blobs-{uuid.uuid4().hex}")
         users = seed_pool(db, blobs, samples=clients * cycles + 100, annotators=clients)
         db.dispose()
-        started = time.perf_counter()
         results = run_clients(url, blobs.root, users, cycles)
-        elapsed = time.perf_counter() - started
+        elapsed = max(result.ended for result in results) - min(result.began for result in results)  # not the start-up
         latencies = sorted(latency for result in results for latency in result.latencies)
         baseline = _run_baseline(url, clients, cycles)
     finally:
