@@ -7,8 +7,11 @@ times what a person waits for:
 
 - lease -> cloud on screen: from the page's ``POST /api/lease`` leaving the browser to the
   iframe having received the cloud over viser's websocket and painted two frames after it;
-- key -> page updated: a key press to the page showing the step it leads to;
-- click -> point registered: a click in the 3D view to the page listing the picked point;
+- key -> page updated: a key press to the page showing the step it leads to (as Playwright sees
+  it, at the browser's next frame), and to the DOM changing (a MutationObserver's time);
+- click -> point registered: a click in the 3D view to the page listing the picked point, split
+  at the moment the server's click callback runs (click -> server: the browser and viser's
+  websocket; server -> DOM: the long poll's answer and the page's update);
 - bytes per sample: what the browser receives for one sample (the viser websocket frames
   between two leases, and the ``/api/sample`` JSON), and the cloud's own frame per point.
 
@@ -50,6 +53,21 @@ CLICKS = [(-70, -40), (70, -40), (-70, 60), (70, 60)]
 # software WebGL (no GPU) stalls the whole browser for tens of seconds the first time it draws a
 # kind of marker, under load; the first sample warms it up and is not counted
 TIMEOUT_MS = 120_000
+# records, on every change of the page's question, when it happened, the step and the points
+# listed: when the DOM changed, apart from when the browser painted it (software WebGL makes
+# frames slow here, and Playwright sees a change only at a frame)
+WATCH_DOM = """() => {
+  window.__marks = [];
+  new MutationObserver(() => window.__marks.push([Date.now() / 1000, document.querySelector('#annotate').dataset.step,
+    document.querySelectorAll('#step-body .swatch.pick').length])).observe(document.querySelector('#annotate'),
+    { attributes: true, childList: true, subtree: true });
+  window.__polls = [];  // when each answer of the 3D view's long poll reached the page's script
+  const fetch = window.fetch;
+  window.fetch = (url, options) => fetch(url, options).then((response) => {
+    if (String(url).includes('/annotate/view/')) window.__polls.push(Date.now() / 1000);
+    return response;
+  });
+}"""
 TWO_FRAMES = "() => new Promise(done => requestAnimationFrame(() => requestAnimationFrame(() => done(1))))"
 
 
@@ -90,9 +108,11 @@ class Wire:
         return None
 
 
-def serve(samples: int, points: int) -> tuple[str, str, Database]:
+def serve(samples: int, points: int, clicks: list[float], answers: list[float]) -> tuple[str, str, Database]:
     """The app (CSRF on, as a browser meets it) under waitress with its 3D view, one annotator
-    and ``samples`` fling samples of ``points`` points; (app URL, viser URL, database)."""
+    and ``samples`` fling samples of ``points`` points; (app URL, viser URL, database). The
+    times the viewer's click callback runs are appended to ``clicks``, those its long poll
+    answers to ``answers``."""
     folder = Path(tempfile.mkdtemp(prefix="foldloop-bench-browser-"))
     url = f"sqlite:///{folder / 'foldloop.db'}"
     upgrade(url)
@@ -103,6 +123,21 @@ def serve(samples: int, points: int) -> tuple[str, str, Database]:
     # a warm-up, the samples timed, and one more, so the last submit leases a sample as the others do
     make_samples(db, app.extensions["foldloop.store"][1], samples + 2, points=points)
     viewer = start_viewer(app, "127.0.0.1", 0)
+    scene_click = viewer._scene_click  # the callback viser runs on a click in the view
+
+    def timed_click(view, event) -> None:
+        clicks.append(time.time())
+        scene_click(view, event)
+
+    viewer._scene_click = timed_click  # type: ignore[method-assign]
+    wait_state = viewer.wait_state
+
+    def timed_wait(*args, **kwargs) -> dict:
+        state = wait_state(*args, **kwargs)
+        answers.append(time.time())
+        return state
+
+    viewer.wait_state = timed_wait  # type: ignore[method-assign]
     server = create_server(app, host="127.0.0.1", port=0, threads=8)
     threading.Thread(target=server.run, daemon=True).start()
     return f"http://127.0.0.1:{server.effective_port}", f"http://127.0.0.1:{viewer.port}", db
@@ -113,11 +148,19 @@ def wait_step(page, step: str) -> None:
     page.wait_for_selector(f"#annotate[data-step={step}]", timeout=TIMEOUT_MS)
 
 
-def timed_key(page, key: str, step: str) -> float:
-    start = time.perf_counter()
+def dom_changed(page, since: float, step: str, picked: int = 0) -> float:
+    """When the page's DOM first showed ``step`` (and at least ``picked`` points, or review) after ``since``."""
+    marks = page.evaluate("() => window.__marks")
+    return next(at for at, shown, points in marks
+                if at >= since and (shown == "review" or (shown == step and points >= picked)))
+
+
+def timed_key(page, key: str, step: str, stats: dict[str, list[float]]) -> None:
+    start = time.time()
     page.keyboard.press(key)
     wait_step(page, step)
-    return time.perf_counter() - start
+    stats["key"].append(time.time() - start)
+    stats["key_dom"].append(dom_changed(page, start, step) - start)
 
 
 def on_screen(page, wire: Wire, viser_url: str, since: float, points: int, timeout_s: float = 60) -> float:
@@ -132,13 +175,15 @@ def on_screen(page, wire: Wire, viser_url: str, since: float, points: int, timeo
     return time.time() - since
 
 
-def annotate(page, wire: Wire, viser_url: str, samples: int, points: int) -> list[dict[str, list[float]]]:
+def annotate(page, wire: Wire, viser_url: str, samples: int, points: int,
+             server_clicks: list[float], answers: list[float]) -> list[dict[str, list[float]]]:
     """Per sample (the warm-up first), what was timed and counted."""
     per_sample = []
     box = page.locator("#viewer").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     for n in range(samples + 2):
-        stats: dict[str, list[float]] = {key: [] for key in ("cloud", "key", "click", "bytes", "view_bytes")}
+        stats: dict[str, list[float]] = {key: [] for key in ("cloud", "key", "key_dom", "click", "to_server",
+                                                             "to_dom", "to_answer", "to_script", "bytes", "view_bytes")}
         per_sample.append(stats)
         lease_at = wire.lease_starts[-1]
         wait_step(page, "action")
@@ -146,15 +191,23 @@ def annotate(page, wire: Wire, viser_url: str, samples: int, points: int) -> lis
         page.wait_for_selector("#view-status[data-connected=yes]", timeout=TIMEOUT_MS)
         if n == samples + 1:
             break  # the last lease is only timed: its sample is the one after the last submit
-        stats["key"].append(timed_key(page, "f", "points"))
-        stats["key"].append(timed_key(page, "Backspace", "action"))
-        stats["key"].append(timed_key(page, "1", "points"))
+        timed_key(page, "f", "points", stats)
+        timed_key(page, "Backspace", "action", stats)
+        timed_key(page, "1", "points", stats)
         for count, (dx, dy) in enumerate(CLICKS, start=1):
-            start = time.perf_counter()
+            seen = len(server_clicks)
+            start = time.time()
             page.mouse.click(cx + dx, cy + dy)
             page.wait_for_selector(f"#step-body li:nth-child({count}) .swatch.pick, #annotate[data-step=review]",
                                    timeout=TIMEOUT_MS)
-            stats["click"].append(time.perf_counter() - start)
+            end = time.time()
+            stats["click"].append(end - start)
+            stats["to_server"].append(server_clicks[seen] - start)
+            stats["to_dom"].append(dom_changed(page, start, "points", count) - server_clicks[seen])
+            answered = next(at for at in answers if at >= server_clicks[seen])
+            stats["to_answer"].append(answered - server_clicks[seen])
+            polls = page.evaluate("() => window.__polls")
+            stats["to_script"].append(next(at for at in polls if at >= answered - 0.005) - answered)
         wait_step(page, "review")
         stats["view_bytes"].append(wire.bytes_since(lease_at))
         stats["bytes"].append(wire.bytes_since(lease_at) + wire.sample_bytes[-1])
@@ -188,7 +241,9 @@ def main() -> None:
     args = parser.parse_args()
     logging.getLogger("waitress.queue").setLevel(logging.ERROR)
     print(f"seeding {args.samples + 2} samples of {args.points} points ...", flush=True)
-    url, viser_url, db = serve(args.samples, args.points)
+    server_clicks: list[float] = []
+    answers: list[float] = []
+    url, viser_url, db = serve(args.samples, args.points, server_clicks, answers)
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as playwright:
@@ -201,7 +256,8 @@ def main() -> None:
         page.fill("#password", PASSWORD)
         page.click("button[type=submit]")
         page.wait_for_url(re.compile(r".*/annotate/$"))
-        warm_up, *timed = annotate(page, wire, viser_url, args.samples, args.points)
+        page.evaluate(WATCH_DOM)
+        warm_up, *timed = annotate(page, wire, viser_url, args.samples, args.points, server_clicks, answers)
         browser.close()
     db.dispose()
     print(f"baseline: page load (/auth/login) p50 {1000 * baseline:.1f} ms")
@@ -211,7 +267,12 @@ def main() -> None:
           f"slowest click {1000 * max(warm_up['click']):.0f} ms")
     print(figure("lease -> cloud on screen", stats["cloud"], baseline))
     print(figure("key -> page updated", stats["key"], baseline))
+    print(figure("  key -> DOM changed", stats["key_dom"], baseline))
     print(figure("click -> point registered", stats["click"], baseline))
+    print(figure("  click -> server callback", stats["to_server"], baseline))
+    print(figure("  server callback -> DOM lists it", stats["to_dom"], baseline))
+    print(figure("    callback -> long poll answered", stats["to_answer"], baseline))
+    print(figure("    answer -> page's script has it", stats["to_script"], baseline))
     print(f"bytes per sample: {np.mean(stats['bytes']) / 1000:.1f} kB received, of which the 3D view's websocket "
           f"{np.mean(stats['view_bytes']) / 1000:.1f} kB ({np.mean(stats['view_bytes']) / args.points:.2f} bytes/point "
           f"at {args.points} points) and /api/sample {np.mean(stats['bytes']) / 1000 - np.mean(stats['view_bytes']) / 1000:.1f} kB")

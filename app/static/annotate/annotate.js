@@ -149,8 +149,8 @@
           const grew = state.points.length > s.points.length;
           s.points = state.points;
           s.problems = state.problems || [];
-          root.focus(); // take the keyboard back from the iframe after a click
           if (grew && s.points.length === needed() && !s.problems.some(Boolean)) pointsDone(); else render();
+          root.focus(); // take the keyboard back from the iframe after a click (after drawing: it is slow)
         }
       }
       if (state.retry_ms) await sleep(state.retry_ms);
