@@ -5,17 +5,20 @@
 For each sample it annotates a fold1 with the keyboard and four clicks in the 3D view, and
 times what a person waits for:
 
-- lease -> cloud on screen: from the page's ``POST /api/lease`` leaving the browser to the
-  iframe having received the cloud over viser's websocket and painted two frames after it;
+- lease -> cloud on screen: from the page's ``POST /api/lease`` (as Playwright reports the
+  request) to the iframe having received the cloud over viser's websocket and painted two
+  frames after it;
 - key -> page updated: a key press to the page showing the step it leads to (as Playwright sees
   it, at the browser's next frame), and to the DOM changing (a MutationObserver's time);
 - click -> point registered: a click in the 3D view to the page listing the picked point, split
   at the moment the server's click callback runs (click -> server: the browser and viser's
   websocket; server -> DOM: the long poll's answer and the page's update);
 - bytes per sample: what the browser receives for one sample (the viser websocket frames
-  between two leases, and the ``/api/sample`` JSON), and the cloud's own frame per point.
+  from its lease to its review step, and the ``/api/sample`` JSON), and the websocket's share
+  per point of the cloud.
 
-The baseline is a page load (``/auth/login``) in the same browser and run.
+The first sample warms the browser up (its first markers) and is reported apart. The baseline
+is a page load (``/auth/login``) in the same browser and run.
 
     .venv/bin/python -m bench.browser_annotation [--samples 10] [--points 20000]
 """

@@ -7,6 +7,7 @@ import io
 import os
 import re
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from sqlalchemy import select, update
 from werkzeug.serving import make_server
 
 from app import create_app
-from app.viewer import start_viewer
+from app.viewer import COLOURS, start_viewer
 from store.db import Database
 from store.migrate import upgrade
 from store.enums import GarmentCategory, SkipReason
@@ -32,6 +33,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 # key -> what it means on a comparison: A is the pair shown first
 # fewer points than a real cloud (20k): Chromium renders WebGL in software here
 POINTS = 5000
+TIMEOUT_MS = 120_000
 COMPARISON_KEYS = ["1", "2", "3", "4"]
 
 
@@ -74,6 +76,9 @@ def browser(site):
 
 def log_in(browser, site, username, home=r".*/annotate/$"):
     context = browser.new_context(viewport={"width": 1400, "height": 900})
+    # software WebGL stalls the whole browser for tens of seconds (measured up to 50 s at a load
+    # of 25 on 2 cores) the first time it draws a kind of marker: wait long rather than flake
+    context.set_default_timeout(TIMEOUT_MS)
     page = context.new_page()
     page.goto(f"{site['url']}/auth/login")
     page.fill("#username", username)
@@ -97,7 +102,7 @@ def wait_for_next(page, previous: int) -> int:
 
 
 def wait_for_view(page, sample_id: int) -> None:
-    page.wait_for_selector(f"#view-status[data-connected=yes][data-sample='{sample_id}']", timeout=30_000)
+    page.wait_for_selector(f"#view-status[data-connected=yes][data-sample='{sample_id}']")
 
 
 def annotation_of(site, sample_id):
@@ -247,16 +252,10 @@ def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "annotation_page.png"
     page.screenshot(path=str(path))
-    box = page.locator("#viewer").bounding_box()
-    image = page.screenshot(clip=box, type="png")
-    pixels = np.asarray(Image.open(io.BytesIO(image)).convert("RGB")).astype(int)  # (H, W, 3)
-
-    def share(colour, tolerance=40):
-        return float((np.abs(pixels - colour).max(axis=-1) < tolerance).mean())
-
-    assert share((40, 90, 200), 45) > 0.02, "the garment cloud is not visible"
-    assert share((255, 140, 0)) > 0.0003, "pair A (orange) is not visible"
-    assert share((230, 0, 170)) > 0.0003, "pair B (magenta) is not visible"
+    pixels = view_pixels(page)
+    assert share(pixels, (40, 90, 200), 45) > 0.02, "the garment cloud is not visible"
+    assert share(pixels, COLOURS["A"]) > 0.0003, "pair A (orange) is not visible"
+    assert share(pixels, COLOURS["B"]) > 0.0003, "pair B (magenta) is not visible"
     print(f"screenshot: {path}")
     page.context.close()
 
@@ -351,3 +350,125 @@ def test_operator_console_as_an_operator_uses_it(browser, site):
     admin.goto(f"{site['url']}/exam/")
     screenshot(admin, site, "exam")
     admin.context.close()
+
+
+def answer_with_keys(page, action_key: str) -> None:
+    """Answer the sample on screen with keys alone: the action, the model's points (a), every
+    comparison (1: A is better) and best-vs-all (y) when asked, then submit (Enter)."""
+    page.keyboard.press(action_key)
+    if action_key in ("f", "p", "1"):
+        page.wait_for_selector("#annotate[data-step=points]")
+        page.keyboard.press("a")
+    while True:
+        page.wait_for_selector("#annotate:is([data-step^=compare], [data-step=best], [data-step=review])")
+        step = page.get_attribute("#annotate", "data-step")
+        if step == "review":
+            break
+        page.keyboard.press("1" if step.startswith("compare") else "y")
+        page.wait_for_selector(f"#annotate:not([data-step={step}])")
+    page.keyboard.press("Enter")
+
+
+def test_a_new_annotator_gets_through_ten_samples_with_keys_and_two_clicks(browser, site):
+    """A person who has never annotated logs in and, pressing keys only (and 2 clicks for a
+    fold's two place targets on the table), answers 10 samples: no refusal, no sample twice."""
+    from store.accounts import create_user
+    from store.enums import Role
+    from store.models import Garment
+
+    with site["db"].session() as session:
+        garment = session.get(Garment, 1)
+    make_samples(site["db"], site["app"].extensions["foldloop.store"][1], 10, points=POINTS, garment=garment, seed=7)
+    user = create_user(site["db"], "newcomer", PASSWORD, Role.annotator)
+    page = log_in(browser, site, "newcomer")
+    errors = []
+    page.on("console", lambda message: errors.append(message.text)
+            if message.type == "error" and message.location["url"].startswith(site["url"]) else None)
+    plan = ["f", "n", "p", "1", "fold by clicks", "f", "n", "p", "1", "n"]
+    seen = []
+    for n, answer in enumerate(plan):
+        sample_id = current_sample(page)
+        assert sample_id not in seen, f"sample {sample_id} came back"
+        seen.append(sample_id)
+        if answer == "fold by clicks":
+            wait_for_view(page, sample_id)
+            page.keyboard.press("1")
+            page.wait_for_selector("#annotate[data-step=points]")
+            page.keyboard.press("a")  # the model's picks are right ...
+            page.wait_for_selector("#annotate[data-step=review]")
+            page.keyboard.press("Backspace")  # ... but not its places: back, and undo the right place
+            page.wait_for_selector("#annotate[data-step=points]")
+            page.keyboard.press("u")
+            page.wait_for_selector("#step-body li:nth-child(3) b")  # "click it" on the left place
+            box = page.locator("#viewer").bounding_box()
+            for count, dx in enumerate((-0.35, 0.35), start=3):  # the bare table beside each sleeve
+                page.mouse.click(box["x"] + box["width"] * (0.5 + dx), box["y"] + box["height"] * 0.5)
+                page.wait_for_selector(f"#step-body li:nth-child({count}) .swatch.pick, #annotate[data-step=review]")
+            page.wait_for_selector("#annotate[data-step=review]")
+            screenshot(page, site, "annotate_fold_review")
+            page.keyboard.press("Enter")
+        else:
+            answer_with_keys(page, answer)
+        if n < len(plan) - 1:
+            wait_for_next(page, sample_id)
+        else:
+            page.wait_for_function("prev => !document.querySelector('#sample-label').textContent"
+                                   ".startsWith(`sample ${prev} `)", arg=sample_id)
+        assert not page.is_visible("#message.error"), page.inner_text("#message")
+    with site["db"].session() as session:
+        answered = session.execute(select(Annotation.sample_id, Annotation.action)
+                                   .where(Annotation.user_id == user.id).order_by(Annotation.id)).all()
+    assert [sample for sample, _ in answered] == seen and len(set(seen)) == 10
+    actions = {"f": "fling", "n": "done", "p": "pick_and_place", "1": "fold1", "fold by clicks": "fold1"}
+    assert [action.value for _, action in answered] == [actions[answer] for answer in plan]
+    with site["db"].session() as session:
+        folded = session.scalars(select(Annotation).where(Annotation.sample_id == seen[4])).one()
+    assert [point[2] for point in folded.action_points[2:]] == [0.0, 0.0]  # the two places: on the table
+    assert not errors, errors
+    page.context.close()
+
+
+def test_a_comparison_can_be_flipped_pair_by_pair_and_the_cloud_recoloured(browser, site):
+    """v shows pair A alone, then B alone, then both again; c asks for the cloud in predicted
+    NOCS colours, and a sample the model kept no NOCS for says so next to the view."""
+    page = log_in(browser, site, "annotator0")
+    sample_id = current_sample(page)
+    wait_for_view(page, sample_id)
+    page.keyboard.press("f")
+    page.keyboard.press("a")
+    page.wait_for_selector("#annotate[data-step=compare0]")
+    page.wait_for_timeout(1500)  # let the viser client draw the pair markers
+    screenshot(page, site, "annotate_fling_comparison")
+    drawn = {"only A": (True, False), "only B": (False, True), "both pairs": (True, True)}
+    for shown, (a_drawn, b_drawn) in drawn.items():
+        page.keyboard.press("v")
+        page.wait_for_selector(f"#step-body li:has-text('{shown} shown')")
+        # each pair's orange or magenta is on screen exactly when it is drawn (the view redraws slowly here)
+        deadline = time.monotonic() + TIMEOUT_MS / 1000
+        while True:
+            pixels = view_pixels(page)
+            visible = (share(pixels, COLOURS["A"]) > 0.0003, share(pixels, COLOURS["B"]) > 0.0003)
+            if visible == (a_drawn, b_drawn) or time.monotonic() > deadline:
+                break
+            page.wait_for_timeout(250)
+        screenshot(page, site, f"annotate_fling_{shown.replace(' ', '_')}")
+        assert visible == (a_drawn, b_drawn), f"{shown}: A, B visible {visible}"
+    page.keyboard.press("c")
+    page.wait_for_selector("#view-colour.problem:has-text('no predicted NOCS')")
+    page.context.close()
+
+
+# viser's "Software WebGL rendering detected" notice covers the view's top 160 pixels, and its
+# orange bar reads as pair A: the pixels below it only (the garment lies well below it)
+NOTICE_ROWS = 160
+
+
+def view_pixels(page) -> np.ndarray:
+    """The 3D view as the person sees it, below viser's notice, (H, W, 3) int."""
+    image = page.screenshot(clip=page.locator("#viewer").bounding_box(), type="png")
+    return np.asarray(Image.open(io.BytesIO(image)).convert("RGB")).astype(int)[NOTICE_ROWS:]
+
+
+def share(pixels: np.ndarray, colour, tolerance: int = 40) -> float:
+    """How much of the picture is within ``tolerance`` of ``colour``."""
+    return float((np.abs(pixels - np.asarray(colour)).max(axis=-1) < tolerance).mean())
