@@ -1,9 +1,10 @@
 """How well the fling comparison oracle agrees with the physics (issue 13 item 5).
 
-    .venv/bin/python -m bench.oracle_agreement [--states 2] [--pairs 6] [--category long_sleeve]
+    .venv/bin/python -m bench.oracle_agreement [--states 2] [--pairs 6] [--first-state 6] [--category long_sleeve]
 
 For each of ``--states`` seeded initial states per category (made as episodes make them,
-``SimRig.reset()``), it picks ``--pairs`` fling pairs among the visible points (the three
+``SimRig.reset()``, from state ``--first-state`` on: a score calibrated on states 0-5 is reported on
+states 6 on, which it was not picked on), it picks ``--pairs`` fling pairs among the visible points (the three
 bilateral semantic pairs, two points of one sleeve, then random visible pairs), executes each from
 that same state and scores it with ``expert.fling_pair_score``. Prints, per category, the Spearman
 rank correlation between score and the coverage the fling reached (within each state, then the
@@ -93,17 +94,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=2, help="initial states per category")
     parser.add_argument("--pairs", type=int, default=6, help="fling pairs executed from each state")
+    parser.add_argument("--first-state", type=int, default=0,
+                        help="index of the first state (garment and seed), e.g. past those a score was calibrated on")
     parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
                         help="only these categories (repeatable; default both)")
     parser.add_argument("--save", help="write every rollout to this .npz")
     args = parser.parse_args()
-    if args.states < 1 or args.pairs < 2:
-        parser.error("need --states >= 1 and --pairs >= 2")
+    if args.states < 1 or args.pairs < 2 or args.first_state < 0:
+        parser.error("need --states >= 1, --pairs >= 2 and --first-state >= 0")
     saved = defaultdict(list)
     for category in args.category or ["short_sleeve", "long_sleeve"]:
         correlations, agree, compared, claimed, flings, knots = [], 0.0, 0, 0, 0, []
         start = time.perf_counter()
-        for seed, template in enumerate(garment_set(category, "train", args.states)):
+        garments = garment_set(category, "train", args.first_state + args.states)
+        for seed, template in enumerate(garments[args.first_state:], start=args.first_state):
             rig = SimRig(template, seed)
             rig.reset()
             state, before = rig.positions.copy(), rig.metrics().coverage
@@ -133,7 +137,7 @@ def main() -> None:
                 a, c = pairwise_agreement(np.array(scores), np.array(reached))
                 agree, compared = agree + a, compared + c
         valid = [c for c in correlations if np.isfinite(c)]
-        print(f"== {category}: {args.states} states x {args.pairs} pairs, {flings} flings in "
+        print(f"== {category}: {args.states} states (from {args.first_state}) x {args.pairs} pairs, {flings} flings in "
               f"{time.perf_counter() - start:.0f} s wall")
         print(f"  rank correlation (Spearman, per state): mean {np.mean(valid) if valid else float('nan'):.2f} "
               f"(per state: {', '.join(f'{c:.2f}' for c in correlations)})")

@@ -17,9 +17,10 @@ than a thickness a frame (a fling, a drop), so no pair closes unseen. Each conta
 vertex back to the side of the triangle it was on when the pair came near, and that side is
 remembered while the pair stays near: a vertex pushed through a sheet in one substep is pulled
 back rather than held on the wrong side. Crossings can still happen (edge against edge, more
-contacts than fit, a vertex beside an edge), so the bench counts them. Grasps are kinematic
-pins (inverse mass 0) that follow a gripper position. Everything is deterministic for the same
-inputs.
+contacts than fit, a vertex beside an edge, a layer falling faster than a substep's contacts stop
+it: the initial crumple runs with finer substeps for that), so the bench counts them. Grasps are
+kinematic pins (inverse mass 0) that follow a gripper position. Everything is deterministic for
+the same inputs.
 
 World frame: metres, z up, table plane at z = 0.
 """
@@ -27,7 +28,9 @@ World frame: metres, z up, table plane at z = 0.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numba
@@ -68,6 +71,12 @@ class ClothConfig:
     # share of touching layers' approach along the normal removed per substep; 1.0 knots flung
     # shirts less but shoves the collar half 2-7 cm when a fold lays cloth onto it (fold2 fails)
     contact_damping: float = 0.3
+    # substeps while the initial state is made (``Cloth.substepping``): the crumple drops a shirt
+    # from up to a metre onto itself, and a layer falling at 3 m/s crosses the layer gap in under
+    # two of the default substeps, faster than the contacts stop it (bench/sim_speed.py, seeds
+    # 0-4, median crossings after the crumple: 57 / 105 at 12 substeps, 6 / 30 at 36, short /
+    # long sleeve; 72 halved them again on coarse shirts at twice the cost). Flings keep ``substeps``.
+    crumple_substeps: int = 36
 
 
 class Contacts(NamedTuple):
@@ -220,6 +229,16 @@ class Cloth:
         return inv
 
     # ---- stepping ------------------------------------------------------------------------
+    @contextmanager
+    def substepping(self, substeps: int) -> Iterator[None]:
+        """Step with ``substeps`` a frame inside the block (same frame length), then as before."""
+        config = self.config
+        self.config = replace(config, substeps=substeps)
+        try:
+            yield
+        finally:
+            self.config = config
+
     def step(self, grippers_next: np.ndarray | None = None) -> None:
         """Advance one frame; pinned vertices move linearly from the current gripper positions
         to ``grippers_next`` (G, 3) across the substeps."""

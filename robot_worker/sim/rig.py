@@ -74,10 +74,13 @@ class SimRig:
         recipe = InitRecipe(recipe)
         self.cloth.set_state(self._random_flat_pose())
         self.cloth.sim_time = 0.0
-        if recipe is InitRecipe.random_lift:
-            self._random_lift()
-        else:
-            self._corner_pick_and_place()
+        # finer substeps than a primitive's: a shirt dropped onto itself here would otherwise
+        # start the episode with sheets through each other, which no fling can undo
+        with self.cloth.substepping(self.cloth.config.crumple_substeps):
+            if recipe is InitRecipe.random_lift:
+                self._random_lift()
+            else:
+                self._corner_pick_and_place()
         return recipe, Outcome(True, "", self.cloth.sim_time, time.perf_counter() - start)
 
     def _random_flat_pose(self) -> np.ndarray:

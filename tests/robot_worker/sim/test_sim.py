@@ -10,6 +10,7 @@ from click.testing import CliRunner
 
 from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
+from robot_worker.sim.cloth import ClothConfig
 from robot_worker.sim.expert import execute, expert_action, fling_pair_score
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.garment import (
@@ -216,13 +217,30 @@ def test_crumple_is_finite_bounded_and_deterministic():
 
 
 @pytest.mark.slow
+def test_the_crumple_leaves_few_sheets_through_each_other():
+    """Issue 13 item 1: every episode starts from a shirt lifted by one point and dropped onto
+    itself. With a primitive's 12 substeps a falling layer crossed the layer gap in under two
+    substeps and the drop left these coarse shirts with a median of 108.5 crossings (short and long
+    sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); with ``crumple_substeps`` (36) 26.5
+    (6, 30, 11 and 62, 46, 23). Issue 13's aim of at most 5 is not met yet: this guards the gain."""
+    crossings = []
+    for category in ("short_sleeve", "long_sleeve"):
+        for seed in range(3):
+            rig = SimRig(coarse(category, index=seed), seed=seed)
+            rig.reset("random_lift")
+            crossings.append(count_crossings(rig.positions, rig.mesh))
+    assert np.median(crossings) <= 40, crossings
+
+
+@pytest.mark.slow
 def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
     """Over 6 crumpled shirts whose shoulders the arms reach (not the issue's 20, for the time
     budget; the bench runs 50) on a coarse 3.5 cm grid. The solver keeps most sheets from
     passing through each other (a knotted shirt hangs as a lump and lands as one). Counted along
-    the mesh, which sees one layer through the other, the crumples and flings here leave a median
-    of 36.5 crossings (2 % of the edges; the count by template position said under 1 %): this
-    guards against worse, while issue 13's aim of at most 5 is not met yet."""
+    the mesh, which sees one layer through the other, the crumples and flings here left a median
+    of 36.5 crossings before the crumple had its own substeps (2 % of the edges; the count by
+    template position said under 1 %): this guards against worse, while issue 13's aim of at most
+    5 is not met yet."""
     before, after, crossings = [], [], []
     for seed in range(12):
         rig = SimRig(coarse(index=seed % 3), seed=seed)
@@ -361,8 +379,9 @@ def test_a_lump_landed_by_a_fling_is_not_fold1():
     point below the left shoulder, lands a lump (coverage 0.36) whose collar half lies flat
     enough and whose sleeves lie within the body's outline: the plane-only check called it
     fold1 (as it did 10 of 96 single flings there; now none). Its hem half is crumpled and most
-    of its sleeves lie over no body cloth."""
-    rig = SimRig(garment_set("short_sleeve", "train", 3)[2], seed=2)
+    of its sleeves lie over no body cloth. The state is crumpled as it was when this lump was
+    found, with a primitive's substeps (``crumple_substeps`` now makes another)."""
+    rig = SimRig(garment_set("short_sleeve", "train", 3)[2], seed=2, cloth_config=ClothConfig(crumple_substeps=12))
     rig.reset()
     obs = rig.observe()
     grasps = [np.float32([0.4710082411766052, 0.48418092727661133, 1.0]),
@@ -402,9 +421,11 @@ def test_expert_folds_flat_shirts():
 def test_expert_pulls_out_long_sleeves_after_a_fling():
     """Seed 3's long-sleeve shirt lands from the first fling with its body flat but short of
     smooth (coverage 0.75); rather than fling again, the expert pulls the worst-placed part of
-    each side out by pick-and-place, which opens it (coverage +0.08, to 0.84)."""
-    rig = SimRig(garment_set("long_sleeve", "train", 4)[3], seed=3)
-    assert rig.reset()[0] == "random_lift"  # as in bench/sim_speed.py's episode 3
+    each side out by pick-and-place, which opens it (coverage +0.08, to 0.84). Crumpled with a
+    primitive's substeps, as when this state was found (with ``crumple_substeps`` the fling lands
+    at 0.80 and the pull gains 0.049)."""
+    rig = SimRig(garment_set("long_sleeve", "train", 4)[3], seed=3, cloth_config=ClothConfig(crumple_substeps=12))
+    assert rig.reset()[0] == "random_lift"  # as bench/sim_speed.py's episode 3 was
     first = expert_action(rig, rig.observe(), 0)
     assert first.action_type.value == "fling"
     assert execute(rig, first).ok
