@@ -75,7 +75,7 @@ class ClothConfig:
     # from up to a metre onto itself, and a layer falling at 3 m/s crosses the layer gap in under
     # two of the default substeps, faster than the contacts stop it (bench/sim_speed.py, seeds
     # 0-4, median crossings after the crumple: 57 / 105 at 12 substeps, 6 / 30 at 36, short /
-    # long sleeve; 72 halved them again on coarse shirts at twice the cost). Flings keep ``substeps``.
+    # long sleeve; 72 cut coarse shirts' 26.5 to 8, at twice the work a frame). Flings keep ``substeps``.
     crumple_substeps: int = 36
 
 
