@@ -38,6 +38,7 @@ ACCESS: dict[str, frozenset[str] | None] = {
     "api.sample": ANNOTATORS,
     "api.submit": ANNOTATORS,
     "api.view_state": ANNOTATORS,
+    "annotate.view_changes": ANNOTATORS,
     "api.view_update": ANNOTATORS,
     "api.check": ANNOTATORS,
     "sim_api.sample": ANNOTATORS,
