@@ -8,6 +8,8 @@ import os
 import re
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from werkzeug.serving import make_server
 
 from app import create_app
 from app.viewer import COLOURS, start_viewer
+from store.blobs import BlobStore
 from store.db import Database
 from store.migrate import upgrade
 from store.enums import GarmentCategory, SkipReason
@@ -37,28 +40,41 @@ TIMEOUT_MS = 120_000
 COMPARISON_KEYS = ["1", "2", "3", "4"]
 
 
-@pytest.fixture(scope="module")
-def site(tmp_path_factory):
-    """The app served on a free port with CSRF on (the real browser path) and its 3D view."""
+@contextmanager
+def served(folder: Path, populate: Callable[[Database, BlobStore], None]) -> Iterator[dict]:
+    """The app served on a free port with CSRF on (the real browser path) and its 3D view, on a
+    fresh store that ``populate`` fills."""
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium", pytrace=False)
-    folder = tmp_path_factory.mktemp("browser")
     url = f"sqlite:///{folder / 'foldloop.db'}"
     upgrade(url)
     db = Database(url)
     app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "browser-secret",
                       "GOLD_RATE": 0.0})
-    make_accounts(db, annotators=3)
-    make_samples(db, app.extensions["foldloop.store"][1], 12, points=POINTS)
+    blobs = app.extensions["foldloop.store"][1]
+    populate(db, blobs)
     viewer = start_viewer(app, "127.0.0.1", 0)
     server = make_server("127.0.0.1", 0, app, threaded=True)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "folder": folder,
-           "viser": f"http://127.0.0.1:{viewer.port}"}
-    server.shutdown()
-    viewer.server.stop()
-    db.dispose()
+    try:
+        yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "blobs": blobs,
+               "folder": folder, "viser": f"http://127.0.0.1:{viewer.port}"}
+    finally:
+        server.shutdown()
+        viewer.server.stop()
+        db.dispose()
+
+
+def _queue(db: Database, blobs: BlobStore) -> None:
+    make_accounts(db, annotators=3)
+    make_samples(db, blobs, 12, points=POINTS)
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    with served(tmp_path_factory.mktemp("browser"), _queue) as served_site:
+        yield served_site
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +194,7 @@ def test_fold_sample_with_clicks_in_the_3d_view(browser, site):
     [annotation] = annotation_of(site, sample_id)
     assert annotation.action.value == "fold1"
     points = np.asarray(annotation.action_points)  # (4, 3) world frame
-    xyz = load_arrays(site["app"].extensions["foldloop.store"][1], sample_row(site, sample_id), ["xyz"])["xyz"]
+    xyz = load_arrays(site["blobs"], sample_row(site, sample_id), ["xyz"])["xyz"]
     # the picks are points of the cloud (picked on the server from the click's ray); the place
     # targets are where the ray meets the table plane, so a target on the bare table can be given
     assert all(np.min(np.linalg.norm(xyz - point, axis=1)) < 1e-6 for point in points[:2])
@@ -378,7 +394,7 @@ def test_a_new_annotator_gets_through_ten_samples_with_keys_and_two_clicks(brows
 
     with site["db"].session() as session:
         garment = session.get(Garment, 1)
-    make_samples(site["db"], site["app"].extensions["foldloop.store"][1], 10, points=POINTS, garment=garment, seed=7)
+    make_samples(site["db"], site["blobs"], 10, points=POINTS, garment=garment, seed=7)
     user = create_user(site["db"], "newcomer", PASSWORD, Role.annotator)
     page = log_in(browser, site, "newcomer")
     errors = []
