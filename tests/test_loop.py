@@ -61,8 +61,10 @@ class Up:
 
 
 def _episode_on(db: Database, version: int) -> Episode | None:
+    """A finished episode run on ``version`` or a later one: the learner may publish v3 while an
+    episode is running, so the first episode claimed after v2 can start on v3 (seen on PostgreSQL)."""
     with db.session() as session:
-        return session.scalar(select(Episode).where(Episode.checkpoint_version == version,
+        return session.scalar(select(Episode).where(Episode.checkpoint_version >= version,
                                                     Episode.status.in_(FINISHED)).limit(1))
 
 
@@ -107,7 +109,7 @@ def test_feedback_over_http_becomes_version_2_and_the_next_episode_uses_it(any_d
         answered = session.scalar(select(func.count(Annotation.id)).where(Annotation.user_id == annotator.id))
         assert answered >= 2  # the simulated annotator's, over HTTP
         steps = list(session.scalars(select(Sample.checkpoint_version).where(Sample.episode_id == episode.id)))
-    assert steps and set(steps) == {2}
+    assert steps and set(steps) == {episode.checkpoint_version}
     assert re.search(r"annotator +\| .*sample \d+ answered", output)
     assert re.search(r"learner +\| .*checkpoint v2 .*published", output)
 
