@@ -255,14 +255,20 @@ def test_two_browsers_never_see_the_same_sample(browser, site):
     second.context.close()
 
 
-def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
-    page = log_in(browser, site, "annotator1")
+def show_first_comparison(page) -> int:
+    """Answer "fling" with the model's points and wait until the first comparison is drawn; the sample's id."""
     sample_id = current_sample(page)
     wait_for_view(page, sample_id)
     page.keyboard.press("f")
     page.keyboard.press("a")
     page.wait_for_selector("#annotate[data-step=compare0]")
     page.wait_for_timeout(1500)  # let the viser client draw the pair markers
+    return sample_id
+
+
+def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
+    page = log_in(browser, site, "annotator1")
+    show_first_comparison(page)
     # FOLDLOOP_SCREENSHOT_DIR keeps the picture somewhere a person will look at it
     folder = Path(os.environ.get("FOLDLOOP_SCREENSHOT_DIR", site["folder"]))
     folder.mkdir(parents=True, exist_ok=True)
@@ -448,12 +454,7 @@ def test_a_comparison_can_be_flipped_pair_by_pair_and_the_cloud_recoloured(brows
     """v shows pair A alone, then B alone, then both again; c asks for the cloud in predicted
     NOCS colours, and a sample the model kept no NOCS for says so next to the view."""
     page = log_in(browser, site, "annotator0")
-    sample_id = current_sample(page)
-    wait_for_view(page, sample_id)
-    page.keyboard.press("f")
-    page.keyboard.press("a")
-    page.wait_for_selector("#annotate[data-step=compare0]")
-    page.wait_for_timeout(1500)  # let the viser client draw the pair markers
+    sample_id = show_first_comparison(page)
     screenshot(page, site, "annotate_fling_comparison")
     drawn = {"only A": (True, False), "only B": (False, True), "both pairs": (True, True)}
     for shown, (a_drawn, b_drawn) in drawn.items():
