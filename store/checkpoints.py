@@ -60,8 +60,10 @@ def add_checkpoint(
     raise Conflict("could not allocate a checkpoint version; too many concurrent writers")
 
 
-def _get(session: Session, version: int) -> Checkpoint:
-    checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version).with_for_update())
+def _get(session: Session, version: int, *, lock: bool = True) -> Checkpoint:
+    """The row of ``version``, locked for the change about to be made unless ``lock`` is False."""
+    query = select(Checkpoint).where(Checkpoint.version == version)
+    checkpoint = session.scalar(query.with_for_update() if lock else query)
     if checkpoint is None:
         raise NotFound(f"no checkpoint version {version}")
     return checkpoint
@@ -155,10 +157,7 @@ def replace_checkpoint(db: Database, worse: int, back_to: int, *, actor: str, **
 def get_checkpoint(db: Database, version: int) -> Checkpoint:
     """The checkpoint row of ``version`` (read only), or NotFound."""
     with db.session() as session:
-        checkpoint = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
-        if checkpoint is None:
-            raise NotFound(f"no checkpoint version {version}")
-        return checkpoint
+        return _get(session, version, lock=False)
 
 
 def record_metrics(db: Database, version: int, name: str, scores: dict[str, Any], *, actor: str,
