@@ -28,15 +28,12 @@ from __future__ import annotations
 
 import base64
 import dataclasses
-import http.client
 import io
 import json
 import logging
 import random
 import threading
 import time
-import urllib.error
-import urllib.request
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -45,6 +42,9 @@ from typing import Any, Literal, Protocol
 
 import click
 import numpy as np
+import requests
+from requests.adapters import HTTPAdapter
+from urllib3.util.retry import Retry
 
 from store.enums import ActionType, ComparisonLabel, SkipReason
 from store.errors import FoldLoopError
@@ -71,19 +71,26 @@ class ApiError(FoldLoopError):
 
 
 class ApiClient:
-    """JSON over HTTP with a bearer token. Network errors and 502/503/504 are retried with
-    exponential backoff and jitter; any other refusal raises ``ApiError`` at once."""
+    """JSON over HTTP with a bearer token. Connection errors, read timeouts and 502/503/504 are
+    retried by urllib3's ``Retry`` (through requests' ``HTTPAdapter``) with exponential backoff
+    and jitter, every method included: each POST the annotator sends is idempotent (an answer
+    carries its idempotency key, a lease or a heartbeat is safe twice). Any other refusal
+    raises ``ApiError`` at once, and so does a failure left after every retry."""
 
-    def __init__(self, url: str, token: str, *, retries: int = 5, backoff: float = 0.5, timeout: float = 60.0,
-                 rng: random.Random | None = None) -> None:
+    def __init__(self, url: str, token: str, *, retries: int = 5, backoff: float = 0.5,
+                 timeout: float = 60.0) -> None:
         if not url.startswith(("http://", "https://")):
             raise ApiError(None, f"--url must start with http:// or https://, got {url!r}")
         self.url = url.rstrip("/")
-        self.token = token
         self.retries = retries
-        self.backoff = backoff
         self.timeout = timeout
-        self.rng = rng or random.Random()
+        retry = Retry(total=retries, connect=retries, read=retries, status=retries, other=0,
+                      status_forcelist=RETRY_STATUSES, allowed_methods=None, backoff_factor=backoff,
+                      backoff_max=MAX_BACKOFF_SECONDS, backoff_jitter=backoff, raise_on_status=False)
+        self.session = requests.Session()
+        for prefix in ("http://", "https://"):
+            self.session.mount(prefix, HTTPAdapter(max_retries=retry))
+        self.session.headers.update({"Authorization": f"Bearer {token}", "Accept": "application/json"})
 
     def get(self, path: str, headers: dict[str, str] | None = None) -> dict[str, Any]:
         return self.request("GET", path, None, headers)
@@ -93,53 +100,25 @@ class ApiClient:
 
     def request(self, method: str, path: str, body: dict[str, Any] | None = None,
                 headers: dict[str, str] | None = None) -> dict[str, Any]:
-        attempt = 0
-        while True:
-            try:
-                return self._send(method, path, body, headers)
-            except _Retryable as error:
-                if attempt == self.retries:
-                    raise ApiError(error.status, f"{method} {path}: no answer from {self.url} after "
-                                                 f"{attempt + 1} tries ({error})") from None
-                delay = min(self.backoff * 2 ** attempt, MAX_BACKOFF_SECONDS) * self.rng.uniform(0.5, 1.5)
-                attempt += 1
-                log.warning("%s %s failed (%s); retry %d/%d in %.1f s", method, path, error, attempt,
-                            self.retries, delay)
-                time.sleep(delay)
-
-    def _send(self, method: str, path: str, body: dict[str, Any] | None,
-              headers: dict[str, str] | None) -> dict[str, Any]:
-        """One request; a failure worth retrying raises ``_Retryable``."""
-        data = None if body is None else json.dumps(body).encode()
-        all_headers = {"Authorization": f"Bearer {self.token}", "Accept": "application/json",
-                       "Content-Type": "application/json", **(headers or {})}
-        request = urllib.request.Request(self.url + path, data=data, method=method, headers=all_headers)
+        tries = f"after {self.retries + 1} tries"
         try:
-            with urllib.request.urlopen(request, timeout=self.timeout) as response:
-                return json.load(response)
-        except urllib.error.HTTPError as error:
-            with error:
-                message = _error_message(error)
-            if error.code in RETRY_STATUSES:
-                raise _Retryable(f"HTTP {error.code}: {message}", error.code) from None
-            raise ApiError(error.code, f"{method} {path}: {message}") from None
-        except (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError) as error:
-            raise _Retryable(str(getattr(error, "reason", None) or error or type(error).__name__)) from None
+            response = self.session.request(method, self.url + path, json=body, headers=headers,
+                                            timeout=self.timeout)
+        except requests.RequestException as error:
+            raise ApiError(None, f"{method} {path}: no answer from {self.url} {tries} ({error})") from None
+        if response.status_code in RETRY_STATUSES:
+            raise ApiError(response.status_code, f"{method} {path}: no answer from {self.url} {tries} "
+                                                 f"({_error_message(response)})")
+        if not response.ok:
+            raise ApiError(response.status_code, f"{method} {path}: {_error_message(response)}")
+        return response.json()
 
 
-class _Retryable(Exception):
-    """A network failure or a gateway's 502/503/504: the request may succeed if sent again."""
-
-    def __init__(self, reason: str, status: int | None = None) -> None:
-        super().__init__(reason)
-        self.status = status
-
-
-def _error_message(error: urllib.error.HTTPError) -> str:
+def _error_message(response: requests.Response) -> str:
     try:
-        return str(json.load(error).get("error", error.reason))
+        return str(response.json().get("error", response.reason))
     except (ValueError, AttributeError):
-        return str(error.reason)
+        return str(response.reason)
 
 
 # ---- the sample as the simulator sees it ---------------------------------------------------
@@ -410,7 +389,7 @@ class SimAnnotator:
     def __init__(self, config: AnnotatorConfig) -> None:
         self.config = config
         rng = random.Random(config.seed)
-        self.client = ApiClient(config.url, config.token, rng=random.Random(rng.random()))
+        self.client = ApiClient(config.url, config.token)
         self.person = Person(config.noise, config.cant_tell, random.Random(rng.random()))
         self.summary = Summary()
         self._unanswerable: set[int] = set()

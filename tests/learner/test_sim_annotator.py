@@ -10,12 +10,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from factories import make_accounts, make_samples, prediction
-from flask import Flask
+from flask import Flask, request
 from sqlalchemy import select
 from werkzeug.serving import make_server
 
@@ -294,6 +295,38 @@ def test_the_client_retries_until_the_server_answers(db: Database, tmp_path: Pat
     finally:
         done.set()
         later.join()
+
+
+def _gateway(statuses: list[int], bodies: list[Any]) -> Flask:
+    """A stand-in for a proxy in front of the app: answers each of ``statuses`` in turn (as JSON),
+    then 200 with the body it received; every received JSON body goes into ``bodies``."""
+    gateway = Flask("gateway")
+
+    @gateway.post("/api/submit")
+    def submit() -> tuple[dict[str, Any], int]:
+        bodies.append(request.get_json())
+        status = statuses.pop(0) if statuses else 200
+        return ({"error": f"gateway says {status}"} if status != 200 else {"got": bodies[-1]}), status
+
+    return gateway
+
+
+def test_the_client_retries_502_503_504_with_the_same_body_and_then_gives_up() -> None:
+    bodies: list[Any] = []
+    body = {"token": "t", "idempotency_key": "k-1"}
+    with serving(_gateway([502, 503, 504], bodies), _free_port()) as url:
+        assert ApiClient(url, "token", retries=3, backoff=0.01).post("/api/submit", body) == {"got": body}
+    assert bodies == [body] * 4  # three gateway errors retried, the same answer each time
+    bodies.clear()
+    with serving(_gateway([503, 502, 504, 503], bodies), _free_port()) as url:
+        with pytest.raises(ApiError, match="no answer .* after 3 tries .*gateway says 504") as gave_up:
+            ApiClient(url, "token", retries=2, backoff=0.01).post("/api/submit", body)
+    assert gave_up.value.status == 504 and len(bodies) == 3
+    bodies.clear()
+    with serving(_gateway([500], bodies), _free_port()) as url:  # not a gateway's: refused at once
+        with pytest.raises(ApiError, match="gateway says 500") as refused:
+            ApiClient(url, "token", retries=3, backoff=0.01).post("/api/submit", body)
+    assert refused.value.status == 500 and len(bodies) == 1
 
 
 def test_bad_command_line_input_is_one_line_and_exit_1() -> None:
