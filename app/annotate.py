@@ -9,6 +9,8 @@ still works, with the model's points as the only way to answer point questions.
     GET /annotate/view/<view>?after=<version> -> the 3D view's state once it differs from
         ``version`` (the long poll of ``app.viewer.Viewer.wait_state``): how a click in the
         iframe reaches the page without polling.
+    POST /annotate/release  form csrf_token, token -> {"sample_id"}: the page gives its lease
+        back as it closes, by ``navigator.sendBeacon``, which cannot send headers.
 """
 
 from __future__ import annotations
@@ -19,9 +21,11 @@ from urllib.parse import urlsplit
 from flask import Blueprint, current_app, jsonify, render_template, request, url_for
 from flask_login import current_user
 
+from app import database
 from app.auth import role_required
 from store.enums import AnnotationAction
 from store.errors import InvalidInput, NotFound
+from store.leasing import release_lease
 from store.skips import REASON_WORDS
 from store.payloads import POINT_NAMES
 from store.questions import COMPARISONS, table_targets
@@ -101,6 +105,7 @@ def index():
             "submit": url_for("api.submit"),
             "skip": url_for("api.skip"),
             "check": url_for("api.check"),
+            "release": url_for("annotate.release"),
             "view": url_for("api.view_state", view_id=view_id) if view_id else None,
             "view_changes": url_for("annotate.view_changes", view_id=view_id) if view_id else None,
         },
@@ -120,3 +125,17 @@ def view_changes(view_id: str):
     if after is None:
         raise InvalidInput("'after' (the version of the 3D view the page has, an integer) is required")
     return jsonify(viewer.wait_state(view_id, current_user.id, after))
+
+
+@bp.post("/release")
+@role_required("annotator", "admin")
+def release():
+    """Give the leased sample back unanswered as the page closes. The page sends this with
+    ``navigator.sendBeacon`` (a request that outlives the page, which fetch's keepalive does
+    not promise everywhere), and a beacon cannot set headers: the CSRF token travels as the
+    form field ``csrf_token`` (checked by ``app.auth`` before this view runs) and the lease
+    token as ``token``."""
+    token = request.form.get("token", "")
+    if not token:
+        raise InvalidInput("'token' (the lease token, as a form field) is required")
+    return jsonify(sample_id=release_lease(database(), token, current_user.id))

@@ -44,8 +44,10 @@ a fraction of a millimetre for a garment), and its colours reduced to ``CLOUD_CO
 against the full-precision cloud on the server, so the wire's precision only moves the dot a
 person aims at.
 
-Markers and pairs are drawn lifted towards the camera along the line of sight
-(``lifted``), so they show at the pixel of the point they mark and above any fold of the cloth.
+Markers and pairs are drawn lifted towards the camera along the line of sight to a plane
+just above the cloud's highest point (``lifted``), so they show at the pixel of the point they
+mark and nothing of the cloth, however it folds over that point, lies between them and the
+camera; a pair's line, between two points of that plane, lies in it too.
 
 Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<k>``,
 ``/sample/<id>/overlay/...``.
@@ -99,7 +101,9 @@ COLOURS = {
     "candidate": (245, 245, 245),  # white: the model's candidates
 }
 MARKER_RADIUS_M = 0.016
-# markers move this share of the way from their point to the camera: on the same pixel, above folds
+# markers are lifted along their line of sight to this far above the cloud's highest point
+MARKER_CLEARANCE_M = MARKER_RADIUS_M + 0.004
+# ... or, with the camera not above that plane (orbited low), this share of the way to the camera
 LIFT_FRACTION = 0.15
 # the long poll: how long a request waits for a change, how many wait at once (each holds one of
 # the web server's threads: ``foldloop web`` runs 8), and when a page turned away asks again
@@ -223,10 +227,19 @@ def nocs_colours(nocs: np.ndarray) -> np.ndarray:
     return colours
 
 
-def lifted(points: np.ndarray, eye: np.ndarray) -> np.ndarray:
-    """Points (..., 3) moved LIFT_FRACTION of the way to the camera at ``eye`` (3,): the same
-    pixel in the camera's view, but in front of the cloth around them."""
-    return points + LIFT_FRACTION * (np.asarray(eye) - points)
+def lifted(points: np.ndarray, eye: np.ndarray, top: float) -> np.ndarray:
+    """Points (..., 3) moved along their line of sight towards the camera at ``eye`` (3,) up to
+    the plane MARKER_CLEARANCE_M above ``top`` (the cloud's highest z): on the same pixel, and
+    with nothing of the cloud between them and a camera above that plane, however the cloth
+    folds over them (a fixed share of the way left a marker under a fold higher than that
+    share). A point already above the plane stays; with the camera not above it, points move
+    LIFT_FRACTION of the way."""
+    points, eye = np.asarray(points, np.float64), np.asarray(eye, np.float64)
+    plane = top + MARKER_CLEARANCE_M
+    if eye[2] <= plane:
+        return points + LIFT_FRACTION * (eye - points)
+    share = np.clip((plane - points[..., 2:]) / (eye[2] - points[..., 2:]), 0.0, 1.0)  # (..., 1)
+    return points + share * (eye - points)
 
 
 @dataclass
@@ -254,6 +267,10 @@ class View:
 
     def __post_init__(self) -> None:
         self.changed = threading.Condition(self.lock)
+
+    def on_top(self, points: np.ndarray) -> np.ndarray:
+        """Where markers for points (..., 3) are drawn: ``lifted`` for this view's camera and cloud."""
+        return lifted(points, self.eye, float(self.xyz[:, 2].max()))
 
     def bump(self) -> None:
         """A new version of what the page sees; wakes the page's waiting request."""
@@ -593,7 +610,7 @@ class Viewer:
             view.nodes["sample"] = client.scene.add_frame(root, show_axes=False)
             self._draw_cloud(view)
             view.candidate_nodes = []
-            for k, candidate in enumerate(lifted(view.candidates.astype(np.float64), view.eye)):
+            for k, candidate in enumerate(view.on_top(view.candidates)):
                 marker = client.scene.add_icosphere(f"{root}/candidates/{k}", radius=MARKER_RADIUS_M * 0.6,
                                                     color=COLOURS["candidate"], visible=False, position=tuple(candidate))
                 marker.on_click(lambda event, k=k: self._candidate_click(view, k, event))
@@ -632,10 +649,10 @@ class Viewer:
             for i, point in enumerate(view.points):
                 label = view.overlay.labels[i] if i < len(view.overlay.labels) else ""
                 scene.add_icosphere(f"{root}/point{i}", radius=MARKER_RADIUS_M, color=COLOURS["pick"],
-                                    position=tuple(lifted(np.asarray(point, np.float64), view.eye)))
+                                    position=tuple(view.on_top(np.asarray(point))))
                 scene.add_label(f"{root}/point{i}/label", f"{i + 1} {label}".strip(), position=(0.0, 0.0, 0.02))
             for pair in view.overlay.pairs:
-                ends = lifted(np.asarray(pair.xyz, np.float64), view.eye)  # (2, 3)
+                ends = view.on_top(np.asarray(pair.xyz))  # (2, 3)
                 colour = COLOURS[pair.name]
                 scene.add_line_segments(f"{root}/pair{pair.name}", ends[None], colour,
                                         thickness=8.0, thickness_units="screen")

@@ -8,14 +8,16 @@ import time
 import numpy as np
 import pytest
 from factories import PASSWORD, make_samples
+from sqlalchemy import select
 
 from app import create_app
 from app.annotate import ACTION_KEYS, nocs_words
-from app.viewer import (BUSY_RETRY_MS, Overlay, View, Viewer, colour_groups, handshake_request, lease_holder,
-                        nearest_point, nocs_colours, nocs_loader, spread_nocs, wire_error, wire_points)
+from app.viewer import (BUSY_RETRY_MS, MARKER_RADIUS_M, Overlay, OverlayPair, View, Viewer, colour_groups,
+                        handshake_request, lease_holder, nearest_point, nocs_colours, nocs_loader, spread_nocs,
+                        wire_error, wire_points)
 from policy.keys import PRED_INDEX, PRED_NOCS
-from store.enums import AnnotationAction
-from store.models import Sample
+from store.enums import AnnotationAction, LeaseStatus
+from store.models import Lease, Sample
 from store.errors import Forbidden
 from store.leasing import lease_next_sample, release_lease, submit_annotation
 from store.payloads import POINT_COUNTS
@@ -120,6 +122,16 @@ def test_the_page_drives_the_api_with_its_session_and_csrf_token(db, tmp_path, a
     response = client.post(config["urls"]["view"], json={"token": grant["token"], "overlay": overlay},
                            headers={"X-CSRFToken": token})
     assert response.status_code == 200 and response.get_json()["points"] == []
+
+    # the page's beacon as it closes: no headers, so the CSRF token travels in the form
+    release = config["urls"]["release"]
+    assert client.post(release, data={"token": grant["token"]}).status_code == 400  # no CSRF token
+    assert client.post(release, data={"csrf_token": token}).status_code == 422  # no lease token
+    response = client.post(release, data={"csrf_token": token, "token": grant["token"]})
+    assert response.status_code == 200 and response.get_json() == {"sample_id": grant["sample_id"]}
+    with db.session() as session:
+        assert session.scalars(select(Lease.status).where(Lease.sample_id == grant["sample_id"])).one() == LeaseStatus.released
+    assert client.post(release, data={"csrf_token": token, "token": grant["token"]}).status_code == 409
 
 
 def test_bind_tokens_are_signed_expire_and_name_a_live_view(viser_server):
@@ -500,3 +512,50 @@ def test_the_cloud_is_coloured_by_predicted_nocs_on_request_or_the_view_says_why
         assert viewer.set_overlay(view_id, 1, Overlay())["colour_note"] is None
     finally:
         client.close()
+
+
+def _sheet_with_a_heap() -> tuple[np.ndarray, np.ndarray]:
+    """A 40 cm sheet on the table whose left half has cloth heaped 8 cm high over it (N, 3), and a
+    fling pair (2, 3): one end on the lower layer under the heap, the other on the open right half."""
+    grid = np.stack(np.meshgrid(np.linspace(0, 0.4, 81), np.linspace(0, 0.4, 81)), axis=-1).reshape(-1, 2)
+    lower = np.c_[grid, np.full(len(grid), 0.004)]
+    heap = grid[grid[:, 0] < 0.2]
+    xyz = np.concatenate([lower, np.c_[heap, np.full(len(heap), 0.08)]]).astype(np.float32)
+    return xyz, np.float32([[0.1, 0.2, 0.004], [0.3, 0.2, 0.004]])
+
+
+def _hidden_by(xyz: np.ndarray, eye: np.ndarray, target: np.ndarray, radius: float) -> int:
+    """How many cloud points (N, 3) lie between the camera at ``eye`` and ``target`` within ``radius`` of the sight line."""
+    sight = target - eye
+    along = (xyz - eye) @ sight / (sight @ sight)  # (N,) 0 at the eye, 1 at the target
+    across = np.linalg.norm(xyz - eye - along[:, None] * sight, axis=1)  # (N,)
+    return int(((along > 0) & (along < 1) & (across < radius)).sum())
+
+
+def test_a_pairs_markers_and_line_stay_in_sight_when_its_point_lies_under_a_fold(fresh_viser):
+    """The scene's pair nodes as the client gets them: each end on the pixel of its point (on the
+    camera's line of sight through it), and no cloud point between the camera and any part of
+    the pair's line, though one end lies under cloth heaped higher than a fixed lift reaches."""
+    viewer = Viewer(fresh_viser, "secret")
+    view_id, token = viewer.open_view(user_id=1)
+    client = BoundClient(viewer, token)
+    try:
+        _until(lambda: viewer.state(view_id, 1)["connected"])
+        xyz, pair = _sheet_with_a_heap()
+        viewer.show(view_id, 1, 7, xyz, np.full(xyz.shape, 128, np.uint8), pair)
+        viewer.set_overlay(view_id, 1, Overlay(pairs=[OverlayPair(name="A", xyz=tuple(map(tuple, pair.tolist())))]))
+        view = viewer._own(view_id, 1)
+        nodes = view.client.scene._handle_from_node_name  # what viser sent this client, by node name
+        ends = np.array([nodes[f"/sample/7/overlay/pairA/{side}"].position for side in "LR"])  # (2, 3)
+        line = np.asarray(nodes["/sample/7/overlay/pairA"].points, np.float64)[0]  # (2, 3)
+        eye = view.eye
+    finally:
+        client.close()
+    assert _hidden_by(xyz, eye, pair[0], MARKER_RADIUS_M / 2) > 0  # the fold does hide the point itself
+    for point, end in zip(pair, ends):
+        sight = (point - eye) / np.linalg.norm(point - eye)
+        assert np.linalg.norm(np.cross(end - eye, sight)) < 1e-6, "the marker left its point's pixel"
+    np.testing.assert_allclose(line, ends, atol=1e-6)
+    for share in np.linspace(0.0, 1.0, 21):
+        target = (1 - share) * line[0] + share * line[1]
+        assert _hidden_by(xyz, eye, target, MARKER_RADIUS_M / 2) == 0, f"the line is hidden {share:.2f} of the way"

@@ -39,6 +39,7 @@ ACCESS: dict[str, frozenset[str] | None] = {
     "api.submit": ANNOTATORS,
     "api.view_state": ANNOTATORS,
     "annotate.view_changes": ANNOTATORS,
+    "annotate.release": ANNOTATORS,
     "api.view_update": ANNOTATORS,
     "api.check": ANNOTATORS,
     "sim_api.sample": ANNOTATORS,

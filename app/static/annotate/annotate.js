@@ -404,14 +404,10 @@
     if (event.key === "Escape") { event.preventDefault(); root.focus(); back(); }
   });
   document.addEventListener("keydown", onKey);
-  // give the sample back when the page closes; keepalive lets the request outlive the page
+  // give the sample back when the page closes: a beacon outlives the page, but it sends no
+  // headers, so the CSRF token goes in the form with the lease token (POST /annotate/release)
   window.addEventListener("pagehide", () => {
-    if (!s) return;
-    fetch(cfg.urls.skip, {
-      method: "POST", keepalive: true, credentials: "same-origin",
-      headers: { "Content-Type": "application/json", "X-CSRFToken": csrf },
-      body: JSON.stringify({ token: s.lease.token }),
-    });
+    if (s) navigator.sendBeacon(cfg.urls.release, new URLSearchParams({ csrf_token: csrf, token: s.lease.token }));
   });
 
   next();
