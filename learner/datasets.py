@@ -39,8 +39,6 @@ Part = Literal["train", "validation"]
 
 # sample arrays named by contract 3 of the team sheet (the worker logs them under these names)
 CLOUD, CLOUD_NOCS = "xyz", "nocs"
-# the actions whose samples belong to the folding stage (drag belongs to both: see _smoothed)
-FOLDING_ONLY = frozenset({ActionType.fold1, ActionType.fold2, ActionType.done})
 CANT_TELL = COMPARISON_CODES[ComparisonLabel.cant_tell]
 
 
@@ -106,16 +104,21 @@ def fling_rewards(before: dict[str, Any] | None, after: dict[str, Any] | None) -
 
 
 def _smoothed(action: ActionType, coverage: float | None, predicted_smoothed: bool | None) -> bool:
-    """Whether the step belongs to the folding stage: fold1/fold2/done do, fling and
-    pick_and_place do not; a drag does when the garment was already smoothed (the prediction's
-    own stage, else the expert's rule, coverage >= 0.8)."""
-    if action in FOLDING_ONLY:
-        return True
-    if action is not ActionType.drag:
-        return False
-    if predicted_smoothed is not None:
+    """Whether the garment lies smooth: the smoothed classifier's question, on whose answer the
+    worker leaves the unfolding stage for fold1 (``robot_worker.decide``).
+
+    Where the simulator's coverage before the step is known (every demonstration), it is the
+    expert's own rule, coverage >= 0.8. The action is not the label: fold2 and done states are
+    folded, as compact as a crumpled shirt, and a fold1 forced when the unfolding steps ran out
+    starts from a crumpled one; labelling them smoothed (as the folding stage) taught a tiny
+    model to score crumpled shirts 0.59, far above the threshold. Without coverage (an
+    annotator's answer) a fold1 says smoothed, a drag keeps the prediction's own stage, and
+    everything else (unfolding actions, a folded garment) is not smoothed."""
+    if coverage is not None:
+        return coverage >= SMOOTH_COVERAGE
+    if action is ActionType.drag and predicted_smoothed is not None:
         return predicted_smoothed
-    return coverage is not None and coverage >= SMOOTH_COVERAGE
+    return action is ActionType.fold1
 
 
 def _points(raw: Sequence[Sequence[float]] | None) -> tuple[tuple[float, float, float], ...]:

@@ -115,23 +115,20 @@ def point_regression_loss(pred: torch.Tensor, target: torch.Tensor,
 def classification_loss(unfold_logits: torch.Tensor, fold_logits: torch.Tensor,
                         smoothed_logit: torch.Tensor, action: torch.Tensor,
                         smoothed: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of the stage's action head plus BCE of the smoothed logit.
+    """Cross-entropy of the action's stage head plus BCE of the smoothed logit.
 
     Args:
         unfold_logits: (B, 3) over UNFOLDING_ACTIONS; fold_logits: (B, 4) over FOLDING_ACTIONS.
         smoothed_logit: (B,). action: (B,) ACTION_CODES. smoothed: (B,) 0/1 whether the garment
-            is smoothed (the sample belongs to folding).
-    A sample's action must belong to its stage's head; otherwise ``ValueError``.
+            lies smooth (``learner.datasets._smoothed``).
+    The head is the action's: fling and pick_and_place are unfolding's, fold1, fold2 and done
+    folding's, and a drag (in both) is folding's when the garment is smoothed. ``smoothed`` is
+    not the stage: a folded garment is in the folding stage and does not lie smooth.
     """
     b = action.shape[0]
     unfold_idx = _stage_index(action, UNFOLDING_ACTIONS)
     fold_idx = _stage_index(action, FOLDING_ACTIONS)
-    folding = smoothed > 0.5
-    bad = torch.where(folding, fold_idx, unfold_idx) < 0
-    if bad.any():
-        raise ValueError(f"samples {bad.nonzero().flatten().tolist()} have an action that is not "
-                         "in their stage's head (unfolding: fling/drag/pick_and_place, folding: "
-                         "drag/fold1/fold2/done)")
+    folding = (unfold_idx < 0) | ((fold_idx >= 0) & (smoothed > 0.5))
     ce_u = F.cross_entropy(unfold_logits, unfold_idx.clamp(min=0), reduction="none")
     ce_f = F.cross_entropy(fold_logits, fold_idx.clamp(min=0), reduction="none")
     ce = torch.where(folding, ce_f, ce_u).sum() / max(b, 1)

@@ -63,6 +63,9 @@ def start_episodes(db: Database, garments: Sequence[Garment], episodes: int, pol
 
 # what the expert does at each step of a hand-made episode: fling twice, then fold1, fold2
 EXPERT_STEPS = (ActionType.fling, ActionType.fling, ActionType.fold1, ActionType.fold2)
+# coverage before each step, as the simulator's expert sees it: crumpled, less so, smooth (so
+# it folds), sleeves folded onto the body; and after the last step, folded in half
+EXPERT_COVERAGE = (0.45, 0.65, 0.9, 0.7, 0.4)
 
 
 def log_expert_episode(db: Database, blobs: BlobStore, episode: Episode, rng: np.random.Generator) -> list[Sample]:
@@ -80,8 +83,8 @@ def log_expert_episode(db: Database, blobs: BlobStore, episode: Episode, rng: np
         samples.append(log_sample(db, blobs, episode.id, step, {
             "xyz": xyz, "rgb": rgb, "nocs": nocs, "vertex": np.arange(len(xyz), dtype=np.int32),
         }, SampleFields(action_type=action, action_points=points,
-                        metrics_before=metrics(canon, 0.3, 0.5 + 0.1 * step),
-                        metrics_after=metrics(canon - 0.1, 0.25, 0.6 + 0.1 * step))))
+                        metrics_before=metrics(canon, 0.3, EXPERT_COVERAGE[step]),
+                        metrics_after=metrics(canon - 0.1, 0.25, EXPERT_COVERAGE[step + 1]))))
         canon -= 0.1
     return samples
 

@@ -76,11 +76,13 @@ def test_demonstration_items_carry_the_expert_targets(db, blobs, demos):
     assert float(fling[keys.SIM_R_C_TARGET][0]) == pytest.approx(0.1 / REWARD_SCALE, rel=1e-5)
     assert float(fling[keys.SIM_R_A_TARGET][0]) == pytest.approx(0.05 / REWARD_SCALE, rel=1e-5)
     assert torch.equal(fling[keys.SIM_PAIRS][0], fling[keys.FLING_XYZ])
-    # fold1: folding stage, pick (left, right) then place (left, right) from the store's order
+    # fold1 (the garment smooth, coverage 0.9): pick (left, right) then place (left, right) in the store's order
     assert int(fold1[keys.ACTION]) == ACTION_CODES[ActionType.fold1] and float(fold1[keys.SMOOTHED]) == 1.0
     assert float(fold1[HAS_POINTS]) == 1.0 and float(fold1[HAS_REWARD]) == 0.0
     logged = np.asarray(records[2].points, np.float32)
     np.testing.assert_allclose(fold1[keys.POINTS_TARGET].numpy(), logged.reshape(2, 2, 3))
+    # fold2's garment is folded (coverage 0.7), not smooth, though it is in the folding stage
+    assert float(dataset[3][keys.SMOOTHED]) == 0.0
     # a fixed seed samples the same points again; training (no seed) samples afresh
     assert torch.equal(dataset[0][keys.XYZ], fling[keys.XYZ])
     fresh = DemonstrationDataset(records, blobs, CONFIG)

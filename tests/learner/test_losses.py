@@ -108,8 +108,22 @@ def test_classification_uses_the_stage_head():
     bce = -(math.log(1 - sig(-1.0)) + math.log(sig(2.0))) / 2
     got = classification_loss(unfold, fold, smoothed_logit, action, smoothed)
     assert got.item() == pytest.approx((ce0 + ce1) / 2 + bce, rel=1e-6)
-    with pytest.raises(ValueError, match="not in their stage"):
-        classification_loss(unfold, fold, smoothed_logit, action, torch.tensor([1.0, 1.0]))
+
+
+def test_the_head_is_the_actions_and_a_drag_goes_by_smoothed():
+    """fold2 on a folded (not smoothed) garment still trains the folding head; a drag, in both
+    heads, trains folding's when the garment is smoothed and unfolding's when not."""
+    unfold = torch.tensor([[0.0, 1.0, 0.0]] * 3)  # drag is 1 in unfolding ...
+    fold = torch.tensor([[0.0, 0.0, 2.0, 0.0]] * 3)  # ... fold2 is 2 in folding
+    logit = torch.zeros(3)
+    action = torch.tensor([ACTION_CODES[ActionType.fold2], ACTION_CODES[ActionType.drag],
+                           ACTION_CODES[ActionType.drag]])
+    smoothed = torch.tensor([0.0, 1.0, 0.0])
+    ce_fold2 = -math.log(math.exp(2) / (math.exp(2) + 3))
+    ce_drag_folding = -math.log(1 / (math.exp(2) + 3))
+    ce_drag_unfolding = -math.log(math.exp(1) / (math.exp(1) + 2))
+    got = classification_loss(unfold, fold, logit, action, smoothed)
+    assert got.item() == pytest.approx((ce_fold2 + ce_drag_folding + ce_drag_unfolding) / 3 + math.log(2), rel=1e-6)
 
 
 def pref_direct(r1, r2, labels):
@@ -165,3 +179,35 @@ def test_action_points_loss_trains_each_samples_own_action():
 def test_unknown_target_keys_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown targets \\['fold_points'\\]"):
         ufonet_losses({}, {"fold_points": torch.zeros(1)})
+
+
+def _masked_terms(selected: list[bool]) -> dict[str, torch.Tensor]:
+    """Every per-item-masked loss on one fixed batch of 4 items, ``selected`` saying which items
+    carry the term's label (a fling for the fling terms, points for the point terms, a definite
+    comparison for the preference); the inputs are leaves, so gradients can be checked."""
+    torch.manual_seed(0)
+    sel = torch.tensor(selected)
+    cand = torch.rand(4, 5, 3, requires_grad=True)
+    logits = torch.randn(4, 5, requires_grad=True)
+    nocs = torch.rand(4, 6, 3, requires_grad=True)
+    points = torch.rand(4, len(POINT_ACTIONS), 2, 2, 3, requires_grad=True)
+    r1, r2 = torch.randn(4, 2, requires_grad=True), torch.randn(4, 2, requires_grad=True)
+    action = torch.tensor([ACTION_CODES[ActionType.drag if s else ActionType.fling] for s in selected])
+    labels = torch.where(sel[:, None], torch.tensor([[0, 2]]), COMPARISON_CODES[ComparisonLabel.cant_tell])
+    variety, winners = variety_loss(cand, torch.rand(4, 2, 3), sel.float())
+    return {"variety": variety, "candidate_bce": candidate_bce_loss(logits, winners, sel.float()),
+            "nocs": symmetric_nocs_loss(nocs, torch.rand(4, 6, 3), sel.float()),
+            "action_points": action_points_loss(points, torch.rand(4, 2, 2, 3), action),
+            "preference": preference_loss(r1, r2, labels)}
+
+
+@pytest.mark.parametrize("term", ["variety", "candidate_bce", "nocs", "action_points", "preference"])
+def test_masked_losses_average_over_the_items_that_carry_the_label_and_none_is_zero(term):
+    only_first = _masked_terms([True, False, False, False])[term]
+    first_and_second = _masked_terms([True, True, False, False])[term]
+    second = _masked_terms([False, True, False, False])[term]
+    # a mean over the labelled items: over the batch, one item of four would weigh a quarter
+    assert first_and_second.item() == pytest.approx((only_first.item() + second.item()) / 2, rel=1e-5)
+    none = _masked_terms([False] * 4)[term]
+    none.backward()
+    assert none.item() == 0.0 and none.requires_grad
