@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import secrets
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +68,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     edge.init_app(app)  # first: bounds every <int:> route and checks requests before any other hook
     security.init_app(app)
     store.init_app(app)
+    app.wsgi_app = _in_database_scope(app.wsgi_app, store_of(app)[0])  # type: ignore[method-assign]
     auth.init_app(app)
     errors.init_app(app)
     for target in BLUEPRINTS:
@@ -78,6 +80,19 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         return {"nav_links": lambda: [link for link in NAV if link[0] in app.view_functions]}
 
     return app
+
+
+def _in_database_scope(wsgi_app: Callable[..., Iterable[bytes]], db: store.Database) -> Callable[..., Iterable[bytes]]:
+    """Every request in one ``Database.scope()``: its two to three sessions (the user or token,
+    the lease, the work) share one pooled connection instead of one checkout, with its
+    pre-ping, each. The scope ends when Flask has built the response and torn the request
+    down; a streamed body that reads the store afterwards takes connections of its own."""
+
+    def scoped(environ: dict[str, Any], start_response: Callable[..., Any]) -> Iterable[bytes]:
+        with db.scope():
+            return wsgi_app(environ, start_response)
+
+    return scoped
 
 
 def _instance_secret(instance: Path) -> str:

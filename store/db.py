@@ -4,16 +4,22 @@ SQLite is configured for several processes at once: WAL journal, foreign keys, a
 and ``BEGIN IMMEDIATE`` for ``transaction()`` so a write transaction takes the write lock when
 it starts instead of failing halfway when it tries to upgrade a read lock. Plain ``session()``
 reads begin deferred and never wait for a writer.
+
+A web request runs inside ``Database.scope()``: its sessions and transactions, each still its
+own, share one connection, taken from the pool at the first of them and given back when the
+request ends. Every checkout costs a round trip (the pool's pre-ping) and a request used to
+check out two or three.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -54,6 +60,12 @@ def _sqlite_engine(url: str, **kwargs: Any) -> Engine:
     return engine
 
 
+class _Scope:
+    """The connection of one ``Database.scope()``, checked out at its first use."""
+
+    connection: Connection | None = None
+
+
 class Database:
     """An engine plus a session factory. ``transaction()`` is the only way operations write."""
 
@@ -61,6 +73,8 @@ class Database:
         self.url = url
         self.engine = make_engine(url, **engine_kwargs)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        # per thread (and per asyncio task): the scope this thread's request runs in, if any
+        self._scope: ContextVar[_Scope | None] = ContextVar(f"foldloop_scope_{id(self)}", default=None)
 
     @property
     def dialect(self) -> str:
@@ -69,14 +83,48 @@ class Database:
     @contextmanager
     def transaction(self) -> Iterator[Session]:
         """A session whose work commits on success and rolls back on any exception."""
-        with self._sessions() as session, session.begin():
-            if self.dialect == "sqlite":
-                session.connection(execution_options={_SQLITE_BEGIN: "IMMEDIATE"})
-            yield session
+        connection = self._scoped_connection()
+        try:
+            with self._session_on(connection) as session, session.begin():
+                if self.dialect == "sqlite":
+                    session.connection(execution_options={_SQLITE_BEGIN: "IMMEDIATE"})
+                yield session
+        finally:
+            if connection is not None and self.dialect == "sqlite":
+                # a Connection keeps its execution options: the scope's next read must begin deferred
+                connection.execution_options(**{_SQLITE_BEGIN: "DEFERRED"})
 
     def session(self) -> Session:
         """A plain session for read-only use by callers that manage it themselves."""
-        return self._sessions()
+        return self._session_on(self._scoped_connection())
+
+    @contextmanager
+    def scope(self) -> Iterator[None]:
+        """Run every ``session()`` and ``transaction()`` of this thread inside on one
+        connection (one pool checkout), each still in a transaction of its own, so nothing
+        changes for the code inside but the round trips. The web app opens one per request."""
+        token = self._scope.set(_Scope())
+        try:
+            yield
+        finally:
+            scope = self._scope.get()
+            self._scope.reset(token)
+            if scope is not None and scope.connection is not None:
+                scope.connection.close()  # back to the pool; rolls back anything left open
+
+    def _scoped_connection(self) -> Connection | None:
+        """The scope's connection when this thread is in a scope and that connection is free;
+        None (a connection of its own from the pool, as outside a scope) when a session of the
+        scope is still open around this one, whose transaction must stay apart."""
+        scope = self._scope.get()
+        if scope is None:
+            return None
+        if scope.connection is None:
+            scope.connection = self.engine.connect()
+        return None if scope.connection.in_transaction() else scope.connection
+
+    def _session_on(self, connection: Connection | None) -> Session:
+        return self._sessions() if connection is None else self._sessions(bind=connection)
 
     def dispose(self) -> None:
         self.engine.dispose()

@@ -8,7 +8,7 @@ import datetime as dt
 import numpy as np
 import pytest
 from factories import make_accounts, make_samples
-from sqlalchemy import func, select, update
+from sqlalchemy import event, func, select, update
 
 from app import create_app
 from store import questions
@@ -91,6 +91,27 @@ def annotation_count(world):
 def test_whoami_names_the_token_user(world):
     response = world["app"].test_client().get("/api/whoami", headers=headers(world, "annotator0"))
     assert response.get_json() == {"id": response.get_json()["id"], "username": "annotator0", "role": "annotator"}
+
+
+def test_each_request_checks_out_one_database_connection(world):
+    """A request's sessions (its token, its lease, its work) share one pooled connection:
+    one checkout, so one pre-ping, per request instead of one per session."""
+    checkouts: list[tuple] = []
+    engine = world["app"].extensions["foldloop.store"][0].engine
+
+    def count(*args: object) -> None:
+        checkouts.append(args)
+
+    event.listen(engine, "checkout", count)
+    try:
+        grant = lease(world, "annotator3")
+        after_lease = len(checkouts)
+        sample = fetch(world, "annotator3", grant, arrays="")
+        after_sample = len(checkouts)
+        assert submit(world, "annotator3", grant, fling_answer(sample), key="one-connection").status_code == 200
+    finally:
+        event.remove(engine, "checkout", count)
+    assert (after_lease, after_sample, len(checkouts)) == (1, 2, 3)
 
 
 def test_sample_payload_carries_the_cloud_at_float16_and_stable_questions(world):
