@@ -340,6 +340,15 @@ def live_lease(db: Database, token: str, user_id: int, *, now: dt.datetime | Non
     return lease
 
 
+def holds_live_lease(db: Database, user_id: int, sample_id: int, *, now: dt.datetime | None = None) -> bool:
+    """Whether this annotator holds a live, unexpired lease on this sample (the 3D view shows
+    a sample only while they do)."""
+    with db.session() as session:
+        return session.scalar(select(Lease.id).where(
+            Lease.user_id == user_id, Lease.sample_id == sample_id, Lease.status == LeaseStatus.live,
+            Lease.expires_at > (now or utcnow())).limit(1)) is not None
+
+
 def renew_lease(
     db: Database,
     token: str,

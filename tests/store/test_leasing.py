@@ -14,6 +14,7 @@ from store.leasing import (
     Backlog,
     annotator_progress,
     backlog,
+    holds_live_lease,
     lease_next_sample,
     release_lease,
     renew_lease,
@@ -92,6 +93,17 @@ def test_renew_extends_and_refuses_dead_leases(pool):
         renew_lease(db, grant.token, bob)
     with pytest.raises(LeaseError, match="expired"):
         renew_lease(db, grant.token, alice, now=new_expiry + dt.timedelta(seconds=1))
+
+
+def test_holds_live_lease_only_while_the_lease_is_live_and_theirs(pool, blobs):
+    db, (alice, bob, _), samples = pool
+    grant = lease_next_sample(db, alice, lease_seconds=60)
+    assert holds_live_lease(db, alice, grant.sample_id)
+    assert not holds_live_lease(db, bob, grant.sample_id)
+    assert not holds_live_lease(db, alice, next(s.id for s in samples if s.id != grant.sample_id))
+    assert not holds_live_lease(db, alice, grant.sample_id, now=grant.expires_at)
+    submit_annotation(db, blobs, grant.token, alice, FLING, "held")
+    assert not holds_live_lease(db, alice, grant.sample_id)
 
 
 def test_submit_is_idempotent_per_key(pool, blobs):
