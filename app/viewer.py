@@ -66,13 +66,12 @@ from urllib.parse import parse_qs, quote, urlsplit
 import numpy as np
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
-from sqlalchemy import select
 
 from policy.keys import PRED_INDEX, PRED_NOCS
 from store import questions
-from store.enums import LeaseStatus
 from store.errors import Forbidden, InvalidInput, NotFound
-from store.models import Lease, Sample, utcnow
+from store.leasing import holds_live_lease
+from store.models import Sample
 from store.samples import load_arrays
 
 if TYPE_CHECKING:
@@ -670,10 +669,7 @@ def lease_holder(db: Database) -> Callable[[int, int], bool]:
     """``Viewer``'s ``lease_held`` for a store: whether a user holds a live, unexpired lease on a sample."""
 
     def held(user_id: int, sample_id: int) -> bool:
-        with db.session() as session:
-            return session.scalar(select(Lease.id).where(
-                Lease.user_id == user_id, Lease.sample_id == sample_id, Lease.status == LeaseStatus.live,
-                Lease.expires_at > utcnow()).limit(1)) is not None
+        return holds_live_lease(db, user_id, sample_id)
 
     return held
 
