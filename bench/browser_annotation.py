@@ -12,7 +12,11 @@ times what a person waits for:
   it, at the browser's next frame), and to the DOM changing (a MutationObserver's time);
 - click -> point registered: a click in the 3D view to the page listing the picked point, split
   at the moment the server's click callback runs (click -> server: the browser and viser's
-  websocket; server -> DOM: the long poll's answer and the page's update);
+  websocket; server -> DOM: the long poll's answer and the page's update); click -> server is
+  split again where the viser iframe's script sees the pointerup (the browser delivering the
+  input to the iframe's renderer) and where its websocket sends the click (viser's client),
+  beside the time the iframe's main thread spent in long tasks (over 50 ms: rendering, with
+  software WebGL) during that click;
 - bytes per sample: what the browser receives for one sample (the viser websocket frames
   from its lease to its review step, and the ``/api/sample`` JSON), and the websocket's share
   per point of the cloud.
@@ -39,9 +43,8 @@ from waitress.server import create_server
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.append(str(ROOT / "tests"))  # after the root, so tests/app never shadows app
-sys.path.append(str(ROOT / "tests" / "app"))
 from factories import PASSWORD, make_accounts, make_samples  # noqa: E402
-from test_browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402  (the browser the tests drive)
+from tests.app.browsing import CHROMIUM, CHROMIUM_ARGS  # noqa: E402  (the browser the tests drive)
 
 from app import create_app  # noqa: E402
 from app.viewer import start_viewer  # noqa: E402
@@ -71,6 +74,15 @@ WATCH_DOM = """() => {
     return response;
   });
 }"""
+# in the viser iframe: when each pointerup reached its script, and its long tasks (start, end)
+WATCH_VIEW = """() => {
+  window.__pointerups = [];
+  window.addEventListener('pointerup', () => window.__pointerups.push(Date.now() / 1000), { capture: true });
+  window.__long = [];
+  new PerformanceObserver((list) => list.getEntries().forEach((task) => window.__long.push(
+    [(performance.timeOrigin + task.startTime) / 1000, (performance.timeOrigin + task.startTime + task.duration) / 1000]
+  ))).observe({ type: 'longtask' });
+}"""
 TWO_FRAMES = "() => new Promise(done => requestAnimationFrame(() => requestAnimationFrame(() => done(1))))"
 
 
@@ -80,12 +92,16 @@ class Wire:
 
     def __init__(self, page, viser_url: str) -> None:
         self.frames: list[tuple[float, int]] = []
+        self.sent: list[float] = []  # when the browser sent a frame on viser's websocket (a click, the camera)
         self.sample_bytes: list[int] = []
         self.lease_starts: list[float] = []
-        page.on("websocket", lambda ws: ws.on("framereceived", self._frame) if ws.url.startswith(
-            viser_url.replace("http", "ws")) else None)
+        page.on("websocket", lambda ws: self._watch(ws) if ws.url.startswith(viser_url.replace("http", "ws")) else None)
         page.on("request", self._request)
         page.on("response", self._response)
+
+    def _watch(self, websocket) -> None:
+        websocket.on("framereceived", self._frame)
+        websocket.on("framesent", lambda payload: self.sent.append(time.time()))
 
     def _frame(self, payload: bytes | str) -> None:
         self.frames.append((time.time(), len(payload)))
@@ -182,10 +198,14 @@ def annotate(page, wire: Wire, viser_url: str, samples: int, points: int,
              server_clicks: list[float], answers: list[float]) -> list[dict[str, list[float]]]:
     """Per sample (the warm-up first), what was timed and counted."""
     per_sample = []
+    page.wait_for_selector("#view-status[data-connected=yes]", timeout=TIMEOUT_MS)  # the iframe's page is loaded
+    view = next(frame for frame in page.frames if frame.url.startswith(viser_url))
+    view.evaluate(WATCH_VIEW)
     box = page.locator("#viewer").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     for n in range(samples + 2):
         stats: dict[str, list[float]] = {key: [] for key in ("cloud", "key", "key_dom", "click", "to_server",
+                                                             "to_pointerup", "to_sent", "to_callback", "long_tasks",
                                                              "to_dom", "to_answer", "to_script", "bytes", "view_bytes")}
         per_sample.append(stats)
         lease_at = wire.lease_starts[-1]
@@ -206,6 +226,13 @@ def annotate(page, wire: Wire, viser_url: str, samples: int, points: int,
             end = time.time()
             stats["click"].append(end - start)
             stats["to_server"].append(server_clicks[seen] - start)
+            pointerup = next(at for at in view.evaluate("() => window.__pointerups") if at >= start)
+            sent = next(at for at in wire.sent if at >= pointerup)
+            stats["to_pointerup"].append(pointerup - start)
+            stats["to_sent"].append(sent - pointerup)
+            stats["to_callback"].append(server_clicks[seen] - sent)
+            stats["long_tasks"].append(sum(min(stop, end) - max(begin, start) for begin, stop
+                                           in view.evaluate("() => window.__long") if stop > start and begin < end))
             stats["to_dom"].append(dom_changed(page, start, "points", count) - server_clicks[seen])
             answered = next(at for at in answers if at >= server_clicks[seen])
             stats["to_answer"].append(answered - server_clicks[seen])
@@ -273,6 +300,10 @@ def main() -> None:
     print(figure("  key -> DOM changed", stats["key_dom"], baseline))
     print(figure("click -> point registered", stats["click"], baseline))
     print(figure("  click -> server callback", stats["to_server"], baseline))
+    print(figure("    click -> iframe's pointerup", stats["to_pointerup"], baseline))
+    print(figure("    pointerup -> websocket send", stats["to_sent"], baseline))
+    print(figure("    send -> server callback", stats["to_callback"], baseline))
+    print(figure("    (iframe long tasks in it)", stats["long_tasks"], baseline))
     print(figure("  server callback -> DOM lists it", stats["to_dom"], baseline))
     print(figure("    callback -> long poll answered", stats["to_answer"], baseline))
     print(figure("    answer -> page's script has it", stats["to_script"], baseline))

@@ -1,5 +1,5 @@
-"""A fresh app and database per test (the Flask tutorial's fixtures) and a logged-in client
-helper for each role."""
+"""A fresh app and database per test (the Flask tutorial's fixtures), a logged-in client
+helper for each role, and the browser tests' Chromium."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from flask import Flask
 from flask.testing import FlaskClient
 
 from app import create_app
+from tests.app.browsing import CHROMIUM, CHROMIUM_ARGS
 from store.blobs import LocalBlobStore
 from store.db import Database
 
@@ -58,3 +59,18 @@ def auth(client: FlaskClient) -> AuthActions:
 @pytest.fixture
 def client(app: Flask) -> FlaskClient:
     return app.test_client()
+
+
+@pytest.fixture(scope="module")
+def browser(site):
+    """One headless Chromium for a browser test module, for the app its ``site`` fixture serves
+    (tests.app.browsing.served). Software WebGL (no GPU here) makes every viser frame slow; in
+    its own renderer process (--isolate-origins: the same host, another port) the 3D view no
+    longer holds up the page's keyboard handling."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM,
+                                              args=[*CHROMIUM_ARGS, f"--isolate-origins={site['viser']}"])
+        yield chromium
+        chromium.close()

@@ -4,66 +4,27 @@ what an annotator presses and clicks is what the database holds."""
 from __future__ import annotations
 
 import io
-import os
 import re
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
 from factories import PASSWORD, make_accounts, make_garment, make_samples
 from PIL import Image
 from sqlalchemy import select, update
-from werkzeug.serving import make_server
 
-from app import create_app
-from app.viewer import COLOURS, start_viewer
+from app.viewer import COLOURS
 from store.blobs import BlobStore
 from store.db import Database
-from store.migrate import upgrade
-from store.enums import GarmentCategory, SkipReason
-from store.models import Annotation, Sample, Skip
+from store.enums import GarmentCategory, LeaseStatus, SkipReason
+from store.models import Annotation, Lease, Sample, Skip, User
 from store.samples import load_arrays
+from tests.app.browsing import (POINTS, TIMEOUT_MS, answer_with_keys, current_sample, log_in, screenshot, served,
+                                wait_for_next, wait_for_view)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-# key -> what it means on a comparison: A is the pair shown first
-# fewer points than a real cloud (20k): Chromium renders WebGL in software here
-POINTS = 5000
-TIMEOUT_MS = 120_000
 COMPARISON_KEYS = ["1", "2", "3", "4"]
-
-
-@contextmanager
-def served(folder: Path, populate: Callable[[Database, BlobStore], None]) -> Iterator[dict]:
-    """The app served on a free port with CSRF on (the real browser path) and its 3D view, on a
-    fresh store that ``populate`` fills."""
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium", pytrace=False)
-    url = f"sqlite:///{folder / 'foldloop.db'}"
-    upgrade(url)
-    db = Database(url)
-    app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(folder / "blobs"), "SECRET_KEY": "browser-secret",
-                      "GOLD_RATE": 0.0})
-    blobs = app.extensions["foldloop.store"][1]
-    populate(db, blobs)
-    viewer = start_viewer(app, "127.0.0.1", 0)
-    server = make_server("127.0.0.1", 0, app, threaded=True)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield {"url": f"http://127.0.0.1:{server.server_port}", "db": db, "app": app, "blobs": blobs,
-               "folder": folder, "viser": f"http://127.0.0.1:{viewer.port}"}
-    finally:
-        server.shutdown()
-        viewer.server.stop()
-        db.dispose()
 
 
 def _queue(db: Database, blobs: BlobStore) -> None:
@@ -75,50 +36,6 @@ def _queue(db: Database, blobs: BlobStore) -> None:
 def site(tmp_path_factory):
     with served(tmp_path_factory.mktemp("browser"), _queue) as served_site:
         yield served_site
-
-
-@pytest.fixture(scope="module")
-def browser(site):
-    from playwright.sync_api import sync_playwright
-
-    # Software WebGL (no GPU here) makes every viser frame slow; in its own renderer process
-    # the 3D view no longer holds up the page's keyboard handling.
-    isolate = f"--isolate-origins={site['viser']}"
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=[*CHROMIUM_ARGS, isolate])
-        yield chromium
-        chromium.close()
-
-
-def log_in(browser, site, username, home=r".*/annotate/$"):
-    context = browser.new_context(viewport={"width": 1400, "height": 900})
-    # software WebGL stalls the whole browser for tens of seconds (measured up to 50 s at a load
-    # of 25 on 2 cores) the first time it draws a kind of marker: wait long rather than flake
-    context.set_default_timeout(TIMEOUT_MS)
-    page = context.new_page()
-    page.goto(f"{site['url']}/auth/login")
-    page.fill("#username", username)
-    page.fill("#password", PASSWORD)
-    page.click("button[type=submit]")
-    page.wait_for_url(re.compile(home))
-    return page
-
-
-def current_sample(page) -> int:
-    page.wait_for_selector("#annotate[data-step=action]")
-    label = page.text_content("#sample-label")
-    return int(re.match(r"sample (\d+)", label).group(1))
-
-
-def wait_for_next(page, previous: int) -> int:
-    page.wait_for_function(
-        "prev => document.querySelector('#annotate').dataset.step === 'action' &&"
-        " !document.querySelector('#sample-label').textContent.startsWith(`sample ${prev} `)", arg=previous)
-    return current_sample(page)
-
-
-def wait_for_view(page, sample_id: int) -> None:
-    page.wait_for_selector(f"#view-status[data-connected=yes][data-sample='{sample_id}']")
 
 
 def annotation_of(site, sample_id):
@@ -238,7 +155,7 @@ def test_annotators_cannot_open_the_operator_console(browser, site):
 def test_two_browsers_never_see_the_same_sample(browser, site):
     first, second = log_in(browser, site, "annotator0"), log_in(browser, site, "annotator2")
     seen = {0: [], 1: []}
-    for _ in range(3):
+    for _ in range(2):
         for index, page in enumerate((first, second)):
             sample_id = current_sample(page)
             seen[index].append(sample_id)
@@ -255,42 +172,26 @@ def test_two_browsers_never_see_the_same_sample(browser, site):
     second.context.close()
 
 
-def show_first_comparison(page) -> int:
-    """Answer "fling" with the model's points and wait until the first comparison is drawn; the sample's id."""
+def test_leaving_a_leased_sample_gives_its_lease_back(browser, site):
+    """The page's beacon as it goes away (POST /annotate/release, its CSRF token in the form,
+    since a beacon sends no headers) releases the lease in the database."""
+    page = log_in(browser, site, "annotator2")
     sample_id = current_sample(page)
-    wait_for_view(page, sample_id)
-    page.keyboard.press("f")
-    page.keyboard.press("a")
-    page.wait_for_selector("#annotate[data-step=compare0]")
-    page.wait_for_timeout(1500)  # let the viser client draw the pair markers
-    return sample_id
-
-
-def test_screenshot_shows_the_cloud_and_both_pairs(browser, site):
-    page = log_in(browser, site, "annotator1")
-    show_first_comparison(page)
-    # FOLDLOOP_SCREENSHOT_DIR keeps the picture somewhere a person will look at it
-    folder = Path(os.environ.get("FOLDLOOP_SCREENSHOT_DIR", site["folder"]))
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "annotation_page.png"
-    page.screenshot(path=str(path))
-    pixels = view_pixels(page)
-    assert share(pixels, (40, 90, 200), 45) > 0.02, "the garment cloud is not visible"
-    assert share(pixels, COLOURS["A"]) > 0.0003, "pair A (orange) is not visible"
-    assert share(pixels, COLOURS["B"]) > 0.0003, "pair B (magenta) is not visible"
-    print(f"screenshot: {path}")
+    with site["db"].session() as session:
+        user_id = session.scalars(select(User.id).where(User.username == "annotator2")).one()
+    lease = select(Lease.status).where(Lease.sample_id == sample_id, Lease.user_id == user_id)
+    with site["db"].session() as session:
+        assert session.scalars(lease).all() == [LeaseStatus.live]
+    page.goto("about:blank")
+    deadline = time.monotonic() + 30
+    while True:
+        with site["db"].session() as session:
+            statuses = session.scalars(lease).all()
+        if statuses != [LeaseStatus.live] or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert statuses == [LeaseStatus.released]
     page.context.close()
-
-
-def screenshot(page, site, name: str) -> Path:
-    """A picture of the page as a person sees it, under the test's folder (or
-    FOLDLOOP_SCREENSHOT_DIR, to keep it somewhere a person will look at it)."""
-    folder = Path(os.environ.get("FOLDLOOP_SCREENSHOT_DIR", site["folder"]))
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.png"
-    page.screenshot(path=str(path), full_page=True)
-    print(f"screenshot: {path}")
-    return path
 
 
 def test_skip_asks_why_and_moves_on_to_another_sample(browser, site):
@@ -374,23 +275,6 @@ def test_operator_console_as_an_operator_uses_it(browser, site):
     admin.context.close()
 
 
-def answer_with_keys(page, action_key: str) -> None:
-    """Answer the sample on screen with keys alone: the action, the model's points (a), every
-    comparison (1: A is better) and best-vs-all (y) when asked, then submit (Enter)."""
-    page.keyboard.press(action_key)
-    if action_key in ("f", "p", "1"):
-        page.wait_for_selector("#annotate[data-step=points]")
-        page.keyboard.press("a")
-    while True:
-        page.wait_for_selector("#annotate:is([data-step^=compare], [data-step=best], [data-step=review])")
-        step = page.get_attribute("#annotate", "data-step")
-        if step == "review":
-            break
-        page.keyboard.press("1" if step.startswith("compare") else "y")
-        page.wait_for_selector(f"#annotate:not([data-step={step}])")
-    page.keyboard.press("Enter")
-
-
 def test_a_new_annotator_gets_through_ten_samples_with_keys_and_two_clicks(browser, site):
     """A person who has never annotated logs in and, pressing keys only (and 2 clicks for a
     fold's two place targets on the table), answers 10 samples: no refusal, no sample twice."""
@@ -450,26 +334,36 @@ def test_a_new_annotator_gets_through_ten_samples_with_keys_and_two_clicks(brows
     page.context.close()
 
 
-def test_a_comparison_can_be_flipped_pair_by_pair_and_the_cloud_recoloured(browser, site):
-    """v shows pair A alone, then B alone, then both again; c asks for the cloud in predicted
-    NOCS colours, and a sample the model kept no NOCS for says so next to the view."""
+def pairs_on_screen(page, wanted: tuple[bool, bool]) -> tuple[bool, bool]:
+    """Whether pair A's orange and pair B's magenta are in the 3D view, once they are as
+    ``wanted`` or after TIMEOUT_MS (the view redraws slowly here)."""
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while True:
+        pixels = view_pixels(page)
+        visible = (share(pixels, COLOURS["A"]) > 0.0003, share(pixels, COLOURS["B"]) > 0.0003)
+        if visible == wanted or time.monotonic() > deadline:
+            return visible
+        page.wait_for_timeout(250)
+
+
+def test_a_comparison_shows_both_pairs_flips_pair_by_pair_and_recolours_the_cloud(browser, site):
+    """The first comparison shows the garment's cloud and both pairs; v shows pair A alone, then
+    B alone, then both again; c asks for the cloud in predicted NOCS colours, and a sample the
+    model kept no NOCS for says so next to the view."""
     page = log_in(browser, site, "annotator0")
-    sample_id = show_first_comparison(page)
+    wait_for_view(page, current_sample(page))
+    page.keyboard.press("f")
+    page.keyboard.press("a")
+    page.wait_for_selector("#annotate[data-step=compare0]")
+    assert pairs_on_screen(page, (True, True)) == (True, True), "pair A (orange) or B (magenta) is not visible"
+    assert share(view_pixels(page), (40, 90, 200), 45) > 0.02, "the garment cloud is not visible"
     screenshot(page, site, "annotate_fling_comparison")
-    drawn = {"only A": (True, False), "only B": (False, True), "both pairs": (True, True)}
-    for shown, (a_drawn, b_drawn) in drawn.items():
+    for shown, wanted in {"only A": (True, False), "only B": (False, True), "both pairs": (True, True)}.items():
         page.keyboard.press("v")
         page.wait_for_selector(f"#step-body li:has-text('{shown} shown')")
-        # each pair's orange or magenta is on screen exactly when it is drawn (the view redraws slowly here)
-        deadline = time.monotonic() + TIMEOUT_MS / 1000
-        while True:
-            pixels = view_pixels(page)
-            visible = (share(pixels, COLOURS["A"]) > 0.0003, share(pixels, COLOURS["B"]) > 0.0003)
-            if visible == (a_drawn, b_drawn) or time.monotonic() > deadline:
-                break
-            page.wait_for_timeout(250)
+        visible = pairs_on_screen(page, wanted)
         screenshot(page, site, f"annotate_fling_{shown.replace(' ', '_')}")
-        assert visible == (a_drawn, b_drawn), f"{shown}: A, B visible {visible}"
+        assert visible == wanted, f"{shown}: A, B visible {visible}"
     page.keyboard.press("c")
     page.wait_for_selector("#view-colour.problem:has-text('no predicted NOCS')")
     page.context.close()

@@ -16,11 +16,10 @@ from store.blobs import BlobStore
 from store.checkpoints import current_checkpoint
 from store.db import Database
 from store.models import Annotation, Garment
-from tests.app.test_browser import POINTS, answer_with_keys, browser, current_sample, log_in, served, wait_for_next
+from tests.app.browsing import POINTS, answer_with_keys, current_sample, log_in, served, wait_for_next
 from tests.learner.store_data import CATEGORY, KILL_TRAIN, make_demonstrations, publish_untrained
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
-__all__ = ["browser"]  # the Chromium fixture, shared with the page's own browser tests
 
 ANSWERS = 3  # fling samples the annotator answers; the learner trains at exactly this many
 
