@@ -9,6 +9,10 @@ run: ``GET /api/whoami`` (the HTTP overhead) and the store's own lease+submit cy
 many client processes (``bench.store_throughput.measure``, no HTTP).
 
     .venv/bin/python -m bench.http_annotation [--cycles 6] [--clients 1,8,32] [--databases sqlite,postgresql]
+        [--threads 8] [--profile 25]
+
+``--profile N`` runs cProfile in every server thread around each request and prints the N
+functions with the most cumulative time over all requests, to say where the server's time goes.
 
 The load test of tests/reliability drives the same clients (``annotate``) and checks the
 store afterwards with ``audit``.
@@ -17,10 +21,12 @@ store afterwards with ``audit``.
 from __future__ import annotations
 
 import argparse
+import cProfile
 import http.client
 import json
 import logging
 import os
+import pstats
 import sys
 import tempfile
 import threading
@@ -181,6 +187,33 @@ class RoundTrips:
             event.remove(self.engine, kind, listener)
 
 
+class Profiled:
+    """A WSGI app under cProfile: each server thread profiles its own requests (cProfile sees
+    only the thread it runs in); ``stats`` merges the threads' profiles."""
+
+    def __init__(self, wsgi_app: Any) -> None:
+        self.wsgi_app, self.profiles, self.lock = wsgi_app, {}, threading.Lock()
+
+    def __call__(self, environ: dict[str, Any], start_response: Any) -> Any:
+        with self.lock:
+            profile = self.profiles.setdefault(threading.get_ident(), cProfile.Profile())
+        return profile.runcall(self._whole, environ, start_response)
+
+    def _whole(self, environ: dict[str, Any], start_response: Any) -> list[bytes]:
+        body = self.wsgi_app(environ, start_response)
+        try:
+            return list(body)  # the body too: building a streamed one is work of the request
+        finally:
+            getattr(body, "close", lambda: None)()
+
+    def stats(self) -> pstats.Stats:
+        first, *rest = self.profiles.values()
+        stats = pstats.Stats(first)
+        for profile in rest:
+            stats.add(profile)
+        return stats
+
+
 def serve(app: Any, threads: int = 8) -> Any:
     """The app served by waitress on a free loopback port, in a daemon thread."""
     logging.getLogger("waitress.queue").setLevel(logging.ERROR)  # "task queue depth" is expected under load
@@ -231,7 +264,7 @@ def percentiles(tally: Tally) -> dict[str, tuple[float, float, int]]:
 # --- the benchmark ----------------------------------------------------------------------------
 
 
-def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
+def bench_one(kind: str, clients: int, cycles: int, points: int, threads: int, profile_top: int) -> None:
     from factories import make_accounts, make_samples
 
     from app import create_app
@@ -247,7 +280,8 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     make_samples(db, app.extensions["foldloop.store"][1], clients * cycles, points=points)
     tokens = [create_token(db, user.username, "bench")[1] for user in accounts.annotators]
     viewer = start_viewer(app, "127.0.0.1", 0)
-    server = serve(app, threads=8)
+    profiled = Profiled(app.wsgi_app) if profile_top else None
+    server = serve(profiled or app, threads=threads)
     port = server.effective_port
     whoami = Tally()
     probe = AnnotatorClient(port, tokens[0], whoami)
@@ -256,6 +290,8 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     views = [viewer.open_view(user.id)[0] for user in accounts.annotators]
     tally = Tally()
     trips = RoundTrips(app.extensions["foldloop.store"][0].engine)
+    if profiled is not None:
+        profiled.profiles.clear()  # the whoami probe above is not the annotation path
     seconds = run_clients(port, tokens, cycles, tally, views)
     trips.stop()
     after = audit(db, tally)
@@ -266,7 +302,7 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     drop()
     store = measure(kind, clients, max(cycles, 10), folder)  # the store's own cycle, in processes, no HTTP
     http_rate = tally.cycles / seconds
-    print(f"\n{kind}, {clients} clients, {tally.cycles} cycles: {http_rate:.1f} cycles/s over HTTP; "
+    print(f"\n{kind}, {clients} clients, {threads} server threads, {tally.cycles} cycles: {http_rate:.1f} cycles/s over HTTP; "
           f"store alone {store['cycles_per_s']:.1f} cycles/s (HTTP = {http_rate / store['cycles_per_s']:.2f} x store); "
           f"GET /api/whoami p50 {np.median(whoami.seconds['/api/whoami']) * 1000:.2f} ms; errors {dict(tally.errors) or 0}")
     for endpoint, (p50, p99, calls) in percentiles(tally).items():
@@ -275,6 +311,9 @@ def bench_one(kind: str, clients: int, cycles: int, points: int) -> None:
     print(f"  database round trips per cycle: {sum(per_cycle.values()):.1f} "
           f"({', '.join(f'{kind} {count:.1f}' for kind, count in per_cycle.items())})")
     print(f"  store afterwards: {after}")
+    if profiled is not None:
+        print(f"  server profile over {len(profiled.profiles)} threads, by cumulative time:")
+        profiled.stats().sort_stats("cumulative").print_stats(profile_top)
 
 
 def main() -> None:
@@ -283,12 +322,15 @@ def main() -> None:
     parser.add_argument("--clients", default="1,8,32")
     parser.add_argument("--databases", default="sqlite,postgresql")
     parser.add_argument("--points", type=int, default=20_000, help="points per sample cloud")
+    parser.add_argument("--threads", type=int, default=8, help="waitress threads (foldloop web runs 8)")
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="profile the server's requests and print the top N functions")
     args = parser.parse_args()
     os.environ.setdefault("FOLDLOOP_PASSWORD_HASH_METHOD", "pbkdf2:sha256:1000")
     print(f"load: {os.getloadavg()}")
     for kind in args.databases.split(","):
         for clients in (int(n) for n in args.clients.split(",")):
-            bench_one(kind, clients, args.cycles, args.points)
+            bench_one(kind, clients, args.cycles, args.points, args.threads, args.profile)
     print(f"load: {os.getloadavg()}")
 
 
