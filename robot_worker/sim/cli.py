@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import click
@@ -18,7 +19,9 @@ def sim() -> None:
 @click.option("--category", type=click.Choice([c.value for c in GarmentCategory]), required=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
-def preview(category: str, seed: int, out: Path) -> None:
+@click.option("--spacing", type=click.FloatRange(0.01, 0.1), default=None,
+              help="Cloth grid step (m), as the worker's --sim-spacing; default: the garment's own (~2 cm).")
+def preview(category: str, seed: int, out: Path, spacing: float | None) -> None:
     """Run one expert episode and write a PNG strip of RGB/depth/mask before and after each step."""
     from robot_worker.sim.expert import run_expert_episode
     from robot_worker.sim.garment import garment_set
@@ -26,6 +29,8 @@ def preview(category: str, seed: int, out: Path) -> None:
     from robot_worker.sim.rig import SimRig
 
     template = garment_set(category, Split.train, seed + 1, seed=0)[seed]
+    if spacing is not None:
+        template = dataclasses.replace(template, spacing=spacing)
     rig = SimRig(template, seed)
     recipe, _ = rig.reset()
     records = run_expert_episode(rig)  # the very episode the bench and the learner see

@@ -201,34 +201,40 @@ def test_a_flat_shirt_lies_still(category):
         assert np.abs(rig.positions[:, :2] - rig.mesh.canonical[:, :2]).max() < 0.02
 
 
+@pytest.fixture(scope="module")
+def coarse_crumples() -> dict[tuple[str, int], SimRig]:
+    """Coarse shirts of both categories, seeds 0-2, each lifted by one point and dropped as an
+    episode starts: made once for the tests that only look at these states (read, never moved)."""
+    rigs = {}
+    for category in ("short_sleeve", "long_sleeve"):
+        for seed in range(3):
+            rig = SimRig(coarse(category, index=seed), seed=seed)
+            rig.reset("random_lift")
+            rigs[category, seed] = rig
+    return rigs
+
+
 @pytest.mark.slow
-def test_crumple_is_finite_bounded_and_deterministic():
+def test_crumple_is_finite_bounded_and_deterministic(coarse_crumples):
     strains = []
-    for seed in range(3):
-        rig = SimRig(coarse(index=seed), seed=seed)
-        rig.reset("random_lift")
+    for rig in coarse_crumples.values():
         assert np.isfinite(rig.positions).all()
         assert np.abs(rig.positions[:, :2]).max() < 2.0 and rig.positions[:, 2].max() < 0.3
         strains.append(np.percentile(np.abs(rig.cloth.edge_strain()), 95))
     assert max(strains) < 0.1
     again = SimRig(coarse(index=2), seed=2)
     again.reset("random_lift")
-    np.testing.assert_array_equal(again.positions, rig.positions)
+    np.testing.assert_array_equal(again.positions, coarse_crumples["short_sleeve", 2].positions)
 
 
 @pytest.mark.slow
-def test_the_crumple_leaves_few_sheets_through_each_other():
+def test_the_crumple_leaves_few_sheets_through_each_other(coarse_crumples):
     """Issue 13 item 1: every episode starts from a shirt lifted by one point and dropped onto
     itself. With a primitive's 12 substeps a falling layer crossed the layer gap in under two
     substeps and the drop left these coarse shirts with a median of 108.5 crossings (short and long
     sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); with ``crumple_substeps`` (36) 26.5
     (6, 30, 11 and 62, 46, 23). Issue 13's aim of at most 5 is not met yet: this guards the gain."""
-    crossings = []
-    for category in ("short_sleeve", "long_sleeve"):
-        for seed in range(3):
-            rig = SimRig(coarse(category, index=seed), seed=seed)
-            rig.reset("random_lift")
-            crossings.append(count_crossings(rig.positions, rig.mesh))
+    crossings = [count_crossings(rig.positions, rig.mesh) for rig in coarse_crumples.values()]
     assert np.median(crossings) <= 40, crossings
 
 
@@ -319,8 +325,13 @@ def test_count_crossings_sees_the_front_layer_through_the_back():
 
 @pytest.mark.slow
 def test_cli_preview_writes_png(tmp_path):
+    """A whole expert episode drawn as a strip, on a 5 cm grid (the default ~2 cm one took minutes
+    here; the strip is drawn the same way); a grid step out of range is refused by name."""
     out = tmp_path / "strip.png"
-    result = CliRunner().invoke(main, ["sim", "preview", "--category", "short_sleeve", "--seed", "1", "--out", str(out)])
+    command = ["sim", "preview", "--category", "short_sleeve", "--seed", "1", "--out", str(out)]
+    refused = CliRunner().invoke(main, [*command, "--spacing", "0.5"])
+    assert refused.exit_code == 1 and "Invalid value for '--spacing'" in refused.output and not out.exists()
+    result = CliRunner().invoke(main, [*command, "--spacing", "0.05"])
     assert result.exit_code == 0, result.output
     assert "wrote" in result.output and out.stat().st_size > 10_000
     import cv2
