@@ -33,10 +33,14 @@ _SOFT_TARGETS = torch.tensor([[0.85, 0.15], [0.15, 0.85], [0.5, 0.5]])
 # ActionType as ints for targets["action"]: the position in ActionType.
 ACTION_CODES: dict[ActionType, int] = {a: i for i, a in enumerate(ActionType)}
 
-# Relative weights (the authors': cls 0.1, keypoints 100, NOCS 100, offsets 10, R_A 0.2).
+# Relative weights (the authors': cls 0.1, keypoints 100, NOCS 100, offsets 10, R_A 0.2). The
+# smoothed BCE is ours at 10: at the authors' 0.1 (their cls weight covered it), 90 steps of a
+# tiny model on flat and crumpled shirts scored both 0.47-0.49 though the global feature told
+# them apart; at 10 they scored 0.995 and 0.003 (tests/learner/test_smoothed.py's data).
 DEFAULT_WEIGHTS: dict[str, float] = {
     "variety_nocs": 100.0, "variety_xyz": 10.0, "candidate_bce": 0.1, "nocs": 100.0,
-    "action_points": 10.0, "classification": 0.1, "reward_c": 1.0, "reward_a": 0.2, "preference": 1.0,
+    "action_points": 10.0, "classification": 0.1, "smoothed": 10.0, "reward_c": 1.0, "reward_a": 0.2,
+    "preference": 1.0,
 }
 
 
@@ -113,14 +117,13 @@ def point_regression_loss(pred: torch.Tensor, target: torch.Tensor,
 
 
 def classification_loss(unfold_logits: torch.Tensor, fold_logits: torch.Tensor,
-                        smoothed_logit: torch.Tensor, action: torch.Tensor,
-                        smoothed: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of the action's stage head plus BCE of the smoothed logit.
+                        action: torch.Tensor, smoothed: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the action's stage head.
 
     Args:
         unfold_logits: (B, 3) over UNFOLDING_ACTIONS; fold_logits: (B, 4) over FOLDING_ACTIONS.
-        smoothed_logit: (B,). action: (B,) ACTION_CODES. smoothed: (B,) 0/1 whether the garment
-            lies smooth (``learner.datasets._smoothed``).
+        action: (B,) ACTION_CODES. smoothed: (B,) 0/1 whether the garment lies smooth
+            (``learner.datasets._smoothed``).
     The head is the action's: fling and pick_and_place are unfolding's, fold1, fold2 and done
     folding's, and a drag (in both) is folding's when the garment is smoothed. ``smoothed`` is
     not the stage: a folded garment is in the folding stage and does not lie smooth.
@@ -131,8 +134,20 @@ def classification_loss(unfold_logits: torch.Tensor, fold_logits: torch.Tensor,
     folding = (unfold_idx < 0) | ((fold_idx >= 0) & (smoothed > 0.5))
     ce_u = F.cross_entropy(unfold_logits, unfold_idx.clamp(min=0), reduction="none")
     ce_f = F.cross_entropy(fold_logits, fold_idx.clamp(min=0), reduction="none")
-    ce = torch.where(folding, ce_f, ce_u).sum() / max(b, 1)
-    return ce + F.binary_cross_entropy_with_logits(smoothed_logit, smoothed.to(smoothed_logit.dtype))
+    return torch.where(folding, ce_f, ce_u).sum() / max(b, 1)
+
+
+def smoothed_loss(logit: torch.Tensor, smoothed: torch.Tensor) -> torch.Tensor:
+    """BCE of the smoothed logit (B,) against ``smoothed`` (B,) 0/1, in which the positives and
+    the negatives of the batch weigh half each (a plain mean when the batch has only one kind).
+    Smooth states are the rarer kind (about 1 step in 5 of an expert episode), and a plain mean
+    pulls every score towards that base rate."""
+    target = smoothed.to(logit.dtype)
+    per = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    positive = target > 0.5
+    if bool(positive.all()) or not bool(positive.any()):
+        return per.mean()
+    return 0.5 * (per[positive].mean() + per[~positive].mean())
 
 
 def _stage_index(action: torch.Tensor, stage: tuple[ActionType, ...]) -> torch.Tensor:
@@ -198,10 +213,11 @@ def ufonet_losses(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]
     w = {**DEFAULT_WEIGHTS, **(weights or {})}
     losses: dict[str, torch.Tensor] = {}
     action = targets.get(keys.ACTION)
-    if action is not None and keys.SMOOTHED in targets:
-        losses["classification"] = classification_loss(
-            out[keys.UNFOLD_LOGITS], out[keys.FOLD_LOGITS], out[keys.SMOOTHED_LOGIT], action,
-            targets[keys.SMOOTHED])
+    if keys.SMOOTHED in targets:
+        losses["smoothed"] = smoothed_loss(out[keys.SMOOTHED_LOGIT], targets[keys.SMOOTHED])
+        if action is not None:
+            losses["classification"] = classification_loss(out[keys.UNFOLD_LOGITS], out[keys.FOLD_LOGITS], action,
+                                                            targets[keys.SMOOTHED])
     if keys.NOCS_TARGET in targets:
         losses["nocs"] = symmetric_nocs_loss(out[keys.NOCS], targets[keys.NOCS_TARGET])
     is_fling = None if action is None else action == ACTION_CODES[ActionType.fling]

@@ -7,7 +7,7 @@ import torch
 
 from learner.losses import (
     ACTION_CODES, COMPARISON_CODES, action_points_loss, candidate_bce_loss, classification_loss, encode_comparisons,
-    point_regression_loss, preference_loss, reward_regression_loss, symmetric_nocs_loss,
+    point_regression_loss, preference_loss, reward_regression_loss, smoothed_loss, symmetric_nocs_loss,
     ufonet_losses, variety_loss,
 )
 from policy import keys
@@ -99,15 +99,11 @@ def test_reward_regression_is_smooth_l1_with_beta_1_as_the_authors():
 def test_classification_uses_the_stage_head():
     unfold = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     fold = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
-    smoothed_logit = torch.tensor([-1.0, 2.0])
     action = torch.tensor([ACTION_CODES[ActionType.fling], ACTION_CODES[ActionType.fold1]])
-    smoothed = torch.tensor([0.0, 1.0])
     ce0 = -math.log(math.exp(2) / (math.exp(2) + 2))
     ce1 = -math.log(math.exp(3) / (math.exp(3) + 3))
-    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
-    bce = -(math.log(1 - sig(-1.0)) + math.log(sig(2.0))) / 2
-    got = classification_loss(unfold, fold, smoothed_logit, action, smoothed)
-    assert got.item() == pytest.approx((ce0 + ce1) / 2 + bce, rel=1e-6)
+    got = classification_loss(unfold, fold, action, torch.tensor([0.0, 1.0]))
+    assert got.item() == pytest.approx((ce0 + ce1) / 2, rel=1e-6)
 
 
 def test_the_head_is_the_actions_and_a_drag_goes_by_smoothed():
@@ -115,15 +111,26 @@ def test_the_head_is_the_actions_and_a_drag_goes_by_smoothed():
     heads, trains folding's when the garment is smoothed and unfolding's when not."""
     unfold = torch.tensor([[0.0, 1.0, 0.0]] * 3)  # drag is 1 in unfolding ...
     fold = torch.tensor([[0.0, 0.0, 2.0, 0.0]] * 3)  # ... fold2 is 2 in folding
-    logit = torch.zeros(3)
     action = torch.tensor([ACTION_CODES[ActionType.fold2], ACTION_CODES[ActionType.drag],
                            ACTION_CODES[ActionType.drag]])
-    smoothed = torch.tensor([0.0, 1.0, 0.0])
     ce_fold2 = -math.log(math.exp(2) / (math.exp(2) + 3))
     ce_drag_folding = -math.log(1 / (math.exp(2) + 3))
     ce_drag_unfolding = -math.log(math.exp(1) / (math.exp(1) + 2))
-    got = classification_loss(unfold, fold, logit, action, smoothed)
-    assert got.item() == pytest.approx((ce_fold2 + ce_drag_folding + ce_drag_unfolding) / 3 + math.log(2), rel=1e-6)
+    got = classification_loss(unfold, fold, action, torch.tensor([0.0, 1.0, 0.0]))
+    assert got.item() == pytest.approx((ce_fold2 + ce_drag_folding + ce_drag_unfolding) / 3, rel=1e-6)
+
+
+def test_the_smoothed_bce_weighs_the_positives_and_the_negatives_half_each():
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    logit = torch.tensor([2.0, -1.0, 0.5, 0.0])
+    positive, negatives = -math.log(sig(2.0)), [-math.log(1 - sig(x)) for x in (-1.0, 0.5, 0.0)]
+    got = smoothed_loss(logit, torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    assert got.item() == pytest.approx(0.5 * positive + 0.5 * sum(negatives) / 3, rel=1e-6)
+    # one kind only: the plain mean
+    assert smoothed_loss(logit[1:], torch.zeros(3)).item() == pytest.approx(sum(negatives) / 3, rel=1e-6)
+    out = {keys.SMOOTHED_LOGIT: logit}
+    assert ufonet_losses(out, {keys.SMOOTHED: torch.tensor([1.0, 0.0, 0.0, 0.0])})["smoothed"].item() \
+        == pytest.approx(got.item())
 
 
 def pref_direct(r1, r2, labels):
