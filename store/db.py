@@ -73,6 +73,19 @@ class Database:
         self.url = url
         self.engine = make_engine(url, **engine_kwargs)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        # what a transaction() and a read-only session() set on their connection. PostgreSQL
+        # reads run in autocommit: under READ COMMITTED (the store's level, PostgreSQL's
+        # default) every statement sees what was committed before it, inside a transaction or
+        # not, so a BEGIN and a ROLLBACK around reads cost two round trips and change nothing.
+        # SQLite keeps a transaction per read: there it is one snapshot for the whole session.
+        if self.dialect == "sqlite":
+            self._write_options, self._read_options = {_SQLITE_BEGIN: "IMMEDIATE"}, {_SQLITE_BEGIN: "DEFERRED"}
+        elif self.dialect == "postgresql":
+            self._write_options, self._read_options = {"isolation_level": "READ COMMITTED"}, {"isolation_level": "AUTOCOMMIT"}
+        else:
+            self._write_options = self._read_options = {}
+        self._writer, self._reader = (self.engine.execution_options(**options)
+                                      for options in (self._write_options, self._read_options))
         # per thread (and per asyncio task): the scope this thread's request runs in, if any
         self._scope: ContextVar[_Scope | None] = ContextVar(f"foldloop_scope_{id(self)}", default=None)
 
@@ -83,20 +96,12 @@ class Database:
     @contextmanager
     def transaction(self) -> Iterator[Session]:
         """A session whose work commits on success and rolls back on any exception."""
-        connection = self._scoped_connection()
-        try:
-            with self._session_on(connection) as session, session.begin():
-                if self.dialect == "sqlite":
-                    session.connection(execution_options={_SQLITE_BEGIN: "IMMEDIATE"})
-                yield session
-        finally:
-            if connection is not None and self.dialect == "sqlite":
-                # a Connection keeps its execution options: the scope's next read must begin deferred
-                connection.execution_options(**{_SQLITE_BEGIN: "DEFERRED"})
+        with self._session(write=True) as session, session.begin():
+            yield session
 
     def session(self) -> Session:
         """A plain session for read-only use by callers that manage it themselves."""
-        return self._session_on(self._scoped_connection())
+        return self._session(write=False)
 
     @contextmanager
     def scope(self) -> Iterator[None]:
@@ -110,21 +115,21 @@ class Database:
             scope = self._scope.get()
             self._scope.reset(token)
             if scope is not None and scope.connection is not None:
-                scope.connection.close()  # back to the pool; rolls back anything left open
+                scope.connection.close()  # back to the pool, reset; rolls back anything left open
 
-    def _scoped_connection(self) -> Connection | None:
-        """The scope's connection when this thread is in a scope and that connection is free;
-        None (a connection of its own from the pool, as outside a scope) when a session of the
-        scope is still open around this one, whose transaction must stay apart."""
+    def _session(self, *, write: bool) -> Session:
+        """A session on the scope's connection, set for writing or reading, when this thread
+        is in a scope and that connection is free; else on a connection of its own from the
+        pool, as outside a scope. A session opened while another of the scope is still open
+        around it gets its own, so their transactions stay apart."""
         scope = self._scope.get()
-        if scope is None:
-            return None
-        if scope.connection is None:
+        if scope is not None and scope.connection is None:
             scope.connection = self.engine.connect()
-        return None if scope.connection.in_transaction() else scope.connection
-
-    def _session_on(self, connection: Connection | None) -> Session:
-        return self._sessions() if connection is None else self._sessions(bind=connection)
+        if scope is None or scope.connection.in_transaction():
+            return self._sessions(bind=self._writer if write else self._reader)
+        # a Connection keeps its options until they are set again: set them for every session
+        scope.connection.execution_options(**(self._write_options if write else self._read_options))
+        return self._sessions(bind=scope.connection)
 
     def dispose(self) -> None:
         self.engine.dispose()

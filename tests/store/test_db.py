@@ -3,6 +3,7 @@ nothing else about them changes, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -106,3 +107,28 @@ def test_sqlite_reads_after_a_write_in_a_scope_begin_deferred(db):
         with db.transaction() as session:
             session.execute(update(User).values(session_version=3))
     assert begins == ["BEGIN IMMEDIATE", "BEGIN DEFERRED", "BEGIN IMMEDIATE"]
+
+
+def test_postgresql_reads_open_no_transaction_and_writes_do(request, tmp_path):
+    """A read-only session on PostgreSQL runs in autocommit (no BEGIN, no ROLLBACK: two round
+    trips saved per read), in a scope or not; a transaction is a transaction, at READ COMMITTED.
+    (SQLite keeps its one-snapshot read transaction: the test above.)"""
+    from conftest import make_database  # tests/conftest.py
+
+    pg = make_database("postgresql", tmp_path, request)
+    make_accounts(pg, annotators=1)
+
+    def server_side(session) -> tuple[str, str]:
+        session.scalar(select(func.count(User.id)))
+        raw = session.connection().connection.dbapi_connection
+        return raw.info.transaction_status.name, session.scalar(select(func.current_setting("transaction_isolation")))
+
+    for scoped in (False, True):
+        with pg.scope() if scoped else contextlib.nullcontext():
+            with pg.session() as session:
+                assert server_side(session) == ("IDLE", "read committed")
+            with pg.transaction() as session:
+                assert server_side(session) == ("INTRANS", "read committed")
+            with pg.session() as session:
+                assert server_side(session)[0] == "IDLE"
+    pg.dispose()
