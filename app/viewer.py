@@ -66,12 +66,13 @@ from urllib.parse import parse_qs, quote, urlsplit
 import numpy as np
 from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from sqlalchemy import select
 
 from policy.keys import PRED_INDEX, PRED_NOCS
 from store import questions
+from store.enums import LeaseStatus
 from store.errors import Forbidden, InvalidInput, NotFound
-from store.leasing import holds_live_lease
-from store.models import Sample
+from store.models import Lease, Sample, utcnow
 from store.samples import load_arrays
 
 if TYPE_CHECKING:
@@ -445,6 +446,10 @@ class Viewer:
         client.gui.configure_theme(show_logo=False, show_share_button=False)
         client.gui.main_panel.minimize()
         client.scene.set_up_direction("+z")
+        # viser's default light casts shadows in 3 cascades: every frame renders 3 shadow maps
+        # and shades against them. Nothing here needs a shadow, and with software WebGL (no GPU)
+        # they cost a click 2,057 -> 1,394 ms (bench.browser_annotation, click -> point registered p50)
+        client.scene.configure_default_lights(cast_shadow=False)
         try:
             view = self.view_for_token(self._handshake_token(client))
             self._check_session(client, view)
@@ -669,7 +674,10 @@ def lease_holder(db: Database) -> Callable[[int, int], bool]:
     """``Viewer``'s ``lease_held`` for a store: whether a user holds a live, unexpired lease on a sample."""
 
     def held(user_id: int, sample_id: int) -> bool:
-        return holds_live_lease(db, user_id, sample_id)
+        with db.session() as session:
+            return session.scalar(select(Lease.id).where(
+                Lease.user_id == user_id, Lease.sample_id == sample_id, Lease.status == LeaseStatus.live,
+                Lease.expires_at > utcnow()).limit(1)) is not None
 
     return held
 

@@ -67,10 +67,14 @@ WATCH_DOM = """() => {
   new MutationObserver(() => window.__marks.push([Date.now() / 1000, document.querySelector('#annotate').dataset.step,
     document.querySelectorAll('#step-body .swatch.pick').length])).observe(document.querySelector('#annotate'),
     { attributes: true, childList: true, subtree: true });
-  window.__polls = [];  // when each answer of the 3D view's long poll reached the page's script
+  window.__polls = [];  // when the headers of each answer of the 3D view's long poll reached the page's script
+  window.__bodies = [];  // ... and when its body (the view's state) had
   const fetch = window.fetch;
   window.fetch = (url, options) => fetch(url, options).then((response) => {
-    if (String(url).includes('/annotate/view/')) window.__polls.push(Date.now() / 1000);
+    if (String(url).includes('/annotate/view/')) {
+      window.__polls.push(Date.now() / 1000);
+      response.clone().text().then(() => window.__bodies.push(Date.now() / 1000));
+    }
     return response;
   });
 }"""
@@ -206,7 +210,7 @@ def annotate(page, wire: Wire, viser_url: str, samples: int, points: int,
     for n in range(samples + 2):
         stats: dict[str, list[float]] = {key: [] for key in ("cloud", "key", "key_dom", "click", "to_server",
                                                              "to_pointerup", "to_sent", "to_callback", "long_tasks",
-                                                             "to_dom", "to_answer", "to_script", "bytes", "view_bytes")}
+                                                             "to_dom", "to_answer", "to_script", "to_body", "bytes", "view_bytes")}
         per_sample.append(stats)
         lease_at = wire.lease_starts[-1]
         wait_step(page, "action")
@@ -237,7 +241,9 @@ def annotate(page, wire: Wire, viser_url: str, samples: int, points: int,
             answered = next(at for at in answers if at >= server_clicks[seen])
             stats["to_answer"].append(answered - server_clicks[seen])
             polls = page.evaluate("() => window.__polls")
-            stats["to_script"].append(next(at for at in polls if at >= answered - 0.005) - answered)
+            heard = next(at for at in polls if at >= answered - 0.005)
+            stats["to_script"].append(heard - answered)
+            stats["to_body"].append(next(at for at in page.evaluate("() => window.__bodies") if at >= heard) - heard)
         wait_step(page, "review")
         stats["view_bytes"].append(wire.bytes_since(lease_at))
         stats["bytes"].append(wire.bytes_since(lease_at) + wire.sample_bytes[-1])
@@ -307,6 +313,7 @@ def main() -> None:
     print(figure("  server callback -> DOM lists it", stats["to_dom"], baseline))
     print(figure("    callback -> long poll answered", stats["to_answer"], baseline))
     print(figure("    answer -> page's script has it", stats["to_script"], baseline))
+    print(figure("    headers -> body read", stats["to_body"], baseline))
     print(f"bytes per sample: {np.mean(stats['bytes']) / 1000:.1f} kB received, of which the 3D view's websocket "
           f"{np.mean(stats['view_bytes']) / 1000:.1f} kB ({np.mean(stats['view_bytes']) / args.points:.2f} bytes/point "
           f"at {args.points} points) and /api/sample {np.mean(stats['bytes']) / 1000 - np.mean(stats['view_bytes']) / 1000:.1f} kB")
