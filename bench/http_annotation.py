@@ -165,7 +165,9 @@ def run_clients(port: int, tokens: list[str], cycles: int, tally: Tally, views: 
 
 class RoundTrips:
     """The database round trips the served app makes, by kind, counted on its engine: pool
-    checkouts (each pays a pre-ping), BEGIN, statements, COMMIT and ROLLBACK."""
+    checkouts (each pays a pre-ping), BEGIN, statements, COMMIT and ROLLBACK. A connection in
+    autocommit (PostgreSQL's read sessions) sends no BEGIN, COMMIT or ROLLBACK, though the
+    engine still reports them: those are not counted."""
 
     KINDS = ("checkout", "begin", "before_cursor_execute", "commit", "rollback")
 
@@ -177,7 +179,10 @@ class RoundTrips:
             event.listen(engine, kind, listener)
 
     def _counter(self, name: str) -> Any:
-        def count(*_args: Any) -> None:
+        def count(*args: Any) -> None:
+            if name in {"begin", "commit", "rollback"} and \
+                    args[0].get_execution_options().get("isolation_level") == "AUTOCOMMIT":
+                return
             with self.lock:  # the server's threads all count here
                 self.counts[name] += 1
         return count
