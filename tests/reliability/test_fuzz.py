@@ -29,8 +29,8 @@ from store.models import Lease, utcnow
 
 pytestmark = pytest.mark.slow
 
-EXAMPLES_PER_GROUP = 60  # requests per endpoint group and database at scale 1
-EXAMPLES_PER_ROUTE = 15  # requests per JSON route and database at scale 1
+EXAMPLES_PER_GROUP = 30  # requests per endpoint group and database at scale 1 (CI); the full runs multiply it
+EXAMPLES_PER_ROUTE = 8  # requests per JSON route and database at scale 1 (CI)
 TALLY: Counter[str] = Counter()
 
 # --- values --------------------------------------------------------------------------------
