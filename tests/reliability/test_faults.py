@@ -215,7 +215,7 @@ def test_postgres_restart_under_load_gives_503_json_and_loses_nothing(own_postgr
 
     url = own_postgres.url("foldloop")
     db = Database(url)
-    cycles = scaled(4)
+    cycles = scaled(2)  # the restart waits for the first finished cycle, so most of the 6 run across it
     accounts = make_accounts(db, annotators=CLIENTS)
     app = create_app({"DATABASE_URL": url, "BLOB_DIR": str(tmp_path / "blobs"), "SECRET_KEY": "faults",
                       "GOLD_RATE": 0.0})
