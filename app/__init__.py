@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import secrets
 from collections.abc import Callable, Iterable
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +80,14 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
     def _navigation() -> dict[str, Any]:
         return {"nav_links": lambda: [link for link in NAV if link[0] in app.view_functions]}
 
+    app.add_template_filter(when)
     return app
+
+
+def when(iso_time: str) -> str:
+    """A stored time as a person reads it on a page, to the minute and in the store's zone (UTC);
+    JSON replies keep the full ISO string for scripts."""
+    return datetime.fromisoformat(iso_time).astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
 
 
 def _in_database_scope(wsgi_app: Callable[..., Iterable[bytes]], db: store.Database) -> Callable[..., Iterable[bytes]]:

@@ -1,3 +1,5 @@
+import re
+
 from sqlalchemy import select
 
 from store.accounts import create_token
@@ -22,6 +24,7 @@ def test_page_shows_versions_with_summary_metrics_and_current(client, auth, acco
     page = client.get("/checkpoints/").data
     assert b"v1" in page and b"annotations_up_to" in page and b"1200" in page and b"0.8125" in page
     assert b"No checkpoint is current yet" in page and b"Publish &amp; make current" in page
+    assert re.search(rb"<td>\d{4}-\d\d-\d\d \d\d:\d\d UTC</td>", page)  # when it was made, not an ISO string
 
 
 def test_operator_publishes_rolls_back_and_retires_each_with_an_audit_event(client, auth, accounts, db, app_blobs):

@@ -1,3 +1,5 @@
+import re
+
 from factories import make_samples
 from sqlalchemy import select
 
@@ -34,6 +36,7 @@ def test_admin_marks_gold_from_the_page_and_sees_flagged_annotators(client, auth
     _answer(db, app_blobs, bad, {"action": "done", "seconds_spent": 4.0}, "b", gold_rate=1.0)
     page = client.get("/exam/").data.decode()
     assert "annotation %d by admin (fling)" % reference.id in page
+    assert re.search(r"<td>\d{4}-\d\d-\d\d \d\d:\d\d UTC</td>", page)  # when, as people read it, not ISO
     assert "gold action accuracy 0% &lt; 80%" in page  # annotator1 answered "done" to a fling
     assert "0.5 cm" in page  # annotator0's mean point error
     assert "min action accuracy" in page
