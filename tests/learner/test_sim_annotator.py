@@ -77,11 +77,12 @@ def _app(db: Database, blob_dir: Path, lease_seconds: int) -> Flask:
 
 @pytest.fixture
 def served(db: Database, tmp_path: Path) -> Iterator[Served]:
-    """A served app whose leases expire after 2 s unless renewed (rollouts take longer, so an
-    answer only lands if the annotator's heartbeats work), and an annotator's API token."""
+    """A served app whose leases expire after 6 s unless renewed (rollouts take minutes, so an
+    answer only lands if the annotator's heartbeats work), and an annotator's API token. 2 s was
+    too tight for a machine under load: one late heartbeat (every 1 s) lost the lease."""
     accounts = make_accounts(db, annotators=1)
     _, token = create_token(db, accounts.annotators[0].username, "sim annotator")
-    with serving(_app(db, tmp_path / "blobs", lease_seconds=2), _free_port()) as url:
+    with serving(_app(db, tmp_path / "blobs", lease_seconds=6), _free_port()) as url:
         yield Served(url, db, LocalBlobStore(tmp_path / "blobs"), token)
 
 
@@ -174,7 +175,7 @@ def test_rollout_answers_like_the_expert_and_the_simulated_outcome(served: Serve
     summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="rollout",
                                            stop_when_empty=True, seed=0)).run()
 
-    assert (summary.annotated, summary.skipped) == (1, 0)  # landed although the lease is 2 s: heartbeats
+    assert (summary.annotated, summary.skipped) == (1, 0)  # landed although the lease is 6 s: heartbeats
     annotation = _annotation(served.db, logged.sample.id)
     assert annotation.action.value == "fling"
     np.testing.assert_allclose(annotation.action_points, expected.points, atol=1e-6)
