@@ -1,5 +1,7 @@
 """Many annotator processes leasing and submitting at once: nothing is double-leased, lost or
-duplicated. These are the issue's acceptance figures; they print them."""
+duplicated. They print their figures. At the CI scale each process runs 150 cycles (16 x 150 on
+PostgreSQL, 4 x 150 on SQLite); the store issue's acceptance runs of 500 cycles a process are
+``FOLDLOOP_RELIABILITY_SCALE=3.34``, as for the reliability suites."""
 
 from __future__ import annotations
 
@@ -10,8 +12,11 @@ import pytest
 from sqlalchemy import func, select
 
 from bench.lease_load import run_clients, seed_pool
+from reliability.world import scaled
 from store.enums import LeaseStatus
 from store.models import Annotation, Lease, Sample
+
+CYCLES = 150  # lease + submit cycles per process at the CI scale
 
 
 def _max_overlapping_live_leases(db) -> int:
@@ -55,7 +60,7 @@ def _check(db, results, cycles, clients):
 @pytest.mark.postgres
 @pytest.mark.parametrize("any_db", ["postgresql"], indirect=True)
 def test_sixteen_processes_on_postgresql(any_db, blobs):
-    clients, cycles = 16, 500
+    clients, cycles = 16, scaled(CYCLES)
     users = seed_pool(any_db, blobs, samples=clients * cycles + 500, annotators=clients)
     _check(any_db, run_clients(any_db.url, blobs.root, users, cycles), cycles, clients)
 
@@ -63,6 +68,6 @@ def test_sixteen_processes_on_postgresql(any_db, blobs):
 @pytest.mark.slow
 @pytest.mark.parametrize("any_db", ["sqlite"], indirect=True)
 def test_four_processes_on_sqlite(any_db, blobs):
-    clients, cycles = 4, 500
+    clients, cycles = 4, scaled(CYCLES)
     users = seed_pool(any_db, blobs, samples=clients * cycles + 200, annotators=clients)
     _check(any_db, run_clients(any_db.url, blobs.root, users, cycles), cycles, clients)
