@@ -19,8 +19,8 @@ from flask import session as cookie_session
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
 from flask_wtf.csrf import CSRFProtect
-from wtforms import PasswordField, StringField
-from wtforms.validators import DataRequired, Length
+from wtforms import Field, PasswordField, StringField
+from wtforms.validators import DataRequired, Length, StopValidation
 
 from app import database, security
 from store import accounts
@@ -108,9 +108,16 @@ def role_required(*roles: str) -> Callable[[F], F]:
     return decorate
 
 
+def _text(form: FlaskForm, field: Field) -> None:
+    """A JSON login can send a number or an object where a form sends text; refuse it as a
+    validation error (WTForms' Length would raise a TypeError, a 500)."""
+    if field.data is not None and not isinstance(field.data, str):
+        raise StopValidation("must be text")
+
+
 class LoginForm(FlaskForm):
-    username = StringField("Username", validators=[DataRequired(), Length(max=64)])
-    password = PasswordField("Password", validators=[DataRequired(), Length(max=256)])
+    username = StringField("Username", validators=[_text, DataRequired(), Length(max=64)])
+    password = PasswordField("Password", validators=[_text, DataRequired(), Length(max=256)])
 
 
 def _safe_next(target: str | None) -> str | None:
@@ -138,7 +145,8 @@ def login():
             login_user(SessionUser.of(user))
             security.start_session(user)
             return redirect(_safe_next(request.args.get("next")) or url_for(HOME[user.role]))
-    return render_template("auth/login.html", form=form)
+    # a form that fails its checks (missing, too long, not text) is refused as such, with its reasons
+    return render_template("auth/login.html", form=form), 422 if form.errors else 200
 
 
 def _too_many_tries(form: LoginForm, wait: int) -> Response | tuple[Any, int, dict[str, str]]:

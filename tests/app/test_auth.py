@@ -34,6 +34,13 @@ def test_unknown_bearer_token_gets_json_401(client, accounts):
     assert response.get_json() == {"error": "log in or send a valid API token"}
 
 
+@pytest.mark.parametrize("body", [{"username": 1, "password": "x"}, {"username": "annotator0", "password": {"a": 1}}])
+def test_a_json_login_with_a_number_or_object_is_refused_not_a_500(client, accounts, body):
+    response = client.post("/auth/login", json=body)  # the fuzz at scale 10 found {"username": 1} -> 500
+    assert response.status_code == 422 and b"must be text" in response.data
+    assert client.get("/").headers["Location"].endswith("/auth/login")  # not logged in
+
+
 def test_open_redirect_after_login_is_refused(client, accounts):
     response = client.post("/auth/login?next=https://evil.example/", data={"username": "annotator0", "password": "correct-horse-battery"})
     assert "evil" not in response.headers["Location"]
