@@ -35,8 +35,8 @@ ACTION_CODES: dict[ActionType, int] = {a: i for i, a in enumerate(ActionType)}
 
 # Relative weights (the authors': cls 0.1, keypoints 100, NOCS 100, offsets 10, R_A 0.2). The
 # smoothed BCE is ours at 10: at the authors' 0.1 (their cls weight covered it), 90 steps of a
-# tiny model on flat and crumpled shirts scored both 0.47-0.49 though the global feature told
-# them apart; at 10 they scored 0.995 and 0.003 (tests/learner/test_smoothed.py's data).
+# tiny model on tests/learner/test_smoothed.py's shirts scored crumpled 0.42 and flat 0.43; at 10,
+# 0.00002 and 0.99999.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "variety_nocs": 100.0, "variety_xyz": 10.0, "candidate_bce": 0.1, "nocs": 100.0,
     "action_points": 10.0, "classification": 0.1, "smoothed": 10.0, "reward_c": 1.0, "reward_a": 0.2,

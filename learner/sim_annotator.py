@@ -29,7 +29,6 @@ from __future__ import annotations
 import base64
 import dataclasses
 import io
-import json
 import logging
 import random
 import threading

@@ -4,7 +4,8 @@ is below the threshold (the policy flings), a flat one above it (the policy fold
 The episodes are the simulator expert's as the store logs them (fling, fling, fold1, fold2,
 done, with the coverage before each step), on hand-made clouds: crumpled and folded shirts
 are compact heaps, a smooth one lies flat and wide. Labelled by the action (fold2 and done as
-smoothed) a compact heap was smoothed as often as not, and a crumpled shirt scored about 0.5."""
+smoothed) a compact heap was smoothed as often as not; with the smoothed BCE at the authors'
+classification weight (0.1) this training scored crumpled 0.42 and flat 0.43."""
 
 from __future__ import annotations
 
