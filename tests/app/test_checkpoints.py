@@ -46,6 +46,10 @@ def test_operator_publishes_rolls_back_and_retires_each_with_an_audit_event(clie
     assert b"v1 <strong>(current)</strong>" in page
     for action in (b"checkpoint.publish", b"checkpoint.rollback", b"checkpoint.retire"):
         assert action in page
+    # when it became current and each audit event, as people read a time (no raw ISO string)
+    assert re.search(rb"since \d{4}-\d\d-\d\d \d\d:\d\d UTC", page)
+    assert len(re.findall(rb"<tr><td>\d{4}-\d\d-\d\d \d\d:\d\d UTC</td><td>operator</td>", page)) == 4
+    assert not re.search(rb"\d{4}-\d\d-\d\dT\d\d", page)
 
 
 def test_json_clients_reject_and_read_checkpoints(client, accounts, db, app_blobs):
