@@ -2,8 +2,9 @@
 
     .venv/bin/python -m bench.learning_curve --out var/bench/learning_curve [--budget 300] [--per-step 50]
 
-Every arm starts from the same stage-1 checkpoint (``foldloop pretrain``, made once in a base
-store and copied) and collects the same number of episodes per step with the current checkpoint:
+Every arm starts from the same stage-1 checkpoint (``foldloop pretrain``, made and evaluated once
+in a base store and copied) and collects the same number of episodes per step with the current
+checkpoint, all on the same cloth grid (``--sim-spacing``, stage 1's):
 
 - ``rollout`` / ``keypoints``: the simulated annotator (``foldloop annotate-sim``'s client, over
   HTTP against a served ``foldloop web``, with people's noise and can't-tell rates) answers up to
@@ -60,6 +61,8 @@ class CurveConfig:
     cant_tell: float = 0.1
     pretrain_episodes: int = 20
     pretrain_minutes: float = 20.0
+    pretrain_workers: int = 2  # processes collecting the expert episodes for stage 1
+    sim_spacing: float = 0.04  # the cloth grid step (m) of every episode: stage 1's, the arms' and the evaluation's
     seed: int = 0
 
     @property
@@ -82,15 +85,26 @@ def foldloop(root: Path, *args: str) -> None:
 
 
 def base_store(config: CurveConfig) -> Path:
-    """The store every arm is copied from: garments and the stage-1 checkpoint (made once)."""
+    """The store every arm is copied from: garments, the stage-1 checkpoint and its evaluation,
+    every arm's first point (made once)."""
     root = config.out / "base"
     if (root / "ready").exists():
         return root
     root.mkdir(parents=True, exist_ok=True)
-    foldloop(root, "db", "upgrade")
-    foldloop(root, "sim", "garments")
-    foldloop(root, "pretrain", "--category", config.category, "--episodes", str(config.pretrain_episodes),
-             "--minutes", str(config.pretrain_minutes), "--eval-episodes", "0")
+    if not (root / "pretrained").exists():
+        foldloop(root, "db", "upgrade")
+        foldloop(root, "sim", "garments")
+        foldloop(root, "pretrain", "--category", config.category, "--episodes", str(config.pretrain_episodes),
+                 "--workers", str(config.pretrain_workers), "--minutes", str(config.pretrain_minutes),
+                 "--sim-spacing", str(config.sim_spacing), "--eval-episodes", "0")
+        (root / "pretrained").touch()
+    from learner.sim_eval import evaluate_checkpoint
+
+    db, blobs = open_store(root)
+    started = time.monotonic()
+    scores = evaluate_checkpoint(db, blobs, 1, evaluation(config))
+    db.dispose()
+    (root / "first_point.json").write_text(json.dumps(point(scores, 0, 1, time.monotonic() - started, config.seed)))
     (root / "ready").touch()
     return root
 
@@ -137,7 +151,7 @@ def collect(db, blobs, config: CurveConfig, step: int) -> None:  # noqa: ANN001
                                              target_episodes=config.episodes_per_step, backend=Backend.sim,
                                              name=name, seed=config.seed * 1000 + step), actor="bench").id
     Worker(db, blobs, WorkerConfig(backend=Backend.sim, worker_id=f"curve-{step}", round_id=round_id,
-                                   once=True)).run()
+                                   sim_spacing=config.sim_spacing, once=True)).run()
 
 
 @contextmanager
@@ -191,7 +205,7 @@ def learn(db, blobs, config: CurveConfig, root: Path, feedback: bool):  # noqa: 
 def evaluation(config: CurveConfig):  # -> SimEvalConfig
     from learner.sim_eval import SimEvalConfig
 
-    return SimEvalConfig(episodes=config.eval_episodes, seed=10_000 + config.seed)
+    return SimEvalConfig(episodes=config.eval_episodes, seed=10_000 + config.seed, sim_spacing=config.sim_spacing)
 
 
 def bootstrap(values: list[float], rng: np.random.Generator, draws: int = 2000) -> tuple[float, float, float]:
@@ -236,6 +250,10 @@ def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
         current = current_checkpoint(db, category)
         if arm == "expert":
             scores = evaluate(ExpertDecider, held_out_garments(db, category), evaluation(config))
+        elif step == 0:  # the stage-1 checkpoint every arm starts from, evaluated once
+            points.append(json.loads((config.out / "base" / "first_point.json").read_text()))
+            path.write_text(json.dumps(points, indent=1))
+            continue
         else:
             scores = evaluate_checkpoint(db, blobs, current.version, evaluation(config))
         points.append(point(scores, feedback, None if arm == "expert" else current.version,
