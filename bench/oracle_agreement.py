@@ -13,6 +13,11 @@ more than ``TIE_COVERAGE``, how often the higher score reached the higher covera
 fold1 check claimed a fold after a single fling, and the mean crossings after the flings.
 The defaults take a few minutes on two cores (every fling is simulated); ``--states 6 --pairs 8``
 gives the figures quoted in the oracle's docstring. ``--save FILE.npz`` keeps every rollout.
+
+``--ceiling`` also flings every pair a second time with each grasp moved to a visible point
+``CLICK_ERROR`` away (a person's click, a predicted point, a real gripper's miss) and prints how
+well the first rollout's coverage ranks the second's: no score of the two grasp points can agree
+with the physics better than the physics agrees with itself under that error.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from robot_worker.sim.rig import SimRig
 
 TIE_COVERAGE = 0.02  # coverages nearer than this count as a tie, which no comparison label can get right
 MIN_PAIR_DISTANCE = 0.1  # m, as the expert's flings
+CLICK_ERROR = (0.01, 0.02)  # m: how far --ceiling moves each grasp (a click on a 640 x 480 view misses by about this)
 SEMANTIC_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"),
                   ("right_cuff", "right_shoulder"))
 
@@ -90,6 +96,13 @@ def candidate_pairs(rig: SimRig, points_xyz: np.ndarray, points_nocs: np.ndarray
     return pairs[:count]
 
 
+def nudged(points_xyz: np.ndarray, index: int, rng: np.random.Generator) -> int:
+    """A visible point CLICK_ERROR away from point ``index`` (the point itself when none is)."""
+    distance = np.linalg.norm(points_xyz - points_xyz[index], axis=1)
+    near = np.flatnonzero((distance >= CLICK_ERROR[0]) & (distance <= CLICK_ERROR[1]))
+    return int(rng.choice(near)) if len(near) else index
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=2, help="initial states per category")
@@ -99,12 +112,15 @@ def main() -> None:
     parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
                         help="only these categories (repeatable; default both)")
     parser.add_argument("--save", help="write every rollout to this .npz")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="also fling every pair with its grasps moved by a click's error (twice the flings)")
     args = parser.parse_args()
     if args.states < 1 or args.pairs < 2 or args.first_state < 0:
         parser.error("need --states >= 1, --pairs >= 2 and --first-state >= 0")
     saved = defaultdict(list)
     for category in args.category or ["short_sleeve", "long_sleeve"]:
         correlations, agree, compared, claimed, flings, knots = [], 0.0, 0, 0, 0, []
+        repeat_correlations, repeat_agree, repeat_compared = [], 0.0, 0
         start = time.perf_counter()
         garments = garment_set(category, "train", args.first_state + args.states)
         for seed, template in enumerate(garments[args.first_state:], start=args.first_state):
@@ -113,13 +129,19 @@ def main() -> None:
             state, before = rig.positions.copy(), rig.metrics().coverage
             obs = rig.observe()
             pairs = candidate_pairs(rig, obs.points_xyz, obs.points_nocs, args.pairs, np.random.default_rng(seed))
-            scores, reached = [], []
+            scores, reached, repeated = [], [], []
+            nudge = np.random.default_rng(10_000 + seed)
             for i, j in pairs:
                 rig.cloth.set_state(state)
                 outcome = rig.fling(obs.points_xyz[i].astype(float), obs.points_xyz[j].astype(float))
                 if not outcome.ok:
                     continue
                 after = rig.metrics()
+                if args.ceiling:
+                    rig.cloth.set_state(state)
+                    i2, j2 = nudged(obs.points_xyz, i, nudge), nudged(obs.points_xyz, j, nudge)
+                    again = rig.fling(obs.points_xyz[i2].astype(float), obs.points_xyz[j2].astype(float))
+                    repeated.append(rig.metrics().coverage if again.ok else np.nan)
                 scores.append(fling_pair_score(rig.mesh, obs.points_nocs[i], obs.points_nocs[j]))
                 reached.append(after.coverage)
                 flings += 1
@@ -136,6 +158,12 @@ def main() -> None:
                 correlations.append(spearman(np.array(scores), np.array(reached)))
                 a, c = pairwise_agreement(np.array(scores), np.array(reached))
                 agree, compared = agree + a, compared + c
+            both = [k for k, value in enumerate(repeated) if np.isfinite(value)]
+            if len(both) >= 2:
+                first, second = np.array(reached)[both], np.array(repeated)[both]
+                repeat_correlations.append(spearman(first, second))
+                a, c = pairwise_agreement(first, second)
+                repeat_agree, repeat_compared = repeat_agree + a, repeat_compared + c
         valid = [c for c in correlations if np.isfinite(c)]
         print(f"== {category}: {args.states} states (from {args.first_state}) x {args.pairs} pairs, {flings} flings in "
               f"{time.perf_counter() - start:.0f} s wall")
@@ -143,6 +171,13 @@ def main() -> None:
               f"(per state: {', '.join(f'{c:.2f}' for c in correlations)})")
         print(f"  pairwise agreement: {agree / max(compared, 1):.2f} of {compared} comparisons "
               f"(coverage ties within {TIE_COVERAGE} left out)")
+        if args.ceiling:
+            valid = [c for c in repeat_correlations if np.isfinite(c)]
+            print(f"  ceiling, the rollout against itself with grasps {CLICK_ERROR[0] * 100:.0f}-"
+                  f"{CLICK_ERROR[1] * 100:.0f} cm off: rank correlation mean "
+                  f"{np.mean(valid) if valid else float('nan'):.2f} (per state: "
+                  f"{', '.join(f'{c:.2f}' for c in repeat_correlations)}); pairwise agreement "
+                  f"{repeat_agree / max(repeat_compared, 1):.2f} of {repeat_compared}")
         print(f"  fold1 check true after a single fling: {claimed} of {flings}")
         print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
     if args.save:
