@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads (see bench.policy_speed)
-
 import argparse
 import dataclasses
 import random

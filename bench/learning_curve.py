@@ -18,6 +18,9 @@ seeds (``learner.sim_eval``): coverage after unfolding, IoU and success (both fo
 steps), each with a bootstrap 95 % interval over the evaluation episodes. It prints the table and
 writes ``curve.png`` and ``curve.json`` under ``--out``.
 
+Arms can run side by side, one process each (``--arms keypoints`` ...), and ``--report`` prints
+and plots what they recorded.
+
 Resumable: each arm's store (SQLite + blobs) and its points live under ``--out/<arm>``; a step
 whose point is recorded is not run again, a round half collected is finished, the learner resumes
 its own training state. Not part of ``make test``: a full run takes hours on a CPU.
@@ -136,9 +139,10 @@ def collect(db, blobs, config: CurveConfig, step: int) -> None:  # noqa: ANN001
     from sqlalchemy import select
 
     from robot_worker.worker import Worker, WorkerConfig
-    from store.enums import Backend, GarmentCategory, Split
+    from store.enums import Backend, GarmentCategory, RoundStatus, Split
     from store.models import CollectionRound, Garment
     from store.rounds import RoundSpec, start_round
+    from store.workers import DEFAULT_SILENT_SECONDS
 
     name = f"curve step {step}"
     category = GarmentCategory(config.category)
@@ -150,8 +154,17 @@ def collect(db, blobs, config: CurveConfig, step: int) -> None:  # noqa: ANN001
         round_id = start_round(db, RoundSpec(category=category, garment_ids=garments,
                                              target_episodes=config.episodes_per_step, backend=Backend.sim,
                                              name=name, seed=config.seed * 1000 + step), actor="bench").id
-    Worker(db, blobs, WorkerConfig(backend=Backend.sim, worker_id=f"curve-{step}", round_id=round_id,
-                                   sim_spacing=config.sim_spacing, once=True)).run()
+    # its own worker id: a run killed mid-episode left that episode running under the old id,
+    # which a worker takes back (requeues) only once that id has been silent DEFAULT_SILENT_SECONDS
+    worker = WorkerConfig(backend=Backend.sim, worker_id=f"curve-{step}-{os.getpid()}", round_id=round_id,
+                          sim_spacing=config.sim_spacing, once=True)
+    while True:
+        Worker(db, blobs, worker).run()
+        with db.session() as session:
+            if session.get(CollectionRound, round_id).status is RoundStatus.done:
+                return
+        log.info("round %d waits for an episode of a silent worker to be taken back", round_id)
+        time.sleep(DEFAULT_SILENT_SECONDS / 4)
 
 
 @contextmanager
@@ -306,6 +319,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("var/bench/learning_curve"))
     parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, of {', '.join(ARMS)}")
+    parser.add_argument("--report", action="store_true",
+                        help="run nothing: the table and plot of the points the arms recorded (arms run apart)")
     for field in dataclasses.fields(CurveConfig):
         if field.name not in ("out",):
             parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
@@ -317,7 +332,14 @@ def main() -> None:
     values = {field.name: getattr(args, field.name) for field in dataclasses.fields(CurveConfig)}
     config = CurveConfig(**{**values, "out": args.out.resolve()})
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    curves = {arm: run_arm(config, arm) for arm in arms}
+    if args.report:
+        recorded = {arm: config.out / arm / "curve.json" for arm in arms}
+        missing = [arm for arm, path in recorded.items() if not path.exists()]
+        if missing:
+            parser.error(f"no points recorded under {config.out} for {', '.join(missing)}")
+        curves = {arm: json.loads(path.read_text()) for arm, path in recorded.items()}
+    else:
+        curves = {arm: run_arm(config, arm) for arm in arms}
     print(table(curves))
     plot(curves, config.out / "curve.png")
     (config.out / "curve.json").write_text(json.dumps(curves, indent=1))

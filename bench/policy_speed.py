@@ -11,15 +11,13 @@ absolute figures on a loaded machine are pessimistic.
 
 OpenMP's threads spin while they wait for work; when other processes hold a core, the spinning thread
 starves the working one (measured here: tiny training at 2 threads 0.7 samples/s spinning, 9 passive).
-So this script asks for passive waiting before torch loads OpenMP; the worker and learner should run
-with ``OMP_WAIT_POLICY=PASSIVE`` in their environment too.
+So every bench asks for passive waiting before torch loads OpenMP (``bench/__init__.py``), as
+every ``foldloop`` command does.
 """
 
 from __future__ import annotations
 
 import os
-
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # must precede the torch import below
 
 import argparse
 import resource

@@ -24,23 +24,21 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch
 
-import torch  # noqa: E402
-
-import robot_worker.worker as worker_module  # noqa: E402
-from bench.store_throughput import _fresh  # noqa: E402 - a migrated empty SQLite or PostgreSQL database
-from policy import PRESETS, Observation, Policy, UFONet, checkpoint_bytes  # noqa: E402
-from robot_worker.episode import EpisodeConfig  # noqa: E402
-from robot_worker.sim.garment import garment_set  # noqa: E402
-from robot_worker.sim.rig import SimRig  # noqa: E402
-from robot_worker.worker import Worker, WorkerConfig  # noqa: E402
-from store.blobs import LocalBlobStore  # noqa: E402
-from store.checkpoints import add_checkpoint, publish_checkpoint  # noqa: E402
-from store.db import Database  # noqa: E402
-from store.enums import Backend, GarmentCategory, Split  # noqa: E402
-from store.models import Garment  # noqa: E402
-from store.rounds import RoundSpec, start_round  # noqa: E402
+import robot_worker.worker as worker_module
+from bench.store_throughput import _fresh  # a migrated empty SQLite or PostgreSQL database
+from policy import PRESETS, Observation, Policy, UFONet, checkpoint_bytes
+from robot_worker.episode import EpisodeConfig
+from robot_worker.sim.garment import garment_set
+from robot_worker.sim.rig import SimRig
+from robot_worker.worker import Worker, WorkerConfig
+from store.blobs import LocalBlobStore
+from store.checkpoints import add_checkpoint, publish_checkpoint
+from store.db import Database
+from store.enums import Backend, GarmentCategory, Split
+from store.models import Garment
+from store.rounds import RoundSpec, start_round
 
 
 class Clock:
