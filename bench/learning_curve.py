@@ -189,11 +189,27 @@ def web(root: Path) -> Iterator[str]:
         process.wait(timeout=60)
 
 
-def annotate(root: Path, db, config: CurveConfig, oracle: str, wanted: int) -> int:  # noqa: ANN001
-    """Up to ``wanted`` answers from the simulated annotator over HTTP; how many it gave."""
+def answered(db) -> int:  # noqa: ANN001
+    """How many answers the simulated annotator has given in this store (its account's annotations)."""
+    from sqlalchemy import func, select
+
+    from foldloop.up import ANNOTATOR_USER
+    from store.models import Annotation, User
+
+    with db.session() as session:
+        return session.scalar(select(func.count(Annotation.id)).join(User, Annotation.user_id == User.id)
+                              .where(User.username == ANNOTATOR_USER)) or 0
+
+
+def annotate(root: Path, db, config: CurveConfig, oracle: str, until: int) -> int:  # noqa: ANN001
+    """Answers from the simulated annotator over HTTP until it has given ``until`` in all (a
+    resumed step asks only for the rest) or nothing is left; how many it has given in all."""
     from foldloop.up import annotator_token
     from learner.sim_annotator import AnnotatorConfig, SimAnnotator
 
+    wanted = until - answered(db)
+    if wanted <= 0:
+        return answered(db)
     _, token = annotator_token(db)
     with web(root) as url:
         summary = SimAnnotator(AnnotatorConfig(url=url, token=token, oracle=oracle, noise=config.noise,
@@ -201,11 +217,12 @@ def annotate(root: Path, db, config: CurveConfig, oracle: str, wanted: int) -> i
                                                stop_when_empty=True, audit_every=0, seed=config.seed)).run()
     for line in summary.lines():
         log.info("%s: %s", oracle, line)
-    return summary.annotated
+    return answered(db)
 
 
 def learn(db, blobs, config: CurveConfig, root: Path, feedback: bool):  # noqa: ANN001
-    """The learner's own training step; the ablation weighs only the demonstration loss."""
+    """The learner's own training step and gate (its ``Outcome``: the candidate, published or
+    rejected); the ablation weighs only the demonstration loss."""
     from learner.daemon import STAGE2_TRAIN, LearnerConfig, train_once
     from store.enums import GarmentCategory
 
@@ -237,7 +254,11 @@ def point(scores: dict[str, Any], feedback: int, version: int | None, seconds: f
 
 
 def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
-    """The arm's curve, resuming from ``curve.json``: one point before feedback, one per step."""
+    """The arm's curve, resuming from ``curve.json``: one point before feedback, one per step.
+
+    A step's point scores the learner's candidate of that step whether its gate published it or
+    not (``published`` says which; ``current`` is the version the next step's episodes run), so
+    the curve shows what the feedback taught and, apart from it, what production would serve."""
     from learner.sim_eval import evaluate, evaluate_checkpoint, held_out_garments
     from robot_worker.decide import ExpertDecider
     from store.checkpoints import current_checkpoint
@@ -251,26 +272,23 @@ def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
     steps = 0 if arm == "expert" else config.steps
     for step in tqdm(range(len(points), steps + 1), desc=arm, initial=len(points), total=steps + 1):
         started = time.monotonic()
-        feedback = points[-1]["feedback"] if points else 0
-        if step > 0:
-            collect(db, blobs, config, step)
-            wanted = min(config.per_step, config.budget - feedback)
-            if arm in ("rollout", "keypoints"):
-                feedback += annotate(root, db, config, arm, wanted)
-            else:
-                feedback += wanted  # the budget the feedback arms spent at this step
-            learn(db, blobs, config, root, feedback=arm != "ablation")
-        current = current_checkpoint(db, category)
         if arm == "expert":
             scores = evaluate(ExpertDecider, held_out_garments(db, category), evaluation(config))
+            points.append(point(scores, 0, None, time.monotonic() - started, config.seed))
         elif step == 0:  # the stage-1 checkpoint every arm starts from, evaluated once
-            points.append(json.loads((config.out / "base" / "first_point.json").read_text()))
-            path.write_text(json.dumps(points, indent=1))
-            continue
+            points.append({**json.loads((config.out / "base" / "first_point.json").read_text()),
+                           "published": True, "current": 1})
         else:
-            scores = evaluate_checkpoint(db, blobs, current.version, evaluation(config))
-        points.append(point(scores, feedback, None if arm == "expert" else current.version,
-                            time.monotonic() - started, config.seed + step))
+            collect(db, blobs, config, step)
+            until = min(points[-1]["feedback"] + config.per_step, config.budget)
+            if arm in ("rollout", "keypoints"):
+                feedback = annotate(root, db, config, arm, until)
+            else:
+                feedback = until  # the budget the feedback arms spent by this step
+            outcome = learn(db, blobs, config, root, feedback=arm != "ablation")
+            scores = evaluate_checkpoint(db, blobs, outcome.version, evaluation(config))
+            points.append({**point(scores, feedback, outcome.version, time.monotonic() - started, config.seed + step),
+                           "published": outcome.published, "current": current_checkpoint(db, category).version})
         path.write_text(json.dumps(points, indent=1))
     db.dispose()
     return points
@@ -280,12 +298,16 @@ def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
 
 
 def table(curves: dict[str, list[dict[str, Any]]]) -> str:
-    lines = [f"{'arm':<10} {'feedback':>8} {'version':>7} " + " ".join(f"{name:>21}" for name in METRICS)
-             + f" {'wall s':>8}"]
+    """One row per point: the candidate scored, the gate's decision, and the version then serving."""
+    lines = [f"{'arm':<10} {'feedback':>8} {'version':>7} {'gate':>9} {'serving':>7} "
+             + " ".join(f"{name:>21}" for name in METRICS) + f" {'wall s':>8}"]
     for arm, points in curves.items():
         for p in points:
+            gate = "" if arm == "expert" else "published" if p.get("published", True) else "rejected"
             cells = " ".join(f"{p[name][0]:.3f} [{p[name][1]:.3f},{p[name][2]:.3f}]" for name in METRICS)
-            lines.append(f"{arm:<10} {p['feedback']:>8} {str(p['version']):>7} {cells} {p['seconds']:>8.0f}")
+            lines.append(f"{arm:<10} {p['feedback']:>8} {str(p['version']):>7} {gate:>9} "
+                         f"{'' if arm == 'expert' else str(p.get('current', p['version'])):>7} {cells} "
+                         f"{p['seconds']:>8.0f}")
     return "\n".join(lines)
 
 
@@ -296,6 +318,8 @@ def plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 4), constrained_layout=True)
+    learning = [arm for arm in curves if arm != "expert"]
+    widest = max((p["feedback"] for arm in learning for p in curves[arm]), default=0) or 1
     for axis, name in zip(axes, METRICS):
         for arm, points in curves.items():
             if arm == "expert":
@@ -303,11 +327,15 @@ def plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
                 axis.axhspan(low, high, color="grey", alpha=0.2)
                 axis.axhline(mean, color="grey", linestyle="--", label="expert")
                 continue
-            x = [p["feedback"] for p in points]
+            dodge = (learning.index(arm) - (len(learning) - 1) / 2) * 0.012 * widest  # arms at one x stay apart
+            x = [p["feedback"] + dodge for p in points]
             mean = np.array([p[name][0] for p in points])
             error = np.array([[p[name][0] - p[name][1], p[name][2] - p[name][0]] for p in points]).T
-            axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm)
-        axis.set_xlabel("feedback samples")
+            line = axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm)
+            rejected = [k for k, p in enumerate(points) if not p.get("published", True)]
+            axis.plot([x[k] for k in rejected], mean[rejected], "o", markerfacecolor="white",
+                      markeredgecolor=line.lines[0].get_color(), zorder=3)
+        axis.set_xlabel("feedback samples (hollow: the gate rejected that candidate)")
         axis.set_title({"coverage": "coverage after unfolding", "iou": "IoU after unfolding",
                         "success": "success (both folds, <= 10 steps)"}[name])
         axis.set_ylim(0, 1)
