@@ -48,8 +48,11 @@ DUPLICATE_DISTANCE_M = 0.02
 # an action point farther than this from every cloud point is not on the garment
 MAX_POINT_OFF_CLOUD_M = 0.05
 # a place target may instead lie on the bare table, the world frame's plane z = 0, within this
-# height of it and no farther than MAX_TARGET_REACH_M from the garment's cloud
-TABLE_HEIGHT_TOLERANCE_M = 0.01
+# height of it and no farther than MAX_TARGET_REACH_M from the garment's cloud. A click on the
+# table gives z = 0; a rig's own place target is where its grippers open, 2 cm up (the
+# simulator's PLACE_HEIGHT, which the scripted expert's answers carry): at 1 cm the API refused
+# about one in five of the simulated annotator's answers in a learning-curve run (109, all folds)
+TABLE_HEIGHT_TOLERANCE_M = 0.03
 MAX_TARGET_REACH_M = 0.6
 # a comparison's xyz must be its candidates' xyz up to float rounding
 CANDIDATE_TOLERANCE_M = 1e-4

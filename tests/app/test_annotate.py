@@ -262,6 +262,8 @@ def test_a_place_target_may_lie_on_the_bare_table_and_a_pick_may_not(client, aut
     assert "left pick is 0." in check([table[0], picks[1], *table])
     floating = [[0.75, 0.0, 0.1], table[1]]  # 10 cm above the table: neither on it nor on the cloth
     assert "left place is" in check([*picks, *floating])
+    released = [[0.75, 0.0, 0.02], [0.8, 0.1, 0.02]]  # where a rig's grippers open, as the scripted expert answers
+    assert check([*picks, *released]) is None
     answer = {"action": "fold1", "action_points": [*picks, *table]}
     response = client.post("/api/submit", json={"token": grant["token"], "idempotency_key": "t", "annotation": answer})
     assert response.status_code == 200, response.get_json()
