@@ -85,14 +85,15 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
     right order in 0.74 / 0.74 of the comparisons whose coverages differ by more than 0.02
     (0.62 / 0.61 before): not the 0.8 aimed at, so about one label in four disagrees with the
     physics. It knows nothing of the state (a knotted shirt opens badly whatever the pair). The
-    formula was picked among a dozen candidates on those same 6 states per category; on a state
-    it was not picked on (``--states 1 --pairs 6 --first-state 6``, crumpled with
-    ``crumple_substeps``) it tracked the coverage with -0.14 / 0.37 and ordered 0.40 / 0.71 of the
-    comparisons right: one held-out state is little evidence, but it says the 0.59 / 0.63 above
-    is partly fitted to the states it was picked on. So it is good for a cheap, rough preference
-    (a wide grasp over a narrow one), not for labels that stand for the physics: where a label
-    must be right, roll the pairs out. ``mesh`` is unused; it keeps
-    the callers' signature."""
+    formula was picked among a dozen candidates on those same 6 states per category; on 5 states
+    it was not picked on (``--states 5 --pairs 8 --first-state 6 --ceiling``) it tracked the
+    coverage with 0.48 / 0.40 and ordered 0.66 / 0.68 of the comparisons right, so the 0.59 / 0.63
+    above is partly fitted to the states it was picked on. The physics itself allows far more:
+    the same pairs flung again with each grasp 1-2 cm off ranked like the first rollouts at
+    0.88 / 0.87 (0.91 / 0.91 of comparisons), so the shortfall is this score's, which knows
+    nothing of the state, not the cloth's chaos. It is good for a cheap, rough preference (a
+    wide grasp over a narrow one), not for labels that stand for the physics: where a label
+    must be right, roll the pairs out. ``mesh`` is unused; it keeps the callers' signature."""
     del mesh
     return float(abs(float(np.asarray(nocs_1)[0]) - float(np.asarray(nocs_2)[0])))
 
