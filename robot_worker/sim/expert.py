@@ -79,21 +79,26 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
     are, ranked the outcomes worse than this width alone.
 
     What it is good for: ranking fling pairs of one state, for comparison labels and choices,
-    where rollouts are too slow. ``bench/oracle_agreement.py --states 6 --pairs 8`` (each pair
-    flung from the same crumpled state) measured a rank correlation with the coverage reached of
-    0.59 / 0.63 (short / long sleeve; the shoulder distance this replaced: 0.29 / 0.24), and the
-    right order in 0.74 / 0.74 of the comparisons whose coverages differ by more than 0.02
-    (0.62 / 0.61 before): not the 0.8 aimed at, so about one label in four disagrees with the
-    physics. It knows nothing of the state (a knotted shirt opens badly whatever the pair). The
-    formula was picked among a dozen candidates on those same 6 states per category; on 5 states
-    it was not picked on (``--states 5 --pairs 8 --first-state 6 --ceiling``) it tracked the
-    coverage with 0.48 / 0.40 and ordered 0.66 / 0.68 of the comparisons right, so the 0.59 / 0.63
-    above is partly fitted to the states it was picked on. The physics itself allows far more:
-    the same pairs flung again with each grasp 1-2 cm off ranked like the first rollouts at
-    0.88 / 0.87 (0.91 / 0.91 of comparisons), so the shortfall is this score's, which knows
-    nothing of the state, not the cloth's chaos. It is good for a cheap, rough preference (a
-    wide grasp over a narrow one), not for labels that stand for the physics: where a label
-    must be right, roll the pairs out. ``mesh`` is unused; it keeps the callers' signature."""
+    where rollouts are too slow. ``bench/oracle_agreement.py`` flings each pair from the same
+    crumpled state. It was picked among a dozen formulas on states 0-5 (``--states 6 --pairs 8``),
+    where it then tracked the coverage reached at 0.59 / 0.63 (short / long sleeve; the shoulder
+    distance it replaced: 0.29 / 0.24). Since the crumple runs finer substeps those states differ;
+    measured again there: 0.50 / 0.48, 0.68 / 0.69 of the comparisons whose coverages differ by
+    more than 0.02 in the right order. On states 6-10, which it was not picked on
+    (``--states 5 --pairs 8 --first-state 6 --ceiling``): 0.48 / 0.40, pairwise 0.66 / 0.68. So
+    about one label in three disagrees with the physics, far from the 0.8 aimed at.
+
+    The physics itself allows far more: the same pairs flung again with each grasp 1-2 cm off
+    ranked like the first rollouts at 0.88 / 0.87 (0.91 / 0.91 of comparisons). The shortfall is
+    this score's, which knows nothing of the state (a knotted shirt opens badly whatever the
+    pair). The pair's other NOCS coordinates do not make up for it: of 16 variants adding the
+    grasps' height on the garment, their lengthwise spread, their asymmetry or their layers, the
+    best on states 0-5 (0.52 / 0.63) scored 0.31 / 0.30 on states 6-10, and none beat the width
+    alone in both categories on both sets of states.
+
+    So it is good for a cheap, rough preference (a wide grasp over a narrow one), not for labels
+    that stand for the physics: where a label must be right, roll the pairs out. ``mesh`` is
+    unused; it keeps the callers' signature."""
     del mesh
     return float(abs(float(np.asarray(nocs_1)[0]) - float(np.asarray(nocs_2)[0])))
 
