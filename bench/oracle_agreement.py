@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -73,6 +74,32 @@ def pairwise_agreement(score: np.ndarray, outcome: np.ndarray) -> tuple[int, int
     return agree, compared
 
 
+@dataclass
+class Agreement:
+    """How well one ranking of each state's pairs agrees with another, over states: Spearman's
+    rank correlation per state and the pairwise agreement over all of them."""
+
+    correlations: list[float] = field(default_factory=list)
+    agree: float = 0.0
+    compared: int = 0
+
+    def add(self, ranking: np.ndarray, outcome: np.ndarray) -> None:
+        """One state's pairs (rows where either side is nan are left out)."""
+        ranking, outcome = np.asarray(ranking, float), np.asarray(outcome, float)
+        kept = np.isfinite(ranking) & np.isfinite(outcome)
+        if kept.sum() < 2:
+            return
+        self.correlations.append(spearman(ranking[kept], outcome[kept]))
+        a, c = pairwise_agreement(ranking[kept], outcome[kept])
+        self.agree, self.compared = self.agree + a, self.compared + c
+
+    def summary(self) -> str:
+        valid = [c for c in self.correlations if np.isfinite(c)]
+        return (f"rank correlation (Spearman, per state) mean {np.mean(valid) if valid else float('nan'):.2f} "
+                f"(per state: {', '.join(f'{c:.2f}' for c in self.correlations)}); pairwise agreement "
+                f"{self.agree / max(self.compared, 1):.2f} of {self.compared} comparisons")
+
+
 def candidate_pairs(rig: SimRig, points_xyz: np.ndarray, points_nocs: np.ndarray, count: int,
                     rng: np.random.Generator) -> list[tuple[int, int]]:
     """Indices of ``count`` distinct reachable visible point pairs at least MIN_PAIR_DISTANCE apart:
@@ -119,8 +146,7 @@ def main() -> None:
         parser.error("need --states >= 1, --pairs >= 2 and --first-state >= 0")
     saved = defaultdict(list)
     for category in args.category or ["short_sleeve", "long_sleeve"]:
-        correlations, agree, compared, claimed, flings, knots = [], 0.0, 0, 0, 0, []
-        repeat_correlations, repeat_agree, repeat_compared = [], 0.0, 0
+        oracle, ceiling, claimed, flings, knots = Agreement(), Agreement(), 0, 0, []
         start = time.perf_counter()
         garments = garment_set(category, "train", args.first_state + args.states)
         for seed, template in enumerate(garments[args.first_state:], start=args.first_state):
@@ -154,30 +180,15 @@ def main() -> None:
                                    ("score", scores[-1]), ("crossings", knots[-1]),
                                    ("positions", rig.positions.astype(np.float32))):
                     saved[key].append(value)
-            if len(scores) >= 2:
-                correlations.append(spearman(np.array(scores), np.array(reached)))
-                a, c = pairwise_agreement(np.array(scores), np.array(reached))
-                agree, compared = agree + a, compared + c
-            both = [k for k, value in enumerate(repeated) if np.isfinite(value)]
-            if len(both) >= 2:
-                first, second = np.array(reached)[both], np.array(repeated)[both]
-                repeat_correlations.append(spearman(first, second))
-                a, c = pairwise_agreement(first, second)
-                repeat_agree, repeat_compared = repeat_agree + a, repeat_compared + c
-        valid = [c for c in correlations if np.isfinite(c)]
+            oracle.add(scores, reached)
+            if args.ceiling:
+                ceiling.add(reached, repeated)
         print(f"== {category}: {args.states} states (from {args.first_state}) x {args.pairs} pairs, {flings} flings in "
               f"{time.perf_counter() - start:.0f} s wall")
-        print(f"  rank correlation (Spearman, per state): mean {np.mean(valid) if valid else float('nan'):.2f} "
-              f"(per state: {', '.join(f'{c:.2f}' for c in correlations)})")
-        print(f"  pairwise agreement: {agree / max(compared, 1):.2f} of {compared} comparisons "
-              f"(coverage ties within {TIE_COVERAGE} left out)")
+        print(f"  score against coverage: {oracle.summary()} (coverage ties within {TIE_COVERAGE} left out)")
         if args.ceiling:
-            valid = [c for c in repeat_correlations if np.isfinite(c)]
             print(f"  ceiling, the rollout against itself with grasps {CLICK_ERROR[0] * 100:.0f}-"
-                  f"{CLICK_ERROR[1] * 100:.0f} cm off: rank correlation mean "
-                  f"{np.mean(valid) if valid else float('nan'):.2f} (per state: "
-                  f"{', '.join(f'{c:.2f}' for c in repeat_correlations)}); pairwise agreement "
-                  f"{repeat_agree / max(repeat_compared, 1):.2f} of {repeat_compared}")
+                  f"{CLICK_ERROR[1] * 100:.0f} cm off: {ceiling.summary()}")
         print(f"  fold1 check true after a single fling: {claimed} of {flings}")
         print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
     if args.save:
