@@ -161,8 +161,11 @@ def collect(db, blobs, config: CurveConfig, step: int) -> None:  # noqa: ANN001
     while True:
         Worker(db, blobs, worker).run()
         with db.session() as session:
-            if session.get(CollectionRound, round_id).status is RoundStatus.done:
-                return
+            status = session.get(CollectionRound, round_id).status
+        if status is RoundStatus.done:
+            return
+        if status is not RoundStatus.running:
+            raise RuntimeError(f"round {round_id} ({name}) is {status.value}; the curve needs it run to the end")
         log.info("round %d waits for an episode of a silent worker to be taken back", round_id)
         time.sleep(DEFAULT_SILENT_SECONDS / 4)
 
@@ -303,11 +306,10 @@ def table(curves: dict[str, list[dict[str, Any]]]) -> str:
              + " ".join(f"{name:>21}" for name in METRICS) + f" {'wall s':>8}"]
     for arm, points in curves.items():
         for p in points:
-            gate = "" if arm == "expert" else "published" if p.get("published", True) else "rejected"
+            version, gate, serving = ("", "", "") if arm == "expert" else (
+                p["version"], "published" if p["published"] else "rejected", p["current"])
             cells = " ".join(f"{p[name][0]:.3f} [{p[name][1]:.3f},{p[name][2]:.3f}]" for name in METRICS)
-            lines.append(f"{arm:<10} {p['feedback']:>8} {str(p['version']):>7} {gate:>9} "
-                         f"{'' if arm == 'expert' else str(p.get('current', p['version'])):>7} {cells} "
-                         f"{p['seconds']:>8.0f}")
+            lines.append(f"{arm:<10} {p['feedback']:>8} {version:>7} {gate:>9} {serving:>7} {cells} {p['seconds']:>8.0f}")
     return "\n".join(lines)
 
 
@@ -332,7 +334,7 @@ def plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
             mean = np.array([p[name][0] for p in points])
             error = np.array([[p[name][0] - p[name][1], p[name][2] - p[name][0]] for p in points]).T
             line = axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm)
-            rejected = [k for k, p in enumerate(points) if not p.get("published", True)]
+            rejected = [k for k, p in enumerate(points) if not p["published"]]
             axis.plot([x[k] for k in rejected], mean[rejected], "o", markerfacecolor="white",
                       markeredgecolor=line.lines[0].get_color(), zorder=3)
         axis.set_xlabel("feedback samples (hollow: the gate rejected that candidate)")
