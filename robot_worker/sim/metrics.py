@@ -16,10 +16,11 @@ REWARD_SCALE = 0.072  # R_C = (d_before - d_after) / 0.072, as in ClothFunnels
 INLIER_ROUNDS = 5
 INLIER_FRACTION = 0.3  # inlier threshold is 0.3 * sqrt(area)
 FLAT_RESIDUAL = 0.1  # a part of the body lies flat in place when its mean residual is under this * sqrt(area)
-# share of sleeve vertices that must lie over body cloth for fold1. Measured: the expert's folds
-# of flat shirts 0.97-1.0, 0.84 once fold2 wraps the sleeves round its crease; its fold1 of a
-# flung long sleeve that left a sleeve half beside the body 0.6; sleeves tucked under the body
-# 0.0-0.03; of 10 single flings the plane-only check passed, those with a flat hem half 0.11-0.26
+# share of each sleeve's vertices that must lie over body cloth for fold1. Measured (both sleeves
+# pooled): the expert's folds of flat shirts 0.97-1.0, 0.84 once fold2 wraps the sleeves round its
+# crease; sleeves tucked under the body 0.0-0.03; of 10 single flings the plane-only check passed,
+# those with a flat hem half 0.11-0.26. Its fold1 of a flung long sleeve that left one sleeve half
+# beside the body: 0.6 pooled, 0.99 and 0.43 per sleeve (long sleeve seed 2, not folded)
 ON_BODY_FRACTION = 0.5
 
 
@@ -148,11 +149,12 @@ def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) 
     Both need the collar half of the body, which neither fold moves, to be flat (mean residual
     under ``FLAT_RESIDUAL`` * sqrt(area)). fold2: the hem half's body vertices lie, on average,
     within 0.12 * sqrt(area) of their mirror images across the body's middle line. fold1: the
-    hem half lies flat too, in place or folded by fold2; at least 90 % of sleeve vertices lie
-    within the body's outline (with a margin of 10 % of the body width) and ``ON_BODY_FRACTION``
-    of them over body cloth (``on_body``, (V,)). Without the last and the hem, a lump whose
-    collar half happened to lie flat, or a shirt landed with its sleeves tucked under, passed
-    for folded."""
+    hem half lies flat too, in place or folded by fold2; of each sleeve's vertices, at least 90 %
+    lie within the body's outline (with a margin of 10 % of the body width) and
+    ``ON_BODY_FRACTION`` over body cloth (``on_body``, (V,)). Without the last and the hem, a lump
+    whose collar half happened to lie flat, or a shirt landed with its sleeves tucked under,
+    passed for folded; counted over both sleeves together, one sleeve on the body and the other
+    tucked under it or half beside it did."""
     t = mesh.template
     scale = np.sqrt(mesh.area)
     aligned = body_frame(positions, mesh)  # canonical world frame, (V, 2)
@@ -168,7 +170,7 @@ def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) 
     margin = 0.1 * t.body_width
     inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
               & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
-    sleeve = mesh.part == SLEEVE
-    fold1 = bool(body_flat and (hem_flat or fold2) and inside[sleeve].mean() >= 0.9
-                 and on_body[sleeve].mean() >= ON_BODY_FRACTION)
+    sleeves = [(mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] < 0), (mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] > 0)]
+    fold1 = bool(body_flat and (hem_flat or fold2)
+                 and all(inside[s].mean() >= 0.9 and on_body[s].mean() >= ON_BODY_FRACTION for s in sleeves))
     return fold1, fold2

@@ -384,6 +384,24 @@ def test_fold1_needs_the_sleeves_on_top_of_the_body(category):
     assert fold_states(turned, mesh)[0]
 
 
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_fold1_needs_each_sleeve_on_the_body(category):
+    """One sleeve folded onto the body and the other tucked under it: half the sleeve cloth lies
+    over the body, which the share pooled over both sleeves took for fold1 (the expert's long
+    sleeve seed 2 ended fold1 so, one sleeve on top and half the other beside the body)."""
+    mesh = garment_set(category, "train", 1)[0].mesh()
+    under = _sleeves_folded_over(mesh, under=True)  # the body lifted, both sleeves below it
+    over = _sleeves_folded_over(mesh)
+    right = mesh.rest_2d[:, 0] < 0
+    lift = under[mesh.part == BODY, 2].mean() - over[mesh.part == BODY, 2].mean()
+    one_each = under.copy()
+    one_each[right & (mesh.part == SLEEVE), 2] = over[right & (mesh.part == SLEEVE), 2] + lift + LAYER_GAP
+    assert fold_states(one_each, mesh) == (False, False)
+    both_over = under.copy()
+    both_over[mesh.part == SLEEVE, 2] = over[mesh.part == SLEEVE, 2] + lift + LAYER_GAP
+    assert fold_states(both_over, mesh)[0]  # the same shirt with both sleeves on top is fold1
+
+
 @pytest.mark.slow
 def test_a_lump_landed_by_a_fling_is_not_fold1():
     """Bench/oracle_agreement.py's short-sleeve state 2, flung by the middle of the body and a
