@@ -75,8 +75,14 @@ class ClothConfig:
     # from up to a metre onto itself, and a layer falling at 3 m/s crosses the layer gap in under
     # two of the default substeps, faster than the contacts stop it (bench/sim_speed.py, seeds
     # 0-4, median crossings after the crumple: 57 / 105 at 12 substeps, 6 / 30 at 36, short /
-    # long sleeve; 72 cut coarse shirts' 26.5 to 8, at twice the work a frame). Flings keep ``substeps``.
-    crumple_substeps: int = 36
+    # long sleeve). Seeds 0-9 with the counter that sees a layer through the other: 4 / 23 at 36,
+    # - / 14.5 at 54, 0 / 3 at 72, for a few seconds more a reset. Flings keep ``substeps``.
+    crumple_substeps: int = 72
+    # substeps while cloth lands on itself: a fling's lowering and every settle after a release.
+    # A fling's crossings are made there (the hanging shirt has none: lifting it undoes a
+    # crumple's); shoulder flings of 8 long sleeves, median crossings after: 9 at 12, 0 at 24,
+    # 0 at 36, for 1.97 / 2.29 / 2.50 s a fling on a quiet machine
+    landing_substeps: int = 24
 
 
 class Contacts(NamedTuple):
@@ -231,9 +237,10 @@ class Cloth:
     # ---- stepping ------------------------------------------------------------------------
     @contextmanager
     def substepping(self, substeps: int) -> Iterator[None]:
-        """Step with ``substeps`` a frame inside the block (same frame length), then as before."""
+        """Step with at least ``substeps`` a frame inside the block (same frame length), then as
+        before: a landing inside the crumple keeps the crumple's finer steps."""
         config = self.config
-        self.config = replace(config, substeps=substeps)
+        self.config = replace(config, substeps=max(config.substeps, substeps))
         try:
             yield
         finally:

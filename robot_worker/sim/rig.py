@@ -257,8 +257,7 @@ class SimRig:
         distance = max(np.linalg.norm(q[:2] - p[:2]) for p, q in zip(picks, places))
         self._move([np.array([q[0], q[1], PLACE_HEIGHT]) for q in places],
                    duration=max(CARRY_SECONDS_PER_M * distance, MIN_CARRY_SECONDS), arc_lift=lift)
-        self.cloth.release()
-        self.cloth.settle(max_seconds=1.5)
+        self._land()
 
     def _pick_place(self, picks: list[np.ndarray], places: list[np.ndarray], lift: float) -> None:
         for q in places:
@@ -282,9 +281,15 @@ class SimRig:
         self._move(pose(FLING_LINE_Y, FLING_HEIGHT), duration=0.9)
         self._hold(0.3)
         self._move(pose(FLING_LINE_Y + 0.3, FLING_HEIGHT + 0.1), duration=0.3)
-        self._move(pose(FLING_LINE_Y - 0.15, 0.05), duration=0.7)
-        self.cloth.release()
-        self.cloth.settle(max_seconds=1.5)
+        with self.cloth.substepping(self.cloth.config.landing_substeps):
+            self._move(pose(FLING_LINE_Y - 0.15, 0.05), duration=0.7)
+        self._land()
+
+    def _land(self) -> None:
+        """Release and let the cloth settle, with the finer substeps of cloth landing on itself."""
+        with self.cloth.substepping(self.cloth.config.landing_substeps):
+            self.cloth.release()
+            self.cloth.settle(max_seconds=1.5)
 
 
 def _check_point(point: np.ndarray) -> None:
