@@ -76,7 +76,8 @@ class ClothConfig:
     # two of the default substeps, faster than the contacts stop it (bench/sim_speed.py, seeds
     # 0-4, median crossings after the crumple: 57 / 105 at 12 substeps, 6 / 30 at 36, short /
     # long sleeve). Seeds 0-9 with the counter that sees a layer through the other: 4 / 23 at 36,
-    # - / 14.5 at 54, 0 / 3 at 72, for a few seconds more a reset. Flings keep ``substeps``.
+    # 0 / 3 at 72 (long sleeves 14.5 at 54), for a few seconds more a reset. Primitives keep
+    # ``substeps`` but for their landings (``landing_substeps``).
     crumple_substeps: int = 72
     # substeps while cloth lands on itself: a fling's lowering and every settle after a release.
     # A fling's crossings are made there (the hanging shirt has none: lifting it undoes a

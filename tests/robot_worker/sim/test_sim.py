@@ -232,10 +232,11 @@ def test_the_crumple_leaves_few_sheets_through_each_other(coarse_crumples):
     """Issue 13 item 1: every episode starts from a shirt lifted by one point and dropped onto
     itself. With a primitive's 12 substeps a falling layer crossed the layer gap in under two
     substeps and the drop left these coarse shirts with a median of 108.5 crossings (short and long
-    sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); with ``crumple_substeps`` (36) 26.5
-    (6, 30, 11 and 62, 46, 23). Issue 13's aim of at most 5 is not met yet: this guards the gain."""
+    sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); at 36 substeps 26.5 (6, 30, 11 and
+    62, 46, 23); at ``crumple_substeps`` (72) 8 (4, 14, 8 and 54, 6, 8). On the bench's full
+    ~2 cm grid, 50 episodes a category, the median is 0 (issue 13's aim: at most 5)."""
     crossings = [count_crossings(rig.positions, rig.mesh) for rig in coarse_crumples.values()]
-    assert np.median(crossings) <= 40, crossings
+    assert np.median(crossings) <= 10, crossings
 
 
 @pytest.mark.slow
@@ -244,9 +245,9 @@ def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
     budget; the bench runs 50) on a coarse 3.5 cm grid. The solver keeps most sheets from
     passing through each other (a knotted shirt hangs as a lump and lands as one). Counted along
     the mesh, which sees one layer through the other, the crumples and flings here left a median
-    of 36.5 crossings before the crumple had its own substeps (2 % of the edges; the count by
-    template position said under 1 %): this guards against worse, while issue 13's aim of at most
-    5 is not met yet."""
+    of 36.5 crossings before the crumple had its own substeps, 16 with 36 of them and a
+    primitive's 12 for the landing, 3.5 with ``crumple_substeps`` and ``landing_substeps``
+    (issue 13's aim: at most 5 after the crumple and after each primitive)."""
     before, after, crossings = [], [], []
     for seed in range(12):
         rig = SimRig(coarse(index=seed % 3), seed=seed)
@@ -266,7 +267,7 @@ def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
     assert len(after) == 6
     assert np.mean(after) > np.mean(before) + 0.2
     assert np.mean(after) > 0.75
-    assert np.median(crossings) < 0.04 * len(rig.cloth.edges)
+    assert np.median(crossings) <= 5, crossings
 
 
 def _sleeves_folded_over(mesh, radius: float = 0.012, under: bool = False) -> np.ndarray:
