@@ -18,6 +18,11 @@ gives the figures quoted in the oracle's docstring. ``--save FILE.npz`` keeps ev
 ``CLICK_ERROR`` away (a person's click, a predicted point, a real gripper's miss) and prints how
 well the first rollout's coverage ranks the second's: no score of the two grasp points can agree
 with the physics better than the physics agrees with itself under that error.
+
+``--coarse SPACING`` (repeatable) also flings every pair on a coarse twin of the garment at that
+grid step (``robot_worker.sim.coarse``) and prints how well the twin's coverage ranks the real
+one's, and with several, how well their mean does: ``--coarse 0.04 --coarse 0.045`` is the
+coarse oracle (``TWIN_SPACINGS``).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from robot_worker.sim.coarse import CoarseTwin
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import fling_pair_score
 from robot_worker.sim.garment import garment_set
@@ -139,6 +145,8 @@ def main() -> None:
     parser.add_argument("--category", choices=["short_sleeve", "long_sleeve"], action="append",
                         help="only these categories (repeatable; default both)")
     parser.add_argument("--save", help="write every rollout to this .npz")
+    parser.add_argument("--coarse", type=float, action="append", default=[], metavar="SPACING",
+                        help="also fling every pair on a coarse twin of the garment with this grid step (m; repeatable)")
     parser.add_argument("--ceiling", action="store_true",
                         help="also fling every pair with its grasps moved by a click's error (twice the flings)")
     args = parser.parse_args()
@@ -147,19 +155,25 @@ def main() -> None:
     saved = defaultdict(list)
     for category in args.category or ["short_sleeve", "long_sleeve"]:
         oracle, ceiling, claimed, flings, knots = Agreement(), Agreement(), 0, 0, []
+        twin_agreement = {spacing: Agreement() for spacing in args.coarse}
+        twin_seconds, together, rollout_seconds = dict.fromkeys(args.coarse, 0.0), Agreement(), 0.0
         start = time.perf_counter()
         garments = garment_set(category, "train", args.first_state + args.states)
         for seed, template in enumerate(garments[args.first_state:], start=args.first_state):
             rig = SimRig(template, seed)
             rig.reset()
+            twins = {spacing: CoarseTwin(template, rig.mesh, spacing) for spacing in args.coarse}
             state, before = rig.positions.copy(), rig.metrics().coverage
             obs = rig.observe()
             pairs = candidate_pairs(rig, obs.points_xyz, obs.points_nocs, args.pairs, np.random.default_rng(seed))
             scores, reached, repeated = [], [], []
+            twinned = defaultdict(list)
             nudge = np.random.default_rng(10_000 + seed)
             for i, j in pairs:
                 rig.cloth.set_state(state)
+                began = time.perf_counter()
                 outcome = rig.fling(obs.points_xyz[i].astype(float), obs.points_xyz[j].astype(float))
+                rollout_seconds += time.perf_counter() - began
                 if not outcome.ok:
                     continue
                 after = rig.metrics()
@@ -168,6 +182,11 @@ def main() -> None:
                     i2, j2 = nudged(obs.points_xyz, i, nudge), nudged(obs.points_xyz, j, nudge)
                     again = rig.fling(obs.points_xyz[i2].astype(float), obs.points_xyz[j2].astype(float))
                     repeated.append(rig.metrics().coverage if again.ok else np.nan)
+                for spacing, twin in twins.items():
+                    began = time.perf_counter()
+                    metrics = twin.fling(state, int(obs.points_vertex[i]), int(obs.points_vertex[j]))
+                    twin_seconds[spacing] += time.perf_counter() - began
+                    twinned[spacing].append(metrics.coverage if metrics else np.nan)
                 scores.append(fling_pair_score(rig.mesh, obs.points_nocs[i], obs.points_nocs[j]))
                 reached.append(after.coverage)
                 flings += 1
@@ -178,17 +197,28 @@ def main() -> None:
                                    ("vertex_1", obs.points_vertex[i]), ("vertex_2", obs.points_vertex[j]),
                                    ("coverage", after.coverage), ("fold1", after.fold1),
                                    ("score", scores[-1]), ("crossings", knots[-1]),
+                                   *((f"twin_{spacing}", twinned[spacing][-1]) for spacing in twins),
                                    ("positions", rig.positions.astype(np.float32))):
                     saved[key].append(value)
             oracle.add(scores, reached)
             if args.ceiling:
                 ceiling.add(reached, repeated)
+            for spacing in args.coarse:
+                twin_agreement[spacing].add(twinned[spacing], reached)
+            if len(args.coarse) > 1:  # the coarse oracle's ranking: the twins' mean
+                together.add(np.mean([twinned[spacing] for spacing in args.coarse], axis=0), reached)
         print(f"== {category}: {args.states} states (from {args.first_state}) x {args.pairs} pairs, {flings} flings in "
-              f"{time.perf_counter() - start:.0f} s wall")
+              f"{time.perf_counter() - start:.0f} s wall, {rollout_seconds / max(flings, 1):.2f} s a fling")
         print(f"  score against coverage: {oracle.summary()} (coverage ties within {TIE_COVERAGE} left out)")
         if args.ceiling:
             print(f"  ceiling, the rollout against itself with grasps {CLICK_ERROR[0] * 100:.0f}-"
                   f"{CLICK_ERROR[1] * 100:.0f} cm off: {ceiling.summary()}")
+        for spacing, agreement in twin_agreement.items():
+            print(f"  coarse twin ({spacing * 100:g} cm grid, {twin_seconds[spacing] / max(flings, 1):.2f} s a fling) "
+                  f"against coverage: {agreement.summary()}")
+        if len(args.coarse) > 1:
+            print(f"  the twins' mean ({sum(twin_seconds.values()) / max(flings, 1):.2f} s a fling) against coverage: "
+                  f"{together.summary()}")
         print(f"  fold1 check true after a single fling: {claimed} of {flings}")
         print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
     if args.save:

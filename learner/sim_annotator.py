@@ -9,11 +9,13 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
 
 - Best action type and points: the scripted expert's choice for that state
   (``robot_worker.sim.expert.expert_action``), in the store's point order.
-- Each fling-pair comparison: by the expected outcome of both pairs, either from a fork of the
+- Each fling-pair comparison: by the expected outcome of both pairs, from a fork of the
   simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
-  result, cached per pair within a sample) or from the keypoint proxy (``keypoints``: how wide
-  across the garment, in ground-truth NOCS x, the two grasps are, ``fling_pair_score``). Within
-  a margin the pairs are "equal".
+  result, cached per pair within a sample), from the same fling on coarse twins of the garment
+  laid in that state (``coarse``: a fraction of the cost, and most of the rollout's ranking; see
+  ``robot_worker.sim.coarse``), or from the keypoint proxy (``keypoints``: how wide across the
+  garment, in ground-truth NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a
+  rough ranking). Within a margin the pairs are "equal".
 - "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
   expert's own pair beats, by the same oracle, each pair that a "yes" stands for
   (``store.questions.best_vs_all``).
@@ -21,7 +23,7 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   sometimes unsure (``cant_tell``).
 
 At the end it prints throughput and how often its submitted labels agree with the rollout
-oracle (with ``keypoints``, on every ``audit_every``-th sample it also runs the rollouts).
+oracle (with ``coarse`` or ``keypoints``, on every ``audit_every``-th sample it also runs the rollouts).
 """
 
 from __future__ import annotations
@@ -34,10 +36,11 @@ import random
 import threading
 import time
 import uuid
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import click
 import numpy as np
@@ -48,9 +51,12 @@ from urllib3.util.retry import Retry
 from store.enums import ActionType, ComparisonLabel, SkipReason
 from store.errors import FoldLoopError
 
+if TYPE_CHECKING:  # the simulator (numba) loads only when a sample is answered
+    from robot_worker.sim.metrics import Metrics
+
 log = logging.getLogger(__name__)
 
-OracleKind = Literal["rollout", "keypoints"]
+OracleKind = Literal["rollout", "coarse", "keypoints"]
 # rollout: R_CA rewards (units of metrics.REWARD_SCALE) closer than this are "equal"
 ROLLOUT_EQUAL_MARGIN = 0.25
 # keypoints: grasp widths across the garment (NOCS x, 0 to 1) closer than this are "equal"
@@ -184,10 +190,11 @@ class PairOracle(Protocol):
     def score(self, pair: np.ndarray) -> float: ...
 
 
-class RolloutOracle:
-    """Fork the simulator state and fling: the pair's R_CA reward, (1 - beta) R_C + beta R_A,
-    with the policy's own beta, so the label says what the scores are trained to rank. A fling
-    the rig refuses (off the cloth, out of reach) is worse than any that runs."""
+class RewardOracle(ABC):
+    """Ranks a pair by the R_CA reward, (1 - beta) R_C + beta R_A with the policy's own beta, of
+    flinging it from the sample's state (so the label says what the scores are trained to rank),
+    cached per pair. A fling the rig refuses (off the cloth, out of reach) is worse than any that
+    runs. Subclasses say where the fling runs."""
 
     margin = ROLLOUT_EQUAL_MARGIN
 
@@ -196,26 +203,66 @@ class RolloutOracle:
 
         self.sample = sample
         self.beta = UFONetConfig().alignment_weight
-        self.before = sample.rig.metrics()
         self._scores: dict[tuple[float, ...], float] = {}
         self.rollouts = 0
 
     def score(self, pair: np.ndarray) -> float:
-        from robot_worker.sim.metrics import rewards
-
         key = tuple(np.round(np.asarray(pair, dtype=float), 5).ravel())
         if key not in self._scores:
-            rig = self.sample.rig
-            rig.cloth.set_state(self.sample.state)
-            outcome = rig.fling(np.asarray(pair[0], float), np.asarray(pair[1], float))
+            reward = self._reward(np.asarray(pair[0], float), np.asarray(pair[1], float))
             self.rollouts += 1
-            if outcome.ok:
-                r_c, r_a = rewards(self.before, rig.metrics())
-                self._scores[key] = (1 - self.beta) * r_c + self.beta * r_a
-            else:
-                self._scores[key] = -np.inf
-            rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
+            self._scores[key] = -np.inf if reward is None else reward
         return self._scores[key]
+
+    def r_ca(self, before: Metrics, after: Metrics) -> float:
+        from robot_worker.sim.metrics import rewards
+
+        r_c, r_a = rewards(before, after)
+        return (1 - self.beta) * r_c + self.beta * r_a
+
+    @abstractmethod
+    def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
+        """R_CA of flinging by p1 and p2 from the sample's state; None when the rig refuses."""
+
+
+class RolloutOracle(RewardOracle):
+    """Fork the simulator state and fling: the honest oracle, seconds a pair."""
+
+    def __init__(self, sample: SimSample) -> None:
+        super().__init__(sample)
+        self.before = sample.rig.metrics()
+
+    def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
+        rig = self.sample.rig
+        rig.cloth.set_state(self.sample.state)
+        outcome = rig.fling(p1, p2)
+        reward = self.r_ca(self.before, rig.metrics()) if outcome.ok else None
+        rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
+        return reward
+
+
+class CoarseOracle(RewardOracle):
+    """The fling on coarse twins of the garment laid in the sample's shape
+    (``robot_worker.sim.coarse``), the mean of their rewards: a fraction of the rollout's cost,
+    and close to its ranking (``TWIN_SPACINGS`` gives the figures)."""
+
+    def __init__(self, sample: SimSample, spacings: list[float]) -> None:
+        from robot_worker.sim.coarse import CoarseTwin
+
+        super().__init__(sample)
+        self.twins = [CoarseTwin(sample.rig.template, sample.rig.mesh, spacing) for spacing in spacings]
+        self.before = [twin.metrics(sample.state) for twin in self.twins]
+
+    def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
+        # the vertices the full rig would grasp: the nearest to each point
+        v1, v2 = (int(np.argmin(np.linalg.norm(self.sample.state - p, axis=1))) for p in (p1, p2))
+        rewards = []
+        for twin, before in zip(self.twins, self.before):
+            after = twin.fling(self.sample.state, v1, v2)
+            if after is None:
+                return None
+            rewards.append(self.r_ca(before, after))
+        return float(np.mean(rewards))
 
 
 class KeypointOracle:
@@ -237,7 +284,14 @@ class KeypointOracle:
 
 
 def make_oracle(kind: OracleKind, sample: SimSample) -> PairOracle:
-    return RolloutOracle(sample) if kind == "rollout" else KeypointOracle(sample)
+    """The oracle of that kind for the sample. ``coarse`` takes the twins coarser than the
+    sample's grid; on a grid as coarse as them (a worker's ``--sim-spacing``) it is the rollout."""
+    from robot_worker.sim.coarse import TWIN_SPACINGS
+
+    if kind == "keypoints":
+        return KeypointOracle(sample)
+    coarser = [spacing for spacing in TWIN_SPACINGS if spacing > sample.rig.template.spacing]
+    return CoarseOracle(sample, coarser) if kind == "coarse" and coarser else RolloutOracle(sample)
 
 
 def judge(oracle: PairOracle, first: np.ndarray, second: np.ndarray) -> ComparisonLabel:
@@ -327,7 +381,7 @@ class AnnotatorConfig:
     cant_tell: float = 0.0
     max_samples: int | None = None  # stop after this many answers (None: run until stopped)
     stop_when_empty: bool = False  # stop when the queue is empty instead of waiting for samples
-    audit_every: int = 5  # keypoints oracle: also roll out every n-th sample to measure agreement
+    audit_every: int = 5  # coarse or keypoints oracle: also roll out every n-th sample to measure agreement
     poll_seconds: float = 5.0
     seed: int | None = None
 
@@ -481,7 +535,8 @@ class SimAnnotator:
 @click.option("--url", required=True, help="The web app, e.g. http://127.0.0.1:5000")
 @click.option("--token", envvar="FOLDLOOP_API_TOKEN", required=True,
               help="An annotator's API token ('foldloop tokens create'); or set FOLDLOOP_API_TOKEN.")
-@click.option("--oracle", type=click.Choice(["rollout", "keypoints"]), default="rollout", show_default=True)
+@click.option("--oracle", type=click.Choice(["rollout", "coarse", "keypoints"]), default="rollout", show_default=True,
+              help="What ranks fling pairs: the rollout, the rollout on a coarse twin (cheaper) or the grasps' width.")
 @click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Chance a comparison's label is wrong.")
 @click.option("--cant-tell", type=click.FloatRange(0, 1), default=0.0, show_default=True,
@@ -489,7 +544,7 @@ class SimAnnotator:
 @click.option("--max", "max_samples", type=click.IntRange(1), default=None, help="Stop after N answers.")
 @click.option("--stop-when-empty", is_flag=True, help="Stop when the queue is empty instead of waiting.")
 @click.option("--audit-every", type=click.IntRange(0), default=5, show_default=True,
-              help="With --oracle keypoints, roll out every N-th sample too, to measure agreement (0: never).")
+              help="With --oracle coarse or keypoints, roll out every N-th sample too, to measure agreement (0: never).")
 @click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=5.0, show_default=True,
               help="Seconds between looks at an empty queue.")
 @click.option("--seed", type=int, default=None, help="Seed of the noise and can't-tell draws.")

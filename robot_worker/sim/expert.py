@@ -97,8 +97,9 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
     alone in both categories on both sets of states.
 
     So it is good for a cheap, rough preference (a wide grasp over a narrow one), not for labels
-    that stand for the physics: where a label must be right, roll the pairs out. ``mesh`` is
-    unused; it keeps the callers' signature."""
+    that stand for the physics: where a label must be right, roll the pairs out, on the garment or
+    on its coarse twins (``robot_worker.sim.coarse``, which know the state). ``mesh`` is unused;
+    it keeps the callers' signature."""
     del mesh
     return float(abs(float(np.asarray(nocs_1)[0]) - float(np.asarray(nocs_2)[0])))
 

@@ -22,8 +22,19 @@ from werkzeug.serving import make_server
 
 from app import create_app
 from foldloop.cli import main
-from learner.sim_annotator import AnnotatorConfig, ApiClient, ApiError, Person, SimAnnotator
+from learner.sim_annotator import (
+    AnnotatorConfig,
+    ApiClient,
+    ApiError,
+    CoarseOracle,
+    Person,
+    RolloutOracle,
+    SimAnnotator,
+    SimSample,
+    make_oracle,
+)
 from robot_worker.rig import camera_fields, frame_arrays
+from robot_worker.sim.coarse import TWIN_SPACINGS, CoarseTwin
 from robot_worker.sim.expert import expert_action, fling_pair_score
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.metrics import rewards
@@ -215,6 +226,35 @@ def test_keypoints_labels_follow_the_width_proxy(served: Served) -> None:
     assert annotation.best_vs_all is all(beaten)
 
 
+@pytest.mark.slow
+def test_coarse_labels_are_the_flings_of_the_garments_coarse_twin(served: Served) -> None:
+    logged = log_sim_sample(served.db, served.blobs)
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="coarse",
+                                           audit_every=0, stop_when_empty=True, seed=0)).run()
+    assert summary.annotated == 1 and summary.rollouts == 0  # no full-resolution fling was run
+    from policy.config import UFONetConfig
+
+    state, beta = logged.rig.positions.copy(), UFONetConfig().alignment_weight
+    twins = [CoarseTwin(logged.rig.template, logged.rig.mesh, spacing) for spacing in TWIN_SPACINGS]
+
+    def reward(pair: list[list[float]]) -> float:
+        """The mean over the twins of R_CA, each from its own metrics of the state."""
+        grasped = [int(np.argmin(np.linalg.norm(state - np.asarray(p), axis=1))) for p in pair]
+        each = []
+        for twin in twins:
+            before, after = twin.metrics(state), twin.fling(state, *grasped)
+            assert after is not None
+            r_c, r_a = rewards(before, after)
+            each.append((1 - beta) * r_c + beta * r_a)
+        return float(np.mean(each))
+
+    ranking = _ranking(_annotation(served.db, logged.sample.id))
+    assert len(ranking) == summary.comparisons > 0
+    for comparison in ranking:
+        a, b = reward(comparison["first"]["xyz"]), reward(comparison["second"]["xyz"])
+        assert comparison["label"] == ("equal" if abs(a - b) < 0.25 else "first_better" if a > b else "second_better")
+
+
 def test_a_sample_logged_with_a_worker_grid_step_is_answered(served: Served) -> None:
     spacing = 0.05  # not the garment's own ~2 cm: the mesh, and so the logged cloth state, is another size
     assert garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0].spacing != spacing
@@ -223,6 +263,17 @@ def test_a_sample_logged_with_a_worker_grid_step_is_answered(served: Served) -> 
                                            stop_when_empty=True, seed=0)).run()
     assert (summary.annotated, summary.skipped) == (1, 0)
     assert _annotation(served.db, logged.sample.id).action.value == "fling"
+
+
+@pytest.mark.parametrize(("spacing", "twins"), [(None, list(TWIN_SPACINGS)), (0.042, [0.045]), (0.05, None)])
+def test_the_coarse_oracle_takes_the_twins_coarser_than_the_sample_else_the_rollout(spacing, twins) -> None:
+    template = garment_set(GarmentCategory.long_sleeve, Split.train, 1, seed=0)[0]
+    rig = SimRig(template if spacing is None else dataclasses.replace(template, spacing=spacing), 0)
+    oracle = make_oracle("coarse", SimSample(0, rig, rig.positions.copy(), rig.observe()))
+    if twins is None:
+        assert isinstance(oracle, RolloutOracle)
+    else:
+        assert isinstance(oracle, CoarseOracle) and [t.rig.template.spacing for t in oracle.twins] == twins
 
 
 def test_a_person_errs_and_hesitates_at_the_configured_rates() -> None:

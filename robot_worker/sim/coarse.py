@@ -1,0 +1,117 @@
+"""A coarse twin of a simulated garment: the same shirt on a grid about twice as coarse, put in
+the fine cloth's shape, so a fling can be tried on it for a fraction of the real rollout's cost.
+
+Why: a comparison label that stands for the physics must know the state (a knotted shirt opens
+badly whatever the pair), and a score of the two grasp points alone cannot (``fling_pair_score``).
+Rolling the pair out at full resolution knows it but costs seconds a pair. The twin rolls it out
+on a few hundred vertices instead; ``bench/oracle_agreement.py --coarse`` says how well its
+coverage ranks the full rollout's.
+
+The twin's grid is the template's on a larger step, so each coarse vertex lies in the fine flat
+template at a known place on its own layer (front, back or the seam joining them): its position is
+interpolated from the fine triangle of that layer around it, which carries over which layer lies
+on which (interpolating in 3-D from the nearest fine vertices would not: the two layers lie a
+layer gap apart). A grasp on fine vertex ``v`` becomes a grasp on the coarse vertex nearest ``v``
+in the template on ``v``'s layer or the seam: a grasp on the front stays on the front.
+
+What it is worth (``bench/oracle_agreement.py --states 10 --pairs 8 --first-state 11 --coarse
+0.04 --coarse 0.045``, rank correlation of the twins' coverage with the full rollout's, per
+state, short / long sleeve): the mean of the 4 and 4.5 cm twins 0.78 / 0.71 (0.84 / 0.82 of the
+comparisons whose coverages differ by more than 0.02 in the right order), each twin alone
+0.77 / 0.62 and 0.72 / 0.64, the grasp-width score 0.45 / 0.14; a rollout repeated with its
+grasps 1-2 cm off ranks like the first at 0.88 / 0.87, the most any oracle can reach. The two
+twins cost 1.9 / 2.4 s a fling where the rollout costs 5.1 / 4.7 s (two such processes on two
+cores). The pair of steps was picked on states 0-5 among 4-5.5 cm twins and their means (0.80 /
+0.87 there), before the crumple and the landings took finer substeps; states 11-20 were not
+looked at before.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from robot_worker.sim.garment import BACK, FRONT, SEAM, GarmentMesh, GarmentTemplate
+from robot_worker.sim.metrics import Metrics
+from robot_worker.sim.rig import SimRig
+
+# m, the grid steps of the twins the coarse oracle averages (a fine shirt's is 1.5-3.5 cm); see
+# the figures above
+TWIN_SPACINGS = (0.04, 0.045)
+
+
+def layer_faces(mesh: GarmentMesh, layer: int) -> np.ndarray:
+    """Indices of the faces of one layer's sheet: the back layer's faces come first in
+    ``mesh.faces``, the front's after (seam vertices belong to both)."""
+    half = len(mesh.faces) // 2
+    return np.arange(half) if layer == BACK else np.arange(half, len(mesh.faces))
+
+
+def barycentric_2d(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(N, T, 3) barycentric weights of each of ``points`` (N, 2) in each of ``triangles`` (T, 3, 2)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    v0, v1 = b - a, c - a
+    d = points[:, None, :] - a[None]
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    w1 = (d[..., 0] * v1[:, 1] - v1[:, 0] * d[..., 1]) / den
+    w2 = (v0[:, 0] * d[..., 1] - d[..., 0] * v0[:, 1]) / den
+    return np.stack([1.0 - w1 - w2, w1, w2], axis=-1)
+
+
+def embedding(fine: GarmentMesh, coarse: GarmentMesh) -> tuple[np.ndarray, np.ndarray]:
+    """Where each coarse vertex lies on the fine mesh: (Vc, 3) fine vertex ids and (Vc, 3)
+    barycentric weights, in the fine triangle of the coarse vertex's layer (seam vertices in the
+    back sheet, which holds the seam) that contains it, or, where the coarse outline pokes out past
+    the fine triangles, the one it lies least far outside of (weights below 0: the triangle's plane
+    extended, so a flat shirt's twin is flat and of its own shape)."""
+    ids = np.zeros((coarse.n_vertices, 3), np.int64)
+    weights = np.zeros((coarse.n_vertices, 3))
+    for layer in (BACK, FRONT):
+        mine = np.flatnonzero((coarse.layer == layer) | ((coarse.layer == SEAM) & (layer == BACK)))
+        faces = fine.faces[layer_faces(fine, layer)].astype(np.int64)
+        bary = barycentric_2d(coarse.rest_2d[mine], fine.rest_2d[faces])  # (n, T, 3)
+        best = bary.min(axis=2).argmax(axis=1)  # inside (all >= 0) where any triangle holds the point
+        ids[mine], weights[mine] = faces[best], bary[np.arange(len(mine)), best]
+    return ids, weights
+
+
+def nearest_on_layer(fine: GarmentMesh, coarse: GarmentMesh) -> np.ndarray:
+    """(Vf,) for each fine vertex, the nearest coarse vertex in the template on a compatible layer
+    (the same one or the seam; a fine seam vertex takes either)."""
+    out = np.zeros(fine.n_vertices, np.int64)
+    for layer in (BACK, FRONT, SEAM):
+        mine = np.flatnonzero(fine.layer == layer)
+        allowed = np.flatnonzero(coarse.layer >= 0) if layer == SEAM else np.flatnonzero(
+            (coarse.layer == layer) | (coarse.layer == SEAM))
+        distance = np.linalg.norm(fine.rest_2d[mine, None] - coarse.rest_2d[None, allowed], axis=2)
+        out[mine] = allowed[distance.argmin(axis=1)]
+    return out
+
+
+class CoarseTwin:
+    """The twin of one garment: ``fling(x, v1, v2)`` flings the fine state ``x`` (Vf, 3) by fine
+    vertices ``v1`` and ``v2`` on the coarse grid and returns the coarse garment's metrics, or None
+    when the rig refuses the grasp (out of reach, grippers too close)."""
+
+    def __init__(self, template: GarmentTemplate, fine: GarmentMesh, spacing: float) -> None:
+        if spacing <= template.spacing:
+            raise ValueError(f"the twin's spacing {spacing} must be coarser than the garment's {template.spacing:.3f}")
+        self.rig = SimRig(replace(template, spacing=spacing), seed=0)
+        self.ids, self.weights = embedding(fine, self.rig.mesh)
+        self.grasp_vertex = nearest_on_layer(fine, self.rig.mesh)
+
+    def state(self, x: np.ndarray) -> np.ndarray:
+        """(Vc, 3) the coarse garment laid in the shape of the fine positions ``x`` (Vf, 3)."""
+        return (x[self.ids] * self.weights[..., None]).sum(axis=1)
+
+    def metrics(self, x: np.ndarray) -> Metrics:
+        """The coarse garment's metrics in the shape of ``x``: the "before" of a twin's fling."""
+        self.rig.cloth.set_state(self.state(x))
+        return self.rig.metrics()
+
+    def fling(self, x: np.ndarray, vertex_1: int, vertex_2: int) -> Metrics | None:
+        self.rig.cloth.set_state(self.state(x))
+        grasps = self.rig.positions[self.grasp_vertex[[vertex_1, vertex_2]]].copy()
+        outcome = self.rig.fling(grasps[0], grasps[1])
+        return self.rig.metrics() if outcome.ok else None
