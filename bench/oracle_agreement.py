@@ -184,7 +184,7 @@ def main() -> None:
                     repeated.append(rig.metrics().coverage if again.ok else np.nan)
                 for spacing, twin in twins.items():
                     began = time.perf_counter()
-                    metrics = twin.fling(state, int(obs.points_vertex[i]), int(obs.points_vertex[j]))
+                    metrics = twin.fling(state, obs.points_xyz[i], obs.points_xyz[j])  # as the coarse oracle does
                     twin_seconds[spacing] += time.perf_counter() - began
                     twinned[spacing].append(metrics.coverage if metrics else np.nan)
                 scores.append(fling_pair_score(rig.mesh, obs.points_nocs[i], obs.points_nocs[j]))

@@ -254,11 +254,9 @@ class CoarseOracle(RewardOracle):
         self.before = [twin.metrics(sample.state) for twin in self.twins]
 
     def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
-        # the vertices the full rig would grasp: the nearest to each point
-        v1, v2 = (int(np.argmin(np.linalg.norm(self.sample.state - p, axis=1))) for p in (p1, p2))
         rewards = []
         for twin, before in zip(self.twins, self.before):
-            after = twin.fling(self.sample.state, v1, v2)
+            after = twin.fling(self.sample.state, p1, p2)
             if after is None:
                 return None
             rewards.append(self.r_ca(before, after))
@@ -536,7 +534,8 @@ class SimAnnotator:
 @click.option("--token", envvar="FOLDLOOP_API_TOKEN", required=True,
               help="An annotator's API token ('foldloop tokens create'); or set FOLDLOOP_API_TOKEN.")
 @click.option("--oracle", type=click.Choice(["rollout", "coarse", "keypoints"]), default="rollout", show_default=True,
-              help="What ranks fling pairs: the rollout, the rollout on a coarse twin (cheaper) or the grasps' width.")
+              help="What ranks fling pairs: the rollout; the fling on coarse twins of the garment (cheaper; the "
+                   "rollout itself on a grid as coarse as they are); or the grasps' width (cheapest, rough).")
 @click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Chance a comparison's label is wrong.")
 @click.option("--cant-tell", type=click.FloatRange(0, 1), default=0.0, show_default=True,

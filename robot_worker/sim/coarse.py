@@ -85,7 +85,7 @@ def nearest_on_layer(fine: GarmentMesh, coarse: GarmentMesh) -> np.ndarray:
     out = np.zeros(fine.n_vertices, np.int64)
     for layer in (BACK, FRONT, SEAM):
         mine = np.flatnonzero(fine.layer == layer)
-        allowed = np.flatnonzero(coarse.layer >= 0) if layer == SEAM else np.flatnonzero(
+        allowed = np.arange(coarse.n_vertices) if layer == SEAM else np.flatnonzero(
             (coarse.layer == layer) | (coarse.layer == SEAM))
         distance = np.linalg.norm(fine.rest_2d[mine, None] - coarse.rest_2d[None, allowed], axis=2)
         out[mine] = allowed[distance.argmin(axis=1)]
@@ -93,9 +93,9 @@ def nearest_on_layer(fine: GarmentMesh, coarse: GarmentMesh) -> np.ndarray:
 
 
 class CoarseTwin:
-    """The twin of one garment: ``fling(x, v1, v2)`` flings the fine state ``x`` (Vf, 3) by fine
-    vertices ``v1`` and ``v2`` on the coarse grid and returns the coarse garment's metrics, or None
-    when the rig refuses the grasp (out of reach, grippers too close)."""
+    """The twin of one garment: ``fling(x, p1, p2)`` flings the fine state ``x`` (Vf, 3) by the
+    world points ``p1`` and ``p2`` on the coarse grid and returns the coarse garment's metrics, or
+    None when the rig refuses the grasp (out of reach, grippers too close)."""
 
     def __init__(self, template: GarmentTemplate, fine: GarmentMesh, spacing: float) -> None:
         if spacing <= template.spacing:
@@ -113,8 +113,10 @@ class CoarseTwin:
         self.rig.cloth.set_state(self.state(x))
         return self.rig.metrics()
 
-    def fling(self, x: np.ndarray, vertex_1: int, vertex_2: int) -> Metrics | None:
+    def fling(self, x: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> Metrics | None:
+        # the fine vertices the full rig would grasp (the nearest to each point), then their twins
+        fine = [int(np.argmin(np.linalg.norm(x - np.asarray(p, float), axis=1))) for p in (p1, p2)]
         self.rig.cloth.set_state(self.state(x))
-        grasps = self.rig.positions[self.grasp_vertex[[vertex_1, vertex_2]]].copy()
+        grasps = self.rig.positions[self.grasp_vertex[fine]].copy()
         outcome = self.rig.fling(grasps[0], grasps[1])
         return self.rig.metrics() if outcome.ok else None

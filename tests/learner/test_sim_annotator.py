@@ -239,10 +239,9 @@ def test_coarse_labels_are_the_flings_of_the_garments_coarse_twin(served: Served
 
     def reward(pair: list[list[float]]) -> float:
         """The mean over the twins of R_CA, each from its own metrics of the state."""
-        grasped = [int(np.argmin(np.linalg.norm(state - np.asarray(p), axis=1))) for p in pair]
         each = []
         for twin in twins:
-            before, after = twin.metrics(state), twin.fling(state, *grasped)
+            before, after = twin.metrics(state), twin.fling(state, *np.asarray(pair))
             assert after is not None
             r_c, r_a = rewards(before, after)
             each.append((1 - beta) * r_c + beta * r_a)

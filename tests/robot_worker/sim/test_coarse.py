@@ -52,9 +52,9 @@ def test_the_twin_ranks_a_shoulder_fling_over_a_same_sleeve_fling(template) -> N
     twin = CoarseTwin(template, rig.mesh, TWIN_SPACINGS[0])
     state = rig.positions.copy()
     kp = rig.mesh.keypoints
-    before = twin.metrics(rig.positions).coverage
-    shoulders = twin.fling(rig.positions, kp["left_shoulder"], kp["right_shoulder"])
-    one_sleeve = twin.fling(rig.positions, kp["right_cuff"], kp["right_shoulder"])
+    before = twin.metrics(state).coverage
+    shoulders = twin.fling(state, state[kp["left_shoulder"]], state[kp["right_shoulder"]])
+    one_sleeve = twin.fling(state, state[kp["right_cuff"]], state[kp["right_shoulder"]])
     assert shoulders is not None and one_sleeve is not None
     assert shoulders.coverage > max(before, one_sleeve.coverage) + 0.1
     np.testing.assert_array_equal(rig.positions, state)  # the fine rig is left at its state
