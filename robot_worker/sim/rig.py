@@ -24,6 +24,9 @@ REACH = 1.2  # horizontal reach of each arm from its base (m)
 MAX_HEIGHT = 1.0  # highest a gripper may go (m)
 GRASP_TOLERANCE = 0.03  # a pick point farther than this from every vertex misses the cloth
 GRIPPER_RADIUS = 0.02  # vertices this close to the grasped vertex are held (through layers)
+# held cloth may be pulled this much (of its length along the garment) past taut before it
+# slips out of a grip: knit gives that much, and a shirt lying flat is taut from cuff to cuff
+HELD_STRETCH = 0.05
 FLING_LINE_Y = -0.35  # where the grippers hold the garment up before flinging it forward
 FLING_HEIGHT = 0.85
 MAX_FLING_WIDTH = 0.9
@@ -183,13 +186,11 @@ class SimRig:
         return int(order[0]) if distances[order[0]] <= REACH and point[2] <= MAX_HEIGHT else None
 
     def _grasp(self, picks: list[np.ndarray], places: list[np.ndarray] | None = None) -> list[np.ndarray]:
-        """Pin the cloth at each pick point, for a carry to ``places`` when given (their spread
-        bounds what the grippers may hold, see ``_grasp_vertices``); returns the gripper start
+        """Pin the cloth at each pick point, for a carry to ``places`` when given (what the
+        grippers may hold depends on it, see ``_grasp_vertices``); returns the gripper start
         positions."""
         vertices, starts = self._grasp_points(picks)
-        targets = starts if places is None else places
-        spread = max(np.linalg.norm(starts[0] - starts[-1]), np.linalg.norm(targets[0] - targets[-1]))
-        self._grasp_vertices(vertices, starts, float(spread))
+        self._grasp_vertices(vertices, starts, starts if places is None else places)
         return starts
 
     def _grasp_points(self, picks: list[np.ndarray]) -> tuple[list[int], list[np.ndarray]]:
@@ -209,15 +210,20 @@ class SimRig:
             raise GraspError("the two grasp points are closer than the grippers allow")
         return vertices, starts
 
-    def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray], spread: float = 0.0) -> None:
-        """Each gripper closes on the stack of layers around its vertex. With two grippers, cloth
-        held by one that lies nearer, along the garment, to anything the other holds than the two
-        grasped vertices are to each other (or than ``spread``, the farthest apart the primitive
-        takes the grippers) slips out of the grip: pulling the arms apart would tear the cloth
-        between, and on a real rig it slides out instead. Everything both grippers hold is
-        compared, not only the grasped vertices: with both grippers on one cuff, each also closed
+    def _grasp_vertices(self, vertices: list[int], starts: list[np.ndarray],
+                        ends: list[np.ndarray] | None = None) -> None:
+        """Each gripper closes on the stack of layers around its vertex. With two grippers going
+        from ``starts`` to ``ends``, a held pair (one vertex in each grip) that lies, at either
+        end, farther apart than the cloth between them is long along the garment (give or take
+        ``HELD_STRETCH``) slips out of
+        the grip: pulling would tear that cloth, and on a real rig it slides out instead. The
+        grippers only translate, so each held vertex keeps its offset from its gripper, and on
+        the primitives' moves (straight, or one gripper vector throughout) a pair is never
+        farther apart than at one of the ends. With both grippers on one cuff, each also closed
         on the body's side seam below, and the seam between them was held stretched 4.5x for a
-        whole fling. The grasped vertices themselves are always held."""
+        whole fling; a guard by distance along the garment alone (nothing held nearer to the
+        other grip than the grasped vertices) let each gripper keep only its own vertex, and a
+        folded sleeve sprang back on release. The grasped vertices themselves are always held."""
         self.cloth.release()
         taken = np.zeros(self.mesh.n_vertices, dtype=bool)
         stacks = []
@@ -226,9 +232,12 @@ class SimRig:
             taken |= held
             stacks.append(np.flatnonzero(held))
         if len(vertices) == 2:
-            limit = max(float(self.cloth.geodesic(vertices[0])[vertices[1]]), spread)
-            along = np.array([self.cloth.geodesic(w) for w in stacks[1]])[:, stacks[0]]  # (held 1, held 0)
-            tearing = along < limit
+            now = self.cloth.x[stacks[1], None] - self.cloth.x[None, stacks[0]]  # (held 1, held 0, 3)
+            ends = starts if ends is None else ends
+            moved = (ends[1] - ends[0]) - (starts[1] - starts[0])
+            apart = np.maximum(np.linalg.norm(now, axis=2), np.linalg.norm(now + moved, axis=2))
+            along = np.array([self.cloth.geodesic(w) for w in stacks[1]])[:, stacks[0]]
+            tearing = apart > (1.0 + HELD_STRETCH) * along
             stacks = [stacks[0][~tearing.any(axis=0) | (stacks[0] == vertices[0])],
                       stacks[1][~tearing.any(axis=1) | (stacks[1] == vertices[1])]]
         for gripper, (held, start) in enumerate(zip(stacks, starts)):
@@ -271,13 +280,13 @@ class SimRig:
         # never wider than the cloth between them
         flat = np.linalg.norm(self.mesh.rest_2d[a] - self.mesh.rest_2d[b])
         width = float(min(np.clip(flat, 0.15, MAX_FLING_WIDTH), self.cloth.geodesic(a)[b]))
-        self._grasp_vertices([a, b], starts, width)
         left_first = starts[0][0] <= starts[1][0]
         sign = np.array([-1.0, 1.0]) if left_first else np.array([1.0, -1.0])
 
         def pose(y: float, z: float) -> list[np.ndarray]:
             return [np.array([sign[i] * width / 2, y, z]) for i in range(2)]
 
+        self._grasp_vertices([a, b], starts, pose(FLING_LINE_Y, FLING_HEIGHT))  # then apart as wide
         self._move(pose(FLING_LINE_Y, FLING_HEIGHT), duration=0.9)
         self._hold(0.3)
         self._move(pose(FLING_LINE_Y + 0.3, FLING_HEIGHT + 0.1), duration=0.3)

@@ -25,7 +25,7 @@ from robot_worker.sim.garment import (
     template_to_world,
 )
 from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
-from robot_worker.sim.rig import GRIPPER_RADIUS, SimRig
+from robot_worker.sim.rig import GRIPPER_RADIUS, HELD_STRETCH, SimRig
 
 
 def coarse(category: str = "short_sleeve", index: int = 0) -> GarmentTemplate:
@@ -149,13 +149,28 @@ def test_a_gripper_lets_go_of_cloth_the_other_gripper_would_tear():
     assert kp["right_shoulder"] in held_right
     assert not np.isin(cuff, held_right).any()
 
+def _held_pairs_stretched(rig: SimRig, starts: list[np.ndarray], ends: list[np.ndarray]) -> float:
+    """The most any held pair (one vertex in each grip) lies apart, at the start or the end of a
+    move of the grippers from ``starts`` to ``ends``, for the length of cloth between them along
+    the garment (1: taut). Held vertices translate with their gripper."""
+    x, cloth = rig.positions, rig.cloth
+    held = [cloth.pin_vertex[cloth.pin_gripper == g] for g in (0, 1)]
+    worst = -np.inf
+    for u in held[0]:
+        for w in held[1]:
+            now = x[w] - x[u]
+            end = now + (ends[1] - ends[0]) - (starts[1] - starts[0])
+            worst = max(worst, max(np.linalg.norm(now), np.linalg.norm(end)) / cloth.geodesic(u)[w])
+    return worst
+
+
 def test_two_grippers_on_one_cuff_do_not_both_hold_the_seam_below():
     """The right cuff bunched along the body's right side seam, both grippers on the cuff: each
     also closes on the seam under it, and a fling pulls the grippers as far apart as the cuff
     between them is long (up to 15 cm), farther than the seam between the two spots. Guarded by
     distances to the two grasped vertices only, both grippers held the seam (in the issue's
-    fling one edge stayed 4.5x stretched); now no cloth held by one gripper is nearer along the
-    garment to cloth the other holds than the grippers will be apart."""
+    fling one edge stayed 4.5x stretched); now nothing held by one gripper is pulled farther
+    from anything the other holds than the cloth between them is long."""
     rig = SimRig(coarse("short_sleeve"), seed=0)
     mesh, x = rig.mesh, rig.positions.copy()
     t = mesh.template
@@ -174,11 +189,34 @@ def test_two_grippers_on_one_cuff_do_not_both_hold_the_seam_below():
     reach = [np.flatnonzero(np.linalg.norm(x - x[v], axis=1) < GRIPPER_RADIUS) for v in grasped]
     assert all(np.isin(seam, r).any() for r in reach)  # each gripper's radius takes in some seam
     spread = min(0.15, rig.cloth.geodesic(grasped[0])[grasped[1]])  # as wide as a fling stretches them
-    rig._grasp_vertices(list(grasped), starts, spread)
+    line = (starts[1] - starts[0]) / np.linalg.norm(starts[1] - starts[0])
+    ends = [starts[0], starts[0] + spread * line]
+    rig._grasp_vertices(list(grasped), starts, ends)
     held = [rig.cloth.pin_vertex[rig.cloth.pin_gripper == g] for g in (0, 1)]
     assert all(v in h for v, h in zip(grasped, held))
-    nearest = min(rig.cloth.geodesic(w)[held[0]].min() for w in held[1])
-    assert nearest >= spread - 1e-9
+    assert not all(np.isin(seam, h).any() for h in held)
+    assert _held_pairs_stretched(rig, starts, ends) <= 1 + HELD_STRETCH
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_a_fold_holds_every_layer_under_each_gripper(category):
+    """Grippers on the two cuffs of a flat shirt, carried in over the body as fold1 does: the
+    move brings them nearer, so nothing either holds is pulled, and each keeps the whole stack
+    under it. The guard by distance along the garment (nothing held nearer to the other grip
+    than the two cuffs are) left each gripper its own vertex, of 4-6, and a sleeve folded by
+    one vertex sprang back off the body on release. On the real grid: on a coarse one each
+    stack is the two layers' vertices at the cuff alone."""
+    rig = SimRig(garment_set(category, "train", 1)[0], seed=0)
+    kp, x = rig.mesh.keypoints, rig.positions
+    cuffs = [kp["right_cuff"], kp["left_cuff"]]
+    starts = [x[v].copy() for v in cuffs]
+    ends = [s * [0.3, 1.0, 1.0] for s in starts]  # each cuff over the body, as far up the table
+    rig._grasp_vertices(cuffs, starts, ends)
+    for gripper, vertex in enumerate(cuffs):
+        under = np.flatnonzero(np.linalg.norm(x - x[vertex], axis=1) < GRIPPER_RADIUS)
+        assert len(under) > 1
+        assert set(rig.cloth.pin_vertex[rig.cloth.pin_gripper == gripper]) == set(under)
+    assert _held_pairs_stretched(rig, starts, ends) <= 1 + HELD_STRETCH
 
 
 @pytest.mark.slow
