@@ -15,7 +15,7 @@ import numpy as np
 from robot_worker.rig import Frame
 from robot_worker.sim.camera import Camera, back_project, render, shade, vertex_colours
 from robot_worker.sim.cloth import Cloth, ClothConfig
-from robot_worker.sim.garment import GarmentTemplate
+from robot_worker.sim.garment import LAYER_GAP, GarmentTemplate
 from robot_worker.sim.metrics import Metrics, canonical_distances, coverage, fold_states, iou
 from store.enums import InitRecipe, draw_init_recipe
 
@@ -264,9 +264,23 @@ class SimRig:
         release and settle (grasp already done). An arc, not up-over-down, so a fold's gripper
         stays within the cloth's reach of the fold line and does not drag the rest along."""
         distance = max(np.linalg.norm(q[:2] - p[:2]) for p, q in zip(picks, places))
-        self._move([np.array([q[0], q[1], PLACE_HEIGHT]) for q in places],
+        self._move([self._release_point(gripper, q) for gripper, q in enumerate(places)],
                    duration=max(CARRY_SECONDS_PER_M * distance, MIN_CARRY_SECONDS), arc_lift=lift)
         self._land()
+
+    def _release_point(self, gripper: int, place: np.ndarray) -> np.ndarray:
+        """Where the gripper opens over ``place``: PLACE_HEIGHT above the table, or higher where
+        cloth already lies there, so the cloth it holds comes to rest a layer above that pile
+        (as a rig that reads the depth under its gripper would) instead of being pressed into
+        it. At a fixed height, fold2 pushed the hem's layers through the four layers of the
+        folded collar half: 11-44 crossings on flat shirts folded by the expert."""
+        held = self.cloth.pin_gripper == gripper
+        below_gripper = max(-float(self.cloth.pin_offset[held, 2].min()), 0.0) if held.any() else 0.0
+        others = np.ones(self.mesh.n_vertices, dtype=bool)
+        others[self.cloth.pin_vertex] = False
+        near = others & (np.linalg.norm(self.cloth.x[:, :2] - place[:2], axis=1) < 2 * GRIPPER_RADIUS)
+        pile = float(self.cloth.x[near, 2].max()) if near.any() else 0.0
+        return np.array([place[0], place[1], max(PLACE_HEIGHT, pile + LAYER_GAP + below_gripper)])
 
     def _pick_place(self, picks: list[np.ndarray], places: list[np.ndarray], lift: float) -> None:
         for q in places:

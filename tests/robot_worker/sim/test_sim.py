@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
 from robot_worker.sim.cloth import ClothConfig
-from robot_worker.sim.expert import execute, expert_action, fling_pair_score
+from robot_worker.sim.expert import execute, expert_action, fling_pair_score, fold_action
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.garment import (
     BACK,
@@ -26,6 +26,7 @@ from robot_worker.sim.garment import (
 )
 from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
 from robot_worker.sim.rig import GRIPPER_RADIUS, HELD_STRETCH, SimRig
+from store.enums import ActionType
 
 
 def coarse(category: str = "short_sleeve", index: int = 0) -> GarmentTemplate:
@@ -332,6 +333,21 @@ def _sleeves_folded_over(mesh, radius: float = 0.012, under: bool = False) -> np
     if under:
         out[:, 2] = out[:, 2].max() + LAYER_GAP - out[:, 2]
     return out
+
+
+@pytest.mark.slow
+def test_folding_a_flat_shirt_twice_lays_cloth_on_cloth_without_crossings():
+    """The expert's fold1 and fold2 of a flat short sleeve: fold2 lays the hem half onto the
+    four layers of the collar half and the folded sleeves. Released at a fixed height (2 cm,
+    under that pile), the grippers pressed the hem's layers through it: 11 crossings here (12
+    and 6 on two more shirts). Released a layer above the cloth already there, none."""
+    rig = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0)
+    rig.cloth.set_state(rig.mesh.canonical.copy())
+    rig.cloth.settle(max_seconds=1.0)
+    for action in (ActionType.fold1, ActionType.fold2):
+        assert execute(rig, fold_action(rig, rig.observe(), action)).ok
+    assert rig.metrics().fold2
+    assert count_crossings(rig.positions, rig.mesh) <= 5
 
 
 def test_count_crossings_sees_a_sheet_through_another():
