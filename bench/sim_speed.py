@@ -7,7 +7,8 @@ both categories; the real-time factor (simulated / wall seconds); the renderer a
 RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
 coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step;
 and how knotted the solver leaves the garment (edge-triangle crossings more than
-``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple and at the end of the episode).
+``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple, after each kind of primitive and
+at the end of the episode).
 Prints the machine's load average too: other processes skew the wall times.
 """
 
@@ -26,6 +27,20 @@ from robot_worker.sim.expert import UNFOLDING, run_expert_episode
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.rig import SimRig
 from store.enums import ActionType
+
+
+class CrossingsAfterEachPrimitive(SimRig):
+    """A SimRig that counts crossings after every primitive it runs (``_run`` is where each of
+    fling, pick_and_place and drag ends), outside the primitive's timed wall seconds."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.crossings_after: list[int] = []
+
+    def _run(self, action, points):
+        outcome = super()._run(action, points)
+        self.crossings_after.append(count_crossings(self.positions, self.mesh))
+        return outcome
 
 
 def open3d_render_seconds(rig: SimRig, repeats: int = 5) -> float:
@@ -62,7 +77,7 @@ def main() -> None:
         coverage_after = defaultdict(list)
         crossings = defaultdict(list)
         for seed, template in enumerate(garments):
-            rig = SimRig(template, seed)
+            rig = CrossingsAfterEachPrimitive(template, seed)
             start = time.perf_counter()
             recipe, outcome = rig.reset()
             times[f"crumple ({recipe})"].append(outcome.wall_seconds)
@@ -75,6 +90,9 @@ def main() -> None:
             times["expert episode (crumple included)"].append(time.perf_counter() - start)
             crossings["after the crumple"].append(crumple_crossings)
             crossings["at the end"].append(count_crossings(rig.positions, rig.mesh))
+            executed = [r.action.action_type.value for r in records if r.outcome is not None]
+            for kind, count in zip(executed, rig.crossings_after, strict=True):
+                crossings[f"after a {kind}"].append(count)
             # the issue's figure counts flings; the expert also pulls tucked sleeves out by
             # pick-and-place, so the same figure over all unfolding actions is printed too
             flings, unfolding, reached, reached_unfolding = 0, 0, False, False
