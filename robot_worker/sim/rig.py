@@ -185,14 +185,6 @@ class SimRig:
         order = np.argsort(distances)
         return int(order[0]) if distances[order[0]] <= REACH and point[2] <= MAX_HEIGHT else None
 
-    def _grasp(self, picks: list[np.ndarray], places: list[np.ndarray] | None = None) -> list[np.ndarray]:
-        """Pin the cloth at each pick point, for a carry to ``places`` when given (what the
-        grippers may hold depends on it, see ``_grasp_vertices``); returns the gripper start
-        positions."""
-        vertices, starts = self._grasp_points(picks)
-        self._grasp_vertices(vertices, starts, starts if places is None else places)
-        return starts
-
     def _grasp_points(self, picks: list[np.ndarray]) -> tuple[list[int], list[np.ndarray]]:
         """The vertex nearest each pick point and where it is, after checking the points are
         in reach, on the cloth and far enough apart for two grippers."""
@@ -286,7 +278,25 @@ class SimRig:
         for q in places:
             if self._arm_for(q) is None:
                 raise GraspError(f"place point out of reach: {np.round(q, 3).tolist()}")
-        self._carry(self._grasp(picks, places), places, lift)
+        vertices, starts = self._grasp_points(picks)
+        places = self._until_taut(vertices, places)
+        self._grasp_vertices(vertices, starts, places)
+        self._carry(starts, places, lift)
+
+    def _until_taut(self, vertices: list[int], places: list[np.ndarray]) -> list[np.ndarray]:
+        """``places``, or with two grippers asked to end farther apart than the cloth between
+        their vertices is long, the places drawn in towards their middle until it is taut: a
+        force-limited arm stops there, as a fling stretches no wider than the cloth. Asked for
+        more, the cloth's tethers fought the grippers and the shirt blew up (an expert pull of
+        a long sleeve's two sides 1.21 m apart, 0.98 m along the cloth: 7977 crossings)."""
+        if len(vertices) < 2:
+            return places
+        length = float(self.cloth.geodesic(vertices[0])[vertices[1]])
+        apart = float(np.linalg.norm(places[1] - places[0]))
+        if apart <= length:
+            return places
+        middle = 0.5 * (places[0] + places[1])
+        return [middle + (q - middle) * (length / apart) for q in places]
 
     def _fling(self, p1: np.ndarray, p2: np.ndarray) -> None:
         (a, b), starts = self._grasp_points([p1, p2])

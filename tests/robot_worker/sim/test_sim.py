@@ -145,7 +145,7 @@ def test_a_gripper_lets_go_of_cloth_the_other_gripper_would_tear():
     cuff = np.flatnonzero(np.linalg.norm(mesh.rest_2d - mesh.rest_2d[kp["left_cuff"]], axis=1) < 0.03)
     x[cuff] = x[kp["right_shoulder"]] + [0.0, 0.0, 0.012]
     rig.cloth.set_state(x)
-    rig._grasp([x[kp["right_shoulder"]], x[kp["left_shoulder"]]])
+    rig._grasp_vertices(*rig._grasp_points([x[kp["right_shoulder"]], x[kp["left_shoulder"]]]))
     held_right = rig.cloth.pin_vertex[rig.cloth.pin_gripper == 0]
     assert kp["right_shoulder"] in held_right
     assert not np.isin(cuff, held_right).any()
@@ -197,6 +197,25 @@ def test_two_grippers_on_one_cuff_do_not_both_hold_the_seam_below():
     assert all(v in h for v, h in zip(grasped, held))
     assert not all(np.isin(seam, h).any() for h in held)
     assert _held_pairs_stretched(rig, starts, ends) <= 1 + HELD_STRETCH
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_a_pull_wider_than_the_cloth_stops_where_it_is_taut(category):
+    """Two hem corners of a flat shirt pulled half as far apart again as the hem is long: the
+    arms stop where the hem is taut and the shirt lies as it was. Carried to the places as
+    asked, the cloth's tethers fought the grippers (edges 27-43 % stretched) and the shirt blew
+    up (334-437 crossings, the hems 0.23 m apart after the release)."""
+    rig = SimRig(coarse(category), seed=0)
+    rig.cloth.set_state(rig.mesh.canonical.copy())
+    hems = [rig.mesh.keypoints[name] for name in ("right_hem", "left_hem")]
+    picks = [rig.positions[v].copy() for v in hems]
+    middle = 0.5 * (picks[0] + picks[1])
+    places = [np.array([*(middle + 1.5 * (p - middle))[:2], 0.02]) for p in picks]
+    assert rig.pick_and_place(picks[0], places[0], picks[1], places[1]).ok
+    length = rig.cloth.geodesic(hems[0])[hems[1]]
+    assert np.linalg.norm(rig.positions[hems[0]] - rig.positions[hems[1]]) > 0.9 * length
+    assert rig.cloth.edge_strain().max() < 0.15
+    assert count_crossings(rig.positions, rig.mesh) <= 5
 
 
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
