@@ -15,18 +15,17 @@ layer gap apart). A grasp on fine vertex ``v`` becomes a grasp on the coarse ver
 in the template on ``v``'s layer or the seam: a grasp on the front stays on the front.
 
 What it is worth (``bench/oracle_agreement.py --states 10 --pairs 8 --first-state 11 --coarse
-0.04 --coarse 0.045``, rank correlation of the twins' coverage with the full rollout's, per
-state, then the mean over states, short / long sleeve): the mean of the 4 and 4.5 cm twins 0.70 /
-0.67 (0.80 / 0.82 of the comparisons whose coverages differ by more than 0.02 in the right order),
-each twin alone 0.68 / 0.64 and 0.61 / 0.60, the grasp-width score 0.45 / 0.29. A rollout
+0.035 --coarse 0.04 --coarse 0.045 --save F``, rank correlation of the twins' coverage with the
+full rollout's, per state, then the mean over states, short / long sleeve): the mean of the 4 and
+4.5 cm twins 0.66 / 0.72 (0.78 / 0.82 of the comparisons whose coverages differ by more than 0.02
+in the right order), each twin alone 0.68 / 0.73 and 0.56 / 0.63, the grasp-width score 0.42 /
+0.32. A third twin at 3.5 cm lifts the mean to 0.74 / 0.75 but costs 3.5 / 4.4 s a fling, next to
+the rollout's 5.3 / 4.8 s, where the two cost 2.0 / 2.5 s (in the same processes). A rollout
 repeated with its grasps 1-2 cm off ranked like the first at 0.88 / 0.87 (``--ceiling``, states
-6-10, before the finer substeps below), the most any oracle can reach, so about half of the gap from the width score to that is closed; with 8 pairs a state,
-one state's correlation is uncertain by about 0.3, the mean over ten by about 0.1. The two twins
-cost 2.2 / 3.0 s a fling where the rollout costs 6.4 / 5.9 s (in the same processes, two of them
-beside the test suite on two cores). The pair of steps was picked on states 0-5 among 4-5.5 cm twins and their means
-(0.80 / 0.87 there), before the crumple and the landings took finer substeps
-(``ClothConfig.crumple_substeps``, ``landing_substeps``); under the old substeps states 11-20,
-not looked at before, gave 0.78 / 0.71.
+6-10, under earlier physics), the most any oracle can reach; with 8 pairs a state, one state's
+correlation is uncertain by about 0.3, the mean over ten by about 0.1. The pair of steps was
+picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there), under earlier
+physics (before the finer crumple and landing substeps and the grippers holding whole stacks).
 """
 
 from __future__ import annotations
