@@ -480,7 +480,7 @@ def _find_contacts(p, vel, horizon, topology, thickness, contacts):
     sorted by face * V + vertex for that), else the side the vertex is on now: a pair seen while still apart keeps its
     true side even after a fast substep pushes the vertex through."""
     faces, adj_ptr, adj = topology.faces, topology.adj_ptr, topology.adj
-    c_vertex, c_face, c_bary, c_side = contacts.vertex, contacts.face, contacts.bary, contacts.side
+    c_vertex, c_face, c_side = contacts.vertex, contacts.face, contacts.side
     n = p.shape[0]
     max_contacts = c_vertex.shape[0]
     previous = contacts.count[0]
