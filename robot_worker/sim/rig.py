@@ -207,11 +207,10 @@ class SimRig:
         """Each gripper closes on the stack of layers around its vertex. With two grippers going
         from ``starts`` to ``ends``, a held pair (one vertex in each grip) that lies, at either
         end, farther apart than the cloth between them is long along the garment (give or take
-        ``HELD_STRETCH``) slips out of
-        the grip: pulling would tear that cloth, and on a real rig it slides out instead. The
-        grippers only translate, so each held vertex keeps its offset from its gripper, and on
-        the primitives' moves (straight, or one gripper vector throughout) a pair is never
-        farther apart than at one of the ends. With both grippers on one cuff, each also closed
+        ``HELD_STRETCH``) slips out of the grip: pulling would tear that cloth, and on a real rig
+        it slides out instead. The grippers only translate, so each held vertex keeps its offset
+        from its gripper, and on the primitives' moves (straight, or one gripper vector
+        throughout) a pair is never farther apart than at one of the ends. With both grippers on one cuff, each also closed
         on the body's side seam below, and the seam between them was held stretched 4.5x for a
         whole fling; a guard by distance along the garment alone (nothing held nearer to the
         other grip than the grasped vertices) let each gripper keep only its own vertex, and a
@@ -265,7 +264,7 @@ class SimRig:
         cloth already lies there, so the cloth it holds comes to rest a layer above that pile
         (as a rig that reads the depth under its gripper would) instead of being pressed into
         it. At a fixed height, fold2 pushed the hem's layers through the four layers of the
-        folded collar half: 11-44 crossings on flat shirts folded by the expert."""
+        folded collar half: 6-12 crossings on flat shirts folded by the expert, 0-5 now."""
         held = self.cloth.pin_gripper == gripper
         below_gripper = max(-float(self.cloth.pin_offset[held, 2].min()), 0.0) if held.any() else 0.0
         others = np.ones(self.mesh.n_vertices, dtype=bool)
