@@ -25,7 +25,8 @@ MAX_HEIGHT = 1.0  # highest a gripper may go (m)
 GRASP_TOLERANCE = 0.03  # a pick point farther than this from every vertex misses the cloth
 GRIPPER_RADIUS = 0.02  # vertices this close to the grasped vertex are held (through layers)
 # held cloth may be pulled this much (of its length along the garment) past taut before it
-# slips out of a grip: knit gives that much, and a shirt lying flat is taut from cuff to cuff
+# slips out of a grip, about the solver's own stretch (edge strain p95 3-4 %): a shirt lying flat
+# is exactly taut from cuff to cuff, and with no give both stacks slipped on rounding alone
 HELD_STRETCH = 0.05
 FLING_LINE_Y = -0.35  # where the grippers hold the garment up before flinging it forward
 FLING_HEIGHT = 0.85
@@ -210,11 +211,12 @@ class SimRig:
         ``HELD_STRETCH``) slips out of the grip: pulling would tear that cloth, and on a real rig
         it slides out instead. The grippers only translate, so each held vertex keeps its offset
         from its gripper, and on the primitives' moves (straight, or one gripper vector
-        throughout) a pair is never farther apart than at one of the ends. With both grippers on one cuff, each also closed
-        on the body's side seam below, and the seam between them was held stretched 4.5x for a
-        whole fling; a guard by distance along the garment alone (nothing held nearer to the
-        other grip than the grasped vertices) let each gripper keep only its own vertex, and a
-        folded sleeve sprang back on release. The grasped vertices themselves are always held."""
+        throughout) a pair is never farther apart than at one of the ends. With both grippers on
+        one cuff, each also closed on the body's side seam below, and the seam between them was
+        held stretched 4.5x for a whole fling. A guard by distance along the garment alone
+        (nothing held nearer to the other grip than the grasped vertices) let each gripper keep
+        only its own vertex: short sleeve seed 7's fold1 held 1 of the 5 under each gripper. The
+        grasped vertices themselves are always held."""
         self.cloth.release()
         taken = np.zeros(self.mesh.n_vertices, dtype=bool)
         stacks = []

@@ -223,9 +223,9 @@ def test_a_fold_holds_every_layer_under_each_gripper(category):
     """Grippers on the two cuffs of a flat shirt, carried in over the body as fold1 does: the
     move brings them nearer, so nothing either holds is pulled, and each keeps the whole stack
     under it. The guard by distance along the garment (nothing held nearer to the other grip
-    than the two cuffs are) left each gripper its own vertex, of 4-6, and a sleeve folded by
-    one vertex sprang back off the body on release. On the real grid: on a coarse one each
-    stack is the two layers' vertices at the cuff alone."""
+    than the two cuffs are) left each short-sleeve gripper its own vertex, of 4 (the long
+    sleeve's stacks it left whole). On the real grid: on a coarse one each stack is the two
+    layers' vertices at the cuff alone."""
     rig = SimRig(garment_set(category, "train", 1)[0], seed=0)
     kp, x = rig.mesh.keypoints, rig.positions
     cuffs = [kp["right_cuff"], kp["left_cuff"]]
