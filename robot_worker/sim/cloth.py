@@ -18,7 +18,8 @@ vertex back to the side of the triangle it was on when the pair came near, and t
 remembered while the pair stays near: a vertex pushed through a sheet in one substep is pulled
 back rather than held on the wrong side. Crossings can still happen (edge against edge, more
 contacts than fit, a vertex beside an edge, a layer falling faster than a substep's contacts stop
-it: the initial crumple runs with finer substeps for that), so the bench counts them. Grasps are
+it: the initial crumple runs with finer substeps for that), so the bench counts them, and
+``untangle`` (``untangle.py``) undoes what is left once the cloth has come to rest. Grasps are
 kinematic pins (inverse mass 0) that follow a gripper position. Everything is deterministic for
 the same inputs.
 
@@ -37,7 +38,8 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import LAYER_GAP, GarmentMesh
-from robot_worker.sim.geometry import adjacency, cross, dot, mesh_edges, sub
+from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, mesh_edges, sub
+from robot_worker.sim.untangle import untangle
 
 # the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
 # wheels (an older TBB that another package brings would only be refused with a warning)
@@ -290,6 +292,27 @@ class Cloth:
                 break
         return frames * self.config.frame_dt
 
+    def untangle(self) -> int:
+        """Undo what has passed through the garment (``untangle.py``) by moving free vertices a
+        little, and forget the contact sides remembered for them, which were read on the wrong
+        side. Returns how many vertices moved."""
+        moved = untangle(self.x, self.topology.faces, self.topology.edges, self.topology.adj_ptr, self.topology.adj,
+                         self.topology.cell, self.inv_mass > 0.0, self.config.thickness)
+        if moved.any():
+            self.v[moved] = 0.0
+            self._forget_sides(moved)
+        return int(moved.sum())
+
+    def _forget_sides(self, vertices: np.ndarray) -> None:
+        """Drop the remembered contacts that involve any of ``vertices`` (V,) bool, keeping the
+        rest in their sorted order; the next search reads those pairs' sides afresh."""
+        c, count = self.contacts, int(self.contacts.count[0])
+        keep = ~(vertices[c.vertex[:count]] | vertices[self.topology.faces[c.face[:count]]].any(axis=1))
+        kept = int(keep.sum())
+        for array in (c.vertex, c.face, c.side, c.bary):
+            array[:kept] = array[:count][keep]
+        c.count[0] = kept
+
     def edge_strain(self) -> np.ndarray:
         """(E,) relative stretch of each edge: length / rest length - 1."""
         edges = self.topology.edges
@@ -415,57 +438,6 @@ def _is_near(adj_ptr, adj, v, a, b, c):
 
 SEARCH_CHUNKS = 8  # faces are searched in this many slices in parallel and merged in order, so
 # the contacts found do not depend on how many threads ran the slices
-MAX_GRID_CELLS_PER_VERTEX = 64  # a garment spread wider than this grid allows gets coarser cells
-
-
-@numba.njit(cache=True)
-def _vertex_grid(p, vel, horizon, cell, pad):
-    """A dense grid over the vertices' swept boxes (now to now + vel * horizon), ``pad`` cells
-    wider on every side. Returns (cell, origin, dims, box_min, box_max, lo, hi, start, entries):
-    the boxes in metres and in cells from ``origin``; each vertex is listed in every cell its box
-    covers, ``entries[start[c]:start[c + 1]]`` for cell c. Cells double until the grid has at most
-    MAX_GRID_CELLS_PER_VERTEX cells a vertex (an exploded or widely spread garment)."""
-    n = p.shape[0]
-    box_min = np.empty((n, 3))
-    box_max = np.empty((n, 3))
-    for i in range(n):
-        for axis in range(3):
-            a, b = p[i, axis], p[i, axis] + vel[i, axis] * horizon
-            box_min[i, axis], box_max[i, axis] = min(a, b), max(a, b)
-    low = np.array([box_min[:, axis].min() for axis in range(3)])
-    high = np.array([box_max[:, axis].max() for axis in range(3)])
-    while True:
-        origin = np.floor(low / cell).astype(np.int64) - pad
-        dims = np.floor(high / cell).astype(np.int64) + pad - origin + 1
-        if dims[0] * dims[1] * dims[2] <= MAX_GRID_CELLS_PER_VERTEX * n:
-            break
-        cell *= 2.0
-    lo = np.empty((n, 3), dtype=np.int64)
-    hi = np.empty((n, 3), dtype=np.int64)
-    for i in range(n):
-        for axis in range(3):
-            lo[i, axis] = int(np.floor(box_min[i, axis] / cell)) - origin[axis]
-            hi[i, axis] = int(np.floor(box_max[i, axis] / cell)) - origin[axis]
-    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
-    for i in range(n):
-        for ix in range(lo[i, 0], hi[i, 0] + 1):
-            for iy in range(lo[i, 1], hi[i, 1] + 1):
-                for iz in range(lo[i, 2], hi[i, 2] + 1):
-                    start[(ix * dims[1] + iy) * dims[2] + iz + 1] += 1
-    for k in range(start.shape[0] - 1):
-        start[k + 1] += start[k]
-    fill = start[:-1].copy()
-    entries = np.empty(start[-1], dtype=np.int64)
-    for i in range(n):
-        for ix in range(lo[i, 0], hi[i, 0] + 1):
-            for iy in range(lo[i, 1], hi[i, 1] + 1):
-                for iz in range(lo[i, 2], hi[i, 2] + 1):
-                    c = (ix * dims[1] + iy) * dims[2] + iz
-                    entries[fill[c]] = i
-                    fill[c] += 1
-    return cell, origin, dims, box_min, box_max, lo, hi, start, entries
-
-
 @numba.njit(cache=True, parallel=True)
 def _find_contacts(p, vel, horizon, topology, thickness, contacts):
     """Vertex-triangle pairs that are, or within ``horizon`` seconds at their current velocities
@@ -473,7 +445,7 @@ def _find_contacts(p, vel, horizon, topology, thickness, contacts):
     ``contacts.count[0]``).
 
     Broad phase: each triangle's swept box, grown by that reach, visits the cells of a dense grid
-    of swept vertex boxes (``_vertex_grid``); a pair counts once, in the first cell both boxes
+    of swept vertex boxes (``geometry.box_grid``); a pair counts once, in the first cell both boxes
     share. A pair is kept when the vertex lies over the face (not beside an edge, where the
     normal says nothing about sides) within reach plus their relative travel over the horizon.
     Its side is the side it had at the last search if it was a pair then (the c_* arrays are kept
@@ -492,7 +464,7 @@ def _find_contacts(p, vel, horizon, topology, thickness, contacts):
     # 2-ring exclusion of 9dcd2aa: 26 at 2x, 42 at 1.5x)
     reach = 2.0 * thickness
     cell = topology.cell
-    cell, origin, dims, box_min, box_max, lo, hi, start, entries = _vertex_grid(p, vel, horizon, cell, int(np.ceil(reach / cell)) + 1)
+    cell, origin, dims, box_min, box_max, lo, hi, start, entries = box_grid(p, vel, horizon, cell, int(np.ceil(reach / cell)) + 1)
     n_faces = faces.shape[0]
     found_vertex = np.empty((SEARCH_CHUNKS, max_contacts), dtype=np.int64)
     found_face = np.empty((SEARCH_CHUNKS, max_contacts), dtype=np.int64)

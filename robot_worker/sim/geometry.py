@@ -70,6 +70,57 @@ def within_hops(adj_ptr, adj, sources, targets, hops):
     return out
 
 
+MAX_GRID_CELLS_PER_BOX = 64  # boxes spread wider than this grid allows get coarser cells
+
+
+@numba.njit(cache=True)
+def box_grid(p, vel, horizon, cell, pad):
+    """A dense grid over swept boxes, from each row of ``p`` to ``p + vel * horizon`` (a vertex
+    over its motion, or an edge from one end to the other), ``pad`` cells wider on every side. Returns (cell, origin, dims, box_min, box_max, lo, hi, start, entries):
+    the boxes in metres and in cells from ``origin``; each box is listed in every cell it
+    covers, ``entries[start[c]:start[c + 1]]`` for cell c. Cells double until the grid has at most
+    MAX_GRID_CELLS_PER_BOX cells a box (an exploded or widely spread garment)."""
+    n = p.shape[0]
+    box_min = np.empty((n, 3))
+    box_max = np.empty((n, 3))
+    for i in range(n):
+        for axis in range(3):
+            a, b = p[i, axis], p[i, axis] + vel[i, axis] * horizon
+            box_min[i, axis], box_max[i, axis] = min(a, b), max(a, b)
+    low = np.array([box_min[:, axis].min() for axis in range(3)])
+    high = np.array([box_max[:, axis].max() for axis in range(3)])
+    while True:
+        origin = np.floor(low / cell).astype(np.int64) - pad
+        dims = np.floor(high / cell).astype(np.int64) + pad - origin + 1
+        if dims[0] * dims[1] * dims[2] <= MAX_GRID_CELLS_PER_BOX * n:
+            break
+        cell *= 2.0
+    lo = np.empty((n, 3), dtype=np.int64)
+    hi = np.empty((n, 3), dtype=np.int64)
+    for i in range(n):
+        for axis in range(3):
+            lo[i, axis] = int(np.floor(box_min[i, axis] / cell)) - origin[axis]
+            hi[i, axis] = int(np.floor(box_max[i, axis] / cell)) - origin[axis]
+    start = np.zeros(dims[0] * dims[1] * dims[2] + 1, dtype=np.int64)
+    for i in range(n):
+        for ix in range(lo[i, 0], hi[i, 0] + 1):
+            for iy in range(lo[i, 1], hi[i, 1] + 1):
+                for iz in range(lo[i, 2], hi[i, 2] + 1):
+                    start[(ix * dims[1] + iy) * dims[2] + iz + 1] += 1
+    for k in range(start.shape[0] - 1):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    entries = np.empty(start[-1], dtype=np.int64)
+    for i in range(n):
+        for ix in range(lo[i, 0], hi[i, 0] + 1):
+            for iy in range(lo[i, 1], hi[i, 1] + 1):
+                for iz in range(lo[i, 2], hi[i, 2] + 1):
+                    c = (ix * dims[1] + iy) * dims[2] + iz
+                    entries[fill[c]] = i
+                    fill[c] += 1
+    return cell, origin, dims, box_min, box_max, lo, hi, start, entries
+
+
 @numba.njit(cache=True, inline="always")
 def sub(p, i, j):
     """Row i minus row j of ``p`` (N, 3), as a tuple."""

@@ -85,6 +85,7 @@ class SimRig:
                 self._random_lift()
             else:
                 self._corner_pick_and_place()
+        self.cloth.untangle()  # as every primitive ends (``_land``)
         return recipe, Outcome(True, "", self.cloth.sim_time, time.perf_counter() - start)
 
     def _random_flat_pose(self) -> np.ndarray:
@@ -320,10 +321,13 @@ class SimRig:
         self._land()
 
     def _land(self) -> None:
-        """Release and let the cloth settle, with the finer substeps of cloth landing on itself."""
+        """Release and let the cloth settle, with the finer substeps of cloth landing on itself,
+        then undo what passed through itself on the way (``Cloth.untangle``): every primitive ends
+        here, so the next one starts from a garment with no sheet through another."""
         with self.cloth.substepping(self.cloth.config.landing_substeps):
             self.cloth.release()
             self.cloth.settle(max_seconds=1.5)
+            self.cloth.untangle()
 
 
 def _check_point(point: np.ndarray) -> None:

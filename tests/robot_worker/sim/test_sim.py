@@ -382,19 +382,59 @@ def test_count_crossings_sees_a_sheet_through_another():
     assert count_crossings(folded, mesh) > 0
 
 
+def _front_disc_under_the_back(mesh, radius: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """A flat shirt with a disc of its front layer pushed under the back layer, and the disc (V,) bool."""
+    centre = np.array([0.0, 0.5 * mesh.template.body_length])
+    disc = (mesh.layer == FRONT) & (np.linalg.norm(mesh.rest_2d - centre, axis=1) < radius)
+    pushed = mesh.canonical.copy()
+    pushed[:, 2] += 0.05
+    pushed[disc, 2] = pushed[mesh.layer == BACK, 2].min() - LAYER_GAP
+    return pushed, disc
+
+
 def test_count_crossings_sees_the_front_layer_through_the_back():
     """A 6 cm disc of the front layer pushed under the back: the two layers share their template
     position there, so only a distance along the mesh (where they meet at the seams alone)
     tells the crossing from a crease. Counted by template position, this scored 0."""
     mesh = garment_set("short_sleeve", "train", 1)[0].mesh()
-    centre = np.array([0.0, 0.5 * mesh.template.body_length])
-    disc = (mesh.layer == FRONT) & (np.linalg.norm(mesh.rest_2d - centre, axis=1) < 0.03)
+    pushed, disc = _front_disc_under_the_back(mesh)
     assert disc.sum() >= 5
-    pushed = mesh.canonical.copy()
-    pushed[disc, 2] = mesh.canonical[mesh.layer == BACK, 2].min() - LAYER_GAP
     assert count_crossings(pushed, mesh) > 0
-    pushed[disc, 2] = mesh.canonical[disc, 2] + LAYER_GAP  # the same disc pulled up: a bulge, no knot
+    pushed[disc, 2] = pushed[mesh.layer == FRONT, 2].max() + LAYER_GAP  # the same disc pulled up: a bulge, no knot
     assert count_crossings(pushed, mesh) == 0
+
+
+def test_untangling_brings_a_layer_pushed_through_the_other_back():
+    """Issue 13 item 1: a patch of one sheet through another is a region the intersection curve
+    encloses; the untangling pass takes it back through, to the side the rest of its sheet is
+    on. The solver alone leaves most of it where it is: its contacts read the wrong side (61 of
+    the 88 crossings a second later)."""
+    rig = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0)
+    pushed, disc = _front_disc_under_the_back(rig.mesh)
+    rig.cloth.set_state(pushed)
+    rig.cloth.settle(max_seconds=1.0)
+    assert count_crossings(rig.positions, rig.mesh) > 40
+    assert rig.cloth.untangle() >= disc.sum()
+    assert count_crossings(rig.positions, rig.mesh) == 0
+    back = rig.mesh.layer == BACK
+    assert rig.positions[disc, 2].min() > np.median(rig.positions[back, 2])
+    # held by a gripper, the disc stays put: the pass only moves free cloth
+    rig.cloth.set_state(pushed)
+    rig.cloth.pin(np.flatnonzero(disc), 0, pushed[disc].mean(axis=0))
+    rig.cloth.untangle()
+    np.testing.assert_array_equal(rig.positions[disc], pushed[disc])
+
+
+@pytest.mark.slow
+def test_a_fling_leaves_no_edge_through_the_cloth():
+    """Issue 13 item 1, end to end: a fling of a crumpled short sleeve by two arbitrary visible
+    points left 43 crossings. The pass's first stage (enclosed regions) brought that to 15; the
+    rest (edges through edges, a seam through the body beside it) only the second could undo."""
+    rig = SimRig(garment_set("short_sleeve", "train", 3)[2], seed=2)
+    rig.reset()
+    points = rig.observe().points_xyz.astype(float)
+    assert rig.fling(points[0], points[len(points) // 2]).ok
+    assert count_crossings(rig.positions, rig.mesh) == 0
 
 
 @pytest.mark.slow
