@@ -12,7 +12,7 @@ from foldloop.cli import main
 from robot_worker.sim.camera import Camera, render
 from robot_worker.sim.cloth import ClothConfig
 from robot_worker.sim.expert import execute, expert_action, fling_pair_score, fold_action
-from robot_worker.sim.crossings import count_crossings
+from robot_worker.sim.crossings import count_crossings, crossing_pairs
 from robot_worker.sim.garment import (
     BACK,
     BODY,
@@ -380,6 +380,38 @@ def test_count_crossings_sees_a_sheet_through_another():
     beyond = np.abs(mesh.rest_2d[sleeve, 0]) - mesh.template.body_width / 2
     folded[sleeve, 2] = mesh.canonical[sleeve, 2] - 0.01 + 0.2 * beyond
     assert count_crossings(folded, mesh) > 0
+
+
+def _brute_force_crossings(x: np.ndarray, faces: np.ndarray, edges: np.ndarray) -> set[tuple[int, int]]:
+    """Every (edge, face) pair sharing no vertex whose segment passes through the triangle, by
+    testing all of them (numpy, Moller-Trumbore): what the grid search must find."""
+    e, f = (a.ravel() for a in np.meshgrid(np.arange(len(edges)), np.arange(len(faces)), indexing="ij"))
+    shared = (edges[e][:, :, None] == faces[f][:, None, :]).any(axis=(1, 2))
+    e, f = e[~shared], f[~shared]
+    p, d = x[edges[e, 0]], x[edges[e, 1]] - x[edges[e, 0]]
+    a, e1, e2 = x[faces[f, 0]], x[faces[f, 1]] - x[faces[f, 0]], x[faces[f, 2]] - x[faces[f, 0]]
+    pv = np.cross(d, e2)
+    det = (e1 * pv).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tv = p - a
+        u = (tv * pv).sum(axis=1) / det
+        q = np.cross(tv, e1)
+        v = (d * q).sum(axis=1) / det
+        t = (e2 * q).sum(axis=1) / det
+    hit = (np.abs(det) >= 1e-14) & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < 1)
+    return set(zip(e[hit].tolist(), f[hit].tolist()))
+
+
+def test_the_crossing_search_finds_what_testing_every_pair_finds():
+    """The grid of edge boxes must miss no crossing: a coarse shirt shaken by 1 cm noise (its two
+    layers through each other in many places), against a test of every edge with every face."""
+    rig = SimRig(coarse(), seed=0)
+    topology = rig.cloth.topology
+    x = rig.mesh.canonical + np.random.default_rng(0).normal(0.0, 0.01, rig.mesh.canonical.shape)
+    found = crossing_pairs(x, topology.faces, topology.edges, topology.adj_ptr, topology.adj, topology.cell, hops=0)
+    expected = _brute_force_crossings(x, topology.faces, topology.edges)
+    assert len(expected) > 100
+    assert set(map(tuple, found.tolist())) == expected
 
 
 def _front_disc_under_the_back(mesh, radius: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
