@@ -6,9 +6,9 @@ Prints wall seconds per crumple, fling, pick-and-place, render and whole expert 
 both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
 RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
 coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step;
-and how knotted the solver leaves the garment (edge-triangle crossings more than
-``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple, after each kind of primitive and
-at the end of the episode).
+and how knotted the solver and its untangling pass leave the garment (edge-triangle crossings
+more than ``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple, after each kind of
+primitive and at the end of the episode).
 Prints the machine's load average too: other processes skew the wall times.
 """
 

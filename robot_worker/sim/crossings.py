@@ -6,7 +6,8 @@ edge and a triangle at most ``LOCAL_HOPS`` mesh edges apart (a crease folding ov
 triangles, the two layers beside a seam) are bending, not a knot, and are not counted. Nearness
 is measured along the mesh, not in the flat template: the front layer and the back layer under it
 share their template position but are far apart on the mesh (joined only at the seams), so one
-layer pushed through the other counts. Used by the simulator's tests and its bench.
+layer pushed through the other counts. Used by the untangling pass (``untangle.py``), the
+simulator's tests and its bench; the search walks a grid of edge boxes, about 13 ms a garment.
 """
 
 from __future__ import annotations

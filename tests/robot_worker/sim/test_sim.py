@@ -291,10 +291,11 @@ def test_the_crumple_leaves_few_sheets_through_each_other(coarse_crumples):
     itself. With a primitive's 12 substeps a falling layer crossed the layer gap in under two
     substeps and the drop left these coarse shirts with a median of 108.5 crossings (short and long
     sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); at 36 substeps 26.5 (6, 30, 11 and
-    62, 46, 23); at ``crumple_substeps`` (72) 8 (4, 14, 8 and 54, 6, 8). On the bench's full
-    ~2 cm grid, 50 episodes a category, the median is 0 (issue 13's aim: at most 5)."""
+    62, 46, 23); at ``crumple_substeps`` (72) 8 (4, 14, 8 and 54, 6, 8); with the untangling
+    pass after it, 0 (0, 0, 0 and 5, 0, 0). On the bench's full ~2 cm grid, 50 episodes a
+    category, the median is 0 (issue 13's aim: at most 5)."""
     crossings = [count_crossings(rig.positions, rig.mesh) for rig in coarse_crumples.values()]
-    assert np.median(crossings) <= 10, crossings
+    assert np.median(crossings) <= 5, crossings
 
 
 @pytest.mark.slow
