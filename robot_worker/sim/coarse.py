@@ -15,17 +15,19 @@ layer gap apart). A grasp on fine vertex ``v`` becomes a grasp on the coarse ver
 in the template on ``v``'s layer or the seam: a grasp on the front stays on the front.
 
 What it is worth (``bench/oracle_agreement.py --states 10 --pairs 8 --first-state 11 --coarse
-0.035 --coarse 0.04 --coarse 0.045 --save F``, rank correlation of the twins' coverage with the
-full rollout's, per state, then the mean over states, short / long sleeve): the mean of the 4 and
-4.5 cm twins 0.66 / 0.72 (0.78 / 0.82 of the comparisons whose coverages differ by more than 0.02
-in the right order), each twin alone 0.68 / 0.73 and 0.56 / 0.63, the grasp-width score 0.42 /
-0.32. A third twin at 3.5 cm lifts the mean to 0.74 / 0.75 but costs 3.5 / 4.4 s a fling, next to
-the rollout's 5.3 / 4.8 s, where the two cost 2.0 / 2.5 s (in the same processes). A rollout
-repeated with its grasps 1-2 cm off ranked like the first at 0.88 / 0.87 (``--ceiling``, states
-6-10, under earlier physics), the most any oracle can reach; with 8 pairs a state, one state's
-correlation is uncertain by about 0.3, the mean over ten by about 0.1. The pair of steps was
-picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there), under earlier
-physics (before the finer crumple and landing substeps and the grippers holding whole stacks).
+0.04 --coarse 0.045``, rank correlation of the twins' coverage with the full rollout's, per state,
+then the mean over states, short / long sleeve): the mean of the 4 and 4.5 cm twins 0.73 / 0.73
+(0.83 / 0.83 of the comparisons whose coverages differ by more than 0.02 in the right order),
+each twin alone 0.75 / 0.72 and 0.57 / 0.66, the grasp-width score 0.47 / 0.32. The two cost
+1.4 / 1.9 s a fling against the rollout's 4.0 / 3.7 s (states 0-20, in the same processes).
+Before every fling ended with the untangling pass the mean was 0.66 / 0.72; a third twin at
+3.5 cm lifted it to 0.74 / 0.75 then, at 3.5 / 4.4 s a fling, too near the rollout's cost to be
+worth it. A rollout repeated with its grasps 1-2 cm off ranked like the first at 0.88 / 0.87
+(``--ceiling``, states 6-10, under earlier physics), the most any oracle can reach; with 8 pairs
+a state, one state's correlation is uncertain by about 0.3, the mean over ten by about 0.1. The
+pair of steps was picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there),
+under earlier physics (before the finer crumple and landing substeps, the grippers holding whole
+stacks and the untangling pass; 0.77 / 0.60 there now).
 """
 
 from __future__ import annotations
