@@ -38,7 +38,7 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import LAYER_GAP, GarmentMesh
-from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, mesh_edges, sub
+from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, meets_first_here, mesh_edges, sub
 from robot_worker.sim.untangle import untangle
 
 # the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
@@ -497,13 +497,8 @@ def _find_contacts(p, vel, horizon, topology, thickness, contacts):
                         cell_index = (ix * dims[1] + iy) * dims[2] + iz
                         for e in range(start[cell_index], start[cell_index + 1]):
                             v = entries[e]
-                            if (ix != max(lo[v, 0], box_lo[0]) or iy != max(lo[v, 1], box_lo[1])
-                                    or iz != max(lo[v, 2], box_lo[2])):
-                                continue  # not the first cell the two boxes share
-                            if (box_min[v, 0] > face_max[0] or box_max[v, 0] < face_min[0]
-                                    or box_min[v, 1] > face_max[1] or box_max[v, 1] < face_min[1]
-                                    or box_min[v, 2] > face_max[2] or box_max[v, 2] < face_min[2]):
-                                continue  # the boxes are apart, only their cells touch
+                            if not meets_first_here(ix, iy, iz, v, lo, box_min, box_max, box_lo, face_min, face_max):
+                                continue
                             plane = (p[v, 0] - p[a, 0]) * normal[0] + (p[v, 1] - p[a, 1]) * normal[1] \
                                 + (p[v, 2] - p[a, 2]) * normal[2]
                             if abs(plane) > reach + (speed[v] + face_speed) * horizon:

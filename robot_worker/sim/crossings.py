@@ -16,7 +16,7 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import GarmentMesh
-from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, mesh_edges, sub, within_hops
+from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, meets_first_here, mesh_edges, sub, within_hops
 
 LOCAL_HOPS = 3  # an edge through a triangle at most this many mesh edges away is a crease, not a knot
 
@@ -75,12 +75,7 @@ def _edge_triangle_crossings(x, faces, edges, cell, out):
                     cell_index = (ix * dims[1] + iy) * dims[2] + iz
                     for k in range(start[cell_index], start[cell_index + 1]):
                         e = entries[k]
-                        if (ix != max(lo[e, 0], box_lo[0]) or iy != max(lo[e, 1], box_lo[1])
-                                or iz != max(lo[e, 2], box_lo[2])):
-                            continue  # not the first cell the two boxes share
-                        if (box_min[e, 0] > face_max[0] or box_max[e, 0] < face_min[0]
-                                or box_min[e, 1] > face_max[1] or box_max[e, 1] < face_min[1]
-                                or box_min[e, 2] > face_max[2] or box_max[e, 2] < face_min[2]):
+                        if not meets_first_here(ix, iy, iz, e, lo, box_min, box_max, box_lo, face_min, face_max):
                             continue
                         i, j = edges[e, 0], edges[e, 1]
                         if a == i or a == j or b == i or b == j or c == i or c == j:

@@ -121,6 +121,20 @@ def box_grid(p, vel, horizon, cell, pad):
     return cell, origin, dims, box_min, box_max, lo, hi, start, entries
 
 
+
+@numba.njit(cache=True, inline="always")
+def meets_first_here(ix, iy, iz, k, lo, box_min, box_max, query_lo, query_min, query_max):
+    """Whether box ``k`` of a ``box_grid``, listed in cell (ix, iy, iz), is to be tested against a
+    query box (its lowest cell ``query_lo``, its extent ``query_min``-``query_max``) that visits
+    that cell: the cell is the first the two share, so a pair is tested once, and the boxes
+    themselves overlap, not just their cells."""
+    if ix != max(lo[k, 0], query_lo[0]) or iy != max(lo[k, 1], query_lo[1]) or iz != max(lo[k, 2], query_lo[2]):
+        return False
+    for axis in range(3):
+        if box_min[k, axis] > query_max[axis] or box_max[k, axis] < query_min[axis]:
+            return False
+    return True
+
 @numba.njit(cache=True, inline="always")
 def sub(p, i, j):
     """Row i minus row j of ``p`` (N, 3), as a tuple."""
