@@ -596,12 +596,11 @@ def test_expert_folds_flat_shirts():
 @pytest.mark.slow
 def test_expert_pulls_out_long_sleeves_after_a_fling():
     """Seed 3's long-sleeve shirt lands from the first fling with its body flat but short of
-    smooth (coverage 0.75); rather than fling again, the expert pulls the worst-placed part of
-    each side out by pick-and-place, which opens it (coverage +0.08, to 0.84). Crumpled and landed
-    with a primitive's substeps, as when this state was found (with ``crumple_substeps`` the
-    fling lands at 0.80 and the pull gains 0.049)."""
-    rig = SimRig(garment_set("long_sleeve", "train", 4)[3], seed=3,
-                 cloth_config=ClothConfig(crumple_substeps=12, landing_substeps=12))
+    smooth (coverage 0.76); rather than fling again, the expert pulls the worst-placed part of
+    each side out by pick-and-place, which opens it (to 0.87). Before the untangling pass the
+    state was found crumpled and landed with a primitive's 12 substeps (0.75, to 0.84); with
+    the pass, that config lands at 0.81 and the expert folds instead."""
+    rig = SimRig(garment_set("long_sleeve", "train", 4)[3], seed=3)
     assert rig.reset()[0] == "random_lift"  # as bench/sim_speed.py's episode 3 was
     first = expert_action(rig, rig.observe(), 0)
     assert first.action_type.value == "fling"
