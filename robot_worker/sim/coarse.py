@@ -22,9 +22,10 @@ each twin alone 0.75 / 0.72 and 0.57 / 0.66, the grasp-width score 0.47 / 0.32. 
 1.4 / 1.9 s a fling against the rollout's 4.0 / 3.7 s (states 0-20, in the same processes).
 Before every fling ended with the untangling pass the mean was 0.66 / 0.72; a third twin at
 3.5 cm lifted it to 0.74 / 0.75 then, at 3.5 / 4.4 s a fling, too near the rollout's cost to be
-worth it. A rollout repeated with its grasps 1-2 cm off ranked like the first at 0.88 / 0.87
-(``--ceiling``, states 6-10, under earlier physics), the most any oracle can reach; with 8 pairs
-a state, one state's correlation is uncertain by about 0.3, the mean over ten by about 0.1. The
+worth it. A rollout repeated with its grasps 1-2 cm off ranks like the first at 0.85 / 0.85
+(``--ceiling``, states 6-10; 0.88 / 0.87 under earlier physics), the most any oracle can reach;
+with 8 pairs a state, one state's correlation is uncertain by about 0.3, the mean over ten by
+about 0.1. The
 pair of steps was picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there),
 under earlier physics (before the finer crumple and landing substeps, the grippers holding whole
 stacks and the untangling pass; 0.77 / 0.60 there now).

@@ -91,7 +91,8 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
     with the physics, far from the 0.8 aimed at.
 
     The physics itself allows far more: the same pairs flung again with each grasp 1-2 cm off
-    ranked like the first rollouts at 0.88 / 0.87 (0.91 / 0.91 of comparisons). The shortfall is
+    ranked like the first rollouts at 0.88 / 0.87 (0.91 / 0.91 of comparisons), and at 0.85 /
+    0.85 (0.89 / 0.87) with the untangling pass ending every fling. The shortfall is
     this score's, which knows nothing of the state (a knotted shirt opens badly whatever the
     pair). The pair's other NOCS coordinates do not make up for it: of 16 variants adding the
     grasps' height on the garment, their lengthwise spread, their asymmetry or their layers, the
