@@ -38,7 +38,7 @@ import numba
 import numpy as np
 
 from robot_worker.sim.garment import LAYER_GAP, GarmentMesh
-from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, meets_first_here, mesh_edges, sub
+from robot_worker.sim.geometry import adjacency, box_grid, cross, dot, meets_first_here, mesh_edges, sub, unit_normal
 from robot_worker.sim.untangle import untangle
 
 # the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
@@ -404,16 +404,6 @@ def _closest_on_triangle(p, v, a, b, c):
 
 
 @numba.njit(cache=True)
-def _unit_normal(p, a, b, c):
-    """Unit normal of triangle abc and whether it is well defined."""
-    n = cross(sub(p, b, a), sub(p, c, a))
-    norm = np.sqrt(dot(n, n))
-    if norm < 1e-14:
-        return (0.0, 0.0, 0.0), False
-    return (n[0] / norm, n[1] / norm, n[2] / norm), True
-
-
-@numba.njit(cache=True)
 def _offset(p, v, a, b, c, wa, wb, wc):
     """p[v] minus the barycentric point (wa, wb, wc) of triangle abc."""
     return (p[v, 0] - wa * p[a, 0] - wb * p[b, 0] - wc * p[c, 0],
@@ -479,7 +469,7 @@ def _find_contacts(p, vel, horizon, topology, thickness, contacts):
         face_max = np.empty(3)
         for f in range(chunk * n_faces // SEARCH_CHUNKS, (chunk + 1) * n_faces // SEARCH_CHUNKS):
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-            normal, ok = _unit_normal(p, a, b, c)
+            normal, ok = unit_normal(p, a, b, c)
             if not ok:
                 continue
             face_speed = max(speed[a], speed[b], speed[c])
@@ -571,7 +561,7 @@ def _solve_contacts(p, x_prev, inv_mass, faces, contacts, solver, max_push):
         f = c_face[k]
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         wa, wb, wc = c_bary[k, 0], c_bary[k, 1], c_bary[k, 2]
-        normal, ok = _unit_normal(p, a, b, c)
+        normal, ok = unit_normal(p, a, b, c)
         if not ok or inv_mass[v] == 0.0:
             continue  # a grasped vertex would fling a triangle corner by gap / weight
         gap = c_side[k] * dot(_offset(p, v, a, b, c, wa, wb, wc), normal) - thickness

@@ -1,4 +1,5 @@
-"""Mesh topology and 3-vector helpers shared by the cloth solver and the crossing counter.
+"""Mesh topology, the grid of boxes that finds what is near, and 3-vector helpers, shared by the
+cloth solver, the crossing counter and the untangling pass.
 
 Kept apart from ``cloth.py`` so a module that measures the cloth (``crossings.py``) needs none of
 the solver's private names. The vector helpers are numba functions inlined into the kernels that
@@ -76,9 +77,10 @@ MAX_GRID_CELLS_PER_BOX = 64  # boxes spread wider than this grid allows get coar
 @numba.njit(cache=True)
 def box_grid(p, vel, horizon, cell, pad):
     """A dense grid over swept boxes, from each row of ``p`` to ``p + vel * horizon`` (a vertex
-    over its motion, or an edge from one end to the other), ``pad`` cells wider on every side. Returns (cell, origin, dims, box_min, box_max, lo, hi, start, entries):
-    the boxes in metres and in cells from ``origin``; each box is listed in every cell it
-    covers, ``entries[start[c]:start[c + 1]]`` for cell c. Cells double until the grid has at most
+    over its motion, or an edge from one end to the other), ``pad`` cells wider on every side.
+    Returns (cell, origin, dims, box_min, box_max, lo, hi, start, entries): the boxes in metres
+    and in cells from ``origin``; each box is listed in every cell it covers,
+    ``entries[start[c]:start[c + 1]]`` for cell c. Cells double until the grid has at most
     MAX_GRID_CELLS_PER_BOX cells a box (an exploded or widely spread garment)."""
     n = p.shape[0]
     box_min = np.empty((n, 3))
@@ -121,7 +123,6 @@ def box_grid(p, vel, horizon, cell, pad):
     return cell, origin, dims, box_min, box_max, lo, hi, start, entries
 
 
-
 @numba.njit(cache=True, inline="always")
 def meets_first_here(ix, iy, iz, k, lo, box_min, box_max, query_lo, query_min, query_max):
     """Whether box ``k`` of a ``box_grid``, listed in cell (ix, iy, iz), is to be tested against a
@@ -134,6 +135,7 @@ def meets_first_here(ix, iy, iz, k, lo, box_min, box_max, query_lo, query_min, q
         if box_min[k, axis] > query_max[axis] or box_max[k, axis] < query_min[axis]:
             return False
     return True
+
 
 @numba.njit(cache=True, inline="always")
 def sub(p, i, j):
@@ -149,3 +151,13 @@ def dot(a, b):
 @numba.njit(cache=True, inline="always")
 def cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@numba.njit(cache=True)
+def unit_normal(p, a, b, c):
+    """Unit normal of triangle abc and whether it is well defined."""
+    n = cross(sub(p, b, a), sub(p, c, a))
+    norm = np.sqrt(dot(n, n))
+    if norm < 1e-14:
+        return (0.0, 0.0, 0.0), False
+    return (n[0] / norm, n[1] / norm, n[2] / norm), True

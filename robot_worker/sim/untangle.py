@@ -30,9 +30,9 @@ import numba
 import numpy as np
 
 from robot_worker.sim.crossings import LOCAL_HOPS, crossing_pairs, segment_through_triangle
-from robot_worker.sim.geometry import within_hops
+from robot_worker.sim.geometry import dot, sub, unit_normal, within_hops
 
-MAX_ROUNDS = 8  # of each stage; a round takes one crossing search (~10 ms)
+MAX_ROUNDS = 8  # of each stage; a round takes one crossing search (about 13 ms)
 
 
 def untangle(x: np.ndarray, faces: np.ndarray, edges: np.ndarray, adj_ptr: np.ndarray, adj: np.ndarray,
@@ -40,17 +40,20 @@ def untangle(x: np.ndarray, faces: np.ndarray, edges: np.ndarray, adj_ptr: np.nd
     """Move vertices of ``x`` (V, 3, in place) until no edge passes through a triangle more than
     ``LOCAL_HOPS`` away, or no small move undoes one; moved vertices end ``gap`` clear of the
     sheet they crossed. ``movable`` (V,) bool: which may move (not the held ones). Returns (V,)
-    bool: the vertices moved."""
+    bool: the vertices moved. A garment with no crossing costs one search."""
     moved = np.zeros(len(x), dtype=bool)
+    pairs = crossing_pairs(x, faces, edges, adj_ptr, adj, cell)
     for _ in range(MAX_ROUNDS):
-        pairs = crossing_pairs(x, faces, edges, adj_ptr, adj, cell)
         if len(pairs) == 0 or not _move_enclosed_regions(x, faces, edges, pairs, movable, gap, moved):
             break
+        pairs = crossing_pairs(x, faces, edges, adj_ptr, adj, cell)
+    if len(pairs) == 0:
+        return moved
     incidence = Incidence.of(len(x), faces, edges)
     beyond_repair: set[tuple[int, int]] = set()  # crossings no move undid: not tried again
     for _ in range(MAX_ROUNDS):
         repaired = False
-        for e, f in crossing_pairs(x, faces, edges, adj_ptr, adj, cell):
+        for e, f in pairs:
             if (e, f) in beyond_repair:
                 continue
             if _repair(x, faces, edges, adj_ptr, adj, incidence, e, f, movable, gap, moved):
@@ -59,6 +62,7 @@ def untangle(x: np.ndarray, faces: np.ndarray, edges: np.ndarray, adj_ptr: np.nd
                 beyond_repair.add((e, f))
         if not repaired:
             break
+        pairs = crossing_pairs(x, faces, edges, adj_ptr, adj, cell)
     return moved
 
 
@@ -192,21 +196,15 @@ def _move_enclosed(x, faces, edges, pairs, label, size, movable, gap, moved):
         if not movable[i]:
             continue
         a, b, c = faces[pairs[k, 1], 0], faces[pairs[k, 1], 1], faces[pairs[k, 1], 2]
-        n0 = (x[b, 1] - x[a, 1]) * (x[c, 2] - x[a, 2]) - (x[b, 2] - x[a, 2]) * (x[c, 1] - x[a, 1])
-        n1 = (x[b, 2] - x[a, 2]) * (x[c, 0] - x[a, 0]) - (x[b, 0] - x[a, 0]) * (x[c, 2] - x[a, 2])
-        n2 = (x[b, 0] - x[a, 0]) * (x[c, 1] - x[a, 1]) - (x[b, 1] - x[a, 1]) * (x[c, 0] - x[a, 0])
-        norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        if norm < 1e-14:
+        normal, ok = unit_normal(x, a, b, c)
+        if not ok:
             continue
-        n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-        side_i = (x[i, 0] - x[a, 0]) * n0 + (x[i, 1] - x[a, 1]) * n1 + (x[i, 2] - x[a, 2]) * n2
-        side_j = (x[j, 0] - x[a, 0]) * n0 + (x[j, 1] - x[a, 1]) * n1 + (x[j, 2] - x[a, 2]) * n2
+        side_i, side_j = dot(sub(x, i, a), normal), dot(sub(x, j, a), normal)
         if side_i * side_j >= 0.0:
             continue  # an earlier move this round already took it through
         step = (gap if side_j > 0.0 else -gap) - side_i
-        x[i, 0] += step * n0
-        x[i, 1] += step * n1
-        x[i, 2] += step * n2
+        for axis in range(3):
+            x[i, axis] += step * normal[axis]
         moved[i] = True
         any_moved = True
     return any_moved
