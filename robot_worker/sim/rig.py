@@ -101,7 +101,11 @@ class SimRig:
         self._grasp_vertices([vertex], [self.cloth.x[vertex].copy()])
         self._move([above], duration=max(height, 0.5))
         self._hold(0.3)
-        self._land(max_seconds=3.0)
+        # released and settled as ``_land`` does, but at the crumple's own substeps (landing_substeps
+        # may be finer than a configured crumple's, and the lift's states were found without them)
+        self.cloth.release()
+        self.cloth.settle(max_seconds=3.0)
+        self.cloth.untangle()
 
     def _corner_pick_and_place(self) -> None:
         names = ("right_hem", "left_hem", "right_cuff", "left_cuff", "right_shoulder", "left_shoulder")
@@ -318,14 +322,14 @@ class SimRig:
             self._move(pose(FLING_LINE_Y - 0.15, 0.05), duration=0.7)
         self._land()
 
-    def _land(self, max_seconds: float = 1.5) -> None:
-        """Release and let the cloth settle (up to ``max_seconds``), with the finer substeps of
-        cloth landing on itself, then undo what passed through itself on the way
-        (``Cloth.untangle``): every primitive and both crumples end here, so the next primitive
-        starts from a garment with no sheet through another."""
+    def _land(self) -> None:
+        """Release and let the cloth settle, with the finer substeps of cloth landing on itself,
+        then undo what passed through itself on the way (``Cloth.untangle``): every primitive
+        (and the corner crumple) ends here, so the next one starts from a garment with no sheet
+        through another."""
         with self.cloth.substepping(self.cloth.config.landing_substeps):
             self.cloth.release()
-            self.cloth.settle(max_seconds=max_seconds)
+            self.cloth.settle(max_seconds=1.5)
             self.cloth.untangle()
 
 
