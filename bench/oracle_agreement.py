@@ -10,14 +10,21 @@ that same state and scores it with ``expert.fling_pair_score``. Prints, per cate
 rank correlation between score and the coverage the fling reached (within each state, then the
 mean over states), the pairwise agreement (of two pairs from one state whose coverages differ by
 more than ``TIE_COVERAGE``, how often the higher score reached the higher coverage), how often the
-fold1 check claimed a fold after a single fling, and the mean crossings after the flings.
+fold1 check claimed a fold after a single fling, and the median crossings after the flings.
 The defaults take a few minutes on two cores (every fling is simulated); ``--states 6 --pairs 8``
 gives the figures quoted in the oracle's docstring. ``--save FILE.npz`` keeps every rollout.
 
 ``--ceiling`` also flings every pair a second time with each grasp moved to a visible point
 ``CLICK_ERROR`` away (a person's click, a predicted point, a real gripper's miss) and prints how
-well the first rollout's coverage ranks the second's: no score of the two grasp points can agree
-with the physics better than the physics agrees with itself under that error.
+well that second rollout ranks the outcome: no score of the two grasp points can agree with the
+physics better than the physics agrees with itself under that error.
+
+``--repeats N`` judges each pair by the mean coverage of N rollouts from the state, the first as it
+is and the others from it moved by ``STATE_NOISE`` (far below what a camera or a gripper resolves),
+and prints how well the first rollout ranks the mean of the others: how well the rollout oracle
+itself agrees with the expected outcome. The fling is chaotic (a tenth of a millimetre changes
+the coverage it reaches by 0.04-0.05), so a single rollout is a noisy outcome to judge by; every
+ranking is then measured against the mean of all N, the expected outcome a label stands for.
 
 ``--coarse SPACING`` (repeatable) also flings every pair on a coarse twin of the garment at that
 grid step (``robot_worker.sim.coarse``) and prints how well the twin's coverage ranks the real
@@ -38,10 +45,12 @@ from robot_worker.sim.coarse import CoarseTwin
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import fling_pair_score
 from robot_worker.sim.garment import garment_set
+from robot_worker.sim.metrics import Metrics
 from robot_worker.sim.rig import SimRig
 
 TIE_COVERAGE = 0.02  # coverages nearer than this count as a tie, which no comparison label can get right
 MIN_PAIR_DISTANCE = 0.1  # m, as the expert's flings
+STATE_NOISE = 1e-4  # m, the standard deviation by which --repeats moves each vertex coordinate
 CLICK_ERROR = (0.01, 0.02)  # m: how far --ceiling moves each grasp (a click on a 640 x 480 view misses by about this)
 SEMANTIC_PAIRS = (("right_shoulder", "left_shoulder"), ("right_hem", "left_hem"), ("right_cuff", "left_cuff"),
                   ("right_cuff", "right_shoulder"))
@@ -129,6 +138,18 @@ def candidate_pairs(rig: SimRig, points_xyz: np.ndarray, points_nocs: np.ndarray
     return pairs[:count]
 
 
+def fling_from(rig: SimRig, state: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> Metrics | None:
+    """The metrics a fling by world points ``p1`` and ``p2`` reaches from ``state``; None when the
+    rig refuses the grasp."""
+    rig.cloth.set_state(state)
+    outcome = rig.fling(np.asarray(p1, float), np.asarray(p2, float))
+    return rig.metrics() if outcome.ok else None
+
+
+def coverage_of(metrics: Metrics | None) -> float:
+    return np.nan if metrics is None else metrics.coverage
+
+
 def nudged(points_xyz: np.ndarray, index: int, rng: np.random.Generator) -> int:
     """A visible point CLICK_ERROR away from point ``index`` (the point itself when none is)."""
     distance = np.linalg.norm(points_xyz - points_xyz[index], axis=1)
@@ -149,12 +170,15 @@ def main() -> None:
                         help="also fling every pair on a coarse twin of the garment with this grid step (m; repeatable)")
     parser.add_argument("--ceiling", action="store_true",
                         help="also fling every pair with its grasps moved by a click's error (twice the flings)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="judge each pair by the mean of this many rollouts, all but the first from the state "
+                             "moved by STATE_NOISE (N times the flings)")
     args = parser.parse_args()
-    if args.states < 1 or args.pairs < 2 or args.first_state < 0:
-        parser.error("need --states >= 1, --pairs >= 2 and --first-state >= 0")
+    if args.states < 1 or args.pairs < 2 or args.first_state < 0 or args.repeats < 1:
+        parser.error("need --states >= 1, --pairs >= 2, --first-state >= 0 and --repeats >= 1")
     saved = defaultdict(list)
     for category in args.category or ["short_sleeve", "long_sleeve"]:
-        oracle, ceiling, claimed, flings, knots = Agreement(), Agreement(), 0, 0, []
+        oracle, ceiling, itself, claimed, flings, knots = Agreement(), Agreement(), Agreement(), 0, 0, []
         twin_agreement = {spacing: Agreement() for spacing in args.coarse}
         twin_seconds, together, rollout_seconds = dict.fromkeys(args.coarse, 0.0), Agreement(), 0.0
         start = time.perf_counter()
@@ -166,59 +190,68 @@ def main() -> None:
             state, before = rig.positions.copy(), rig.metrics().coverage
             obs = rig.observe()
             pairs = candidate_pairs(rig, obs.points_xyz, obs.points_nocs, args.pairs, np.random.default_rng(seed))
-            scores, reached, repeated = [], [], []
+            scores, reached, reruns, expected, repeated = [], [], [], [], []
             twinned = defaultdict(list)
-            nudge = np.random.default_rng(10_000 + seed)
+            nudge, noise = np.random.default_rng(10_000 + seed), np.random.default_rng(20_000 + seed)
             for i, j in pairs:
-                rig.cloth.set_state(state)
+                p1, p2 = obs.points_xyz[i], obs.points_xyz[j]
                 began = time.perf_counter()
-                outcome = rig.fling(obs.points_xyz[i].astype(float), obs.points_xyz[j].astype(float))
+                after = fling_from(rig, state, p1, p2)
                 rollout_seconds += time.perf_counter() - began
-                if not outcome.ok:
+                if after is None:
                     continue
-                after = rig.metrics()
+                flung = rig.positions.astype(np.float32)
+                knots.append(count_crossings(rig.positions, rig.mesh))
+                again = [coverage_of(fling_from(rig, state + noise.normal(0.0, STATE_NOISE, state.shape), p1, p2))
+                         for _ in range(args.repeats - 1)]
+                reruns.append(np.nanmean(again) if again else np.nan)
+                expected.append(np.nanmean([after.coverage, *again]))
                 if args.ceiling:
-                    rig.cloth.set_state(state)
                     i2, j2 = nudged(obs.points_xyz, i, nudge), nudged(obs.points_xyz, j, nudge)
-                    again = rig.fling(obs.points_xyz[i2].astype(float), obs.points_xyz[j2].astype(float))
-                    repeated.append(rig.metrics().coverage if again.ok else np.nan)
+                    repeated.append(coverage_of(fling_from(rig, state, obs.points_xyz[i2], obs.points_xyz[j2])))
                 for spacing, twin in twins.items():
                     began = time.perf_counter()
-                    metrics = twin.fling(state, obs.points_xyz[i], obs.points_xyz[j])  # as the coarse oracle does
+                    metrics = twin.fling(state, p1, p2)  # as the coarse oracle does
                     twin_seconds[spacing] += time.perf_counter() - began
                     twinned[spacing].append(metrics.coverage if metrics else np.nan)
                 scores.append(fling_pair_score(rig.mesh, obs.points_nocs[i], obs.points_nocs[j]))
                 reached.append(after.coverage)
                 flings += 1
                 claimed += after.fold1
-                knots.append(count_crossings(rig.positions, rig.mesh))
                 for key, value in (("category", category), ("seed", seed), ("before", before),
                                    ("nocs_1", obs.points_nocs[i]), ("nocs_2", obs.points_nocs[j]),
                                    ("vertex_1", obs.points_vertex[i]), ("vertex_2", obs.points_vertex[j]),
-                                   ("coverage", after.coverage), ("fold1", after.fold1),
+                                   ("coverage", after.coverage), ("expected", expected[-1]), ("fold1", after.fold1),
                                    ("score", scores[-1]), ("crossings", knots[-1]),
                                    *((f"twin_{spacing}", twinned[spacing][-1]) for spacing in twins),
-                                   ("positions", rig.positions.astype(np.float32))):
+                                   ("positions", flung)):
                     saved[key].append(value)
-            oracle.add(scores, reached)
+            oracle.add(scores, expected)
+            if args.repeats > 1:
+                itself.add(reached, reruns)
             if args.ceiling:
-                ceiling.add(reached, repeated)
+                ceiling.add(repeated, expected)
             for spacing in args.coarse:
-                twin_agreement[spacing].add(twinned[spacing], reached)
+                twin_agreement[spacing].add(twinned[spacing], expected)
             if len(args.coarse) > 1:  # the coarse oracle's ranking: the twins' mean
-                together.add(np.mean([twinned[spacing] for spacing in args.coarse], axis=0), reached)
+                together.add(np.mean([twinned[spacing] for spacing in args.coarse], axis=0), expected)
         print(f"== {category}: {args.states} states (from {args.first_state}) x {args.pairs} pairs, {flings} flings in "
               f"{time.perf_counter() - start:.0f} s wall, {rollout_seconds / max(flings, 1):.2f} s a fling")
-        print(f"  score against coverage: {oracle.summary()} (coverage ties within {TIE_COVERAGE} left out)")
+        outcome = (f"the mean coverage of {args.repeats} rollouts, {args.repeats - 1} from the state moved by "
+                   f"{STATE_NOISE * 1000:g} mm" if args.repeats > 1 else "the coverage the rollout reached")
+        print(f"  outcome: {outcome}; ties within {TIE_COVERAGE} left out of the pairwise agreement")
+        if args.repeats > 1:
+            print(f"  the rollout against its reruns from the moved state (the physics' own noise): {itself.summary()}")
+        print(f"  score against the outcome: {oracle.summary()}")
         if args.ceiling:
             print(f"  ceiling, the rollout against itself with grasps {CLICK_ERROR[0] * 100:.0f}-"
-                  f"{CLICK_ERROR[1] * 100:.0f} cm off: {ceiling.summary()}")
+                  f"{CLICK_ERROR[1] * 100:.0f} cm off, against the outcome: {ceiling.summary()}")
         for spacing, agreement in twin_agreement.items():
             print(f"  coarse twin ({spacing * 100:g} cm grid, {twin_seconds[spacing] / max(flings, 1):.2f} s a fling) "
-                  f"against coverage: {agreement.summary()}")
+                  f"against the outcome: {agreement.summary()}")
         if len(args.coarse) > 1:
-            print(f"  the twins' mean ({sum(twin_seconds.values()) / max(flings, 1):.2f} s a fling) against coverage: "
-                  f"{together.summary()}")
+            print(f"  the twins' mean ({sum(twin_seconds.values()) / max(flings, 1):.2f} s a fling) "
+                  f"against the outcome: {together.summary()}")
         print(f"  fold1 check true after a single fling: {claimed} of {flings}")
         print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
     if args.save:

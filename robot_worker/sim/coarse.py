@@ -20,15 +20,28 @@ then the mean over states, short / long sleeve): the mean of the 4 and 4.5 cm tw
 (0.83 / 0.83 of the comparisons whose coverages differ by more than 0.02 in the right order),
 each twin alone 0.75 / 0.72 and 0.57 / 0.66, the grasp-width score 0.47 / 0.32. The two cost
 1.4 / 1.9 s a fling against the rollout's 4.0 / 3.7 s (states 0-20, in the same processes).
+
+A single rollout is itself a noisy outcome: the fling is chaotic, and the same pair flung from
+the state moved by 0.1 mm (``--repeats 3``) reaches a coverage 0.04-0.05 away (the mean over
+states 0-2), so a rollout ranks the mean of two such reruns at only 0.92 / 0.90 (0.94 / 0.94
+pairwise, states 11-20), the rollout oracle's own agreement with the expected outcome. Judged
+by that mean of three rollouts instead, the twins' mean scores 0.71 / 0.73 (0.81 / 0.84
+pairwise) and the width score 0.48 / 0.32: the twins fall short by how their coarser physics
+differs (bias), not by the rollout's noise. Nothing cheaper than a rollout reached 0.8 against
+that mean (states 0-9): the fine garment at half its substeps or fewer 0.67-0.79 for 55-75 % of
+the rollout's cost; the twins with bending compliance scaled to the grid step (squared or to the
+fourth power) 0.74-0.78 / 0.70; the mean of a half-substep rollout and the twins 0.82 / 0.86,
+for more than the rollout costs. Labels that must stand for the physics come from the rollout
+(``learner.sim_annotator``'s default).
+
 Before every fling ended with the untangling pass the mean was 0.66 / 0.72; a third twin at
 3.5 cm lifted it to 0.74 / 0.75 then, at 3.5 / 4.4 s a fling, too near the rollout's cost to be
 worth it. A rollout repeated with its grasps 1-2 cm off ranks like the first at 0.85 / 0.85
-(``--ceiling``, states 6-10; 0.88 / 0.87 under earlier physics), the most any oracle can reach;
-with 8 pairs a state, one state's correlation is uncertain by about 0.3, the mean over ten by
-about 0.1. The
-pair of steps was picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there),
-under earlier physics (before the finer crumple and landing substeps, the grippers holding whole
-stacks and the untangling pass; 0.77 / 0.60 there now).
+(``--ceiling``, states 6-10; 0.88 / 0.87 under earlier physics). With 8 pairs a state, one
+state's correlation is uncertain by about 0.3, the mean over ten by about 0.1. The pair of steps
+was picked on states 0-5 among 4-5.5 cm twins and their means (0.80 / 0.87 there), under earlier
+physics (before the finer crumple and landing substeps, the grippers holding whole stacks and
+the untangling pass; 0.77 / 0.60 there now).
 """
 
 from __future__ import annotations

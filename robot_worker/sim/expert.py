@@ -87,8 +87,9 @@ def fling_pair_score(mesh: GarmentMesh, nocs_1: np.ndarray, nocs_2: np.ndarray) 
     more than 0.02 in the right order. On states 6-10, which it was not picked on
     (``--states 5 --pairs 8 --first-state 6 --ceiling``): 0.48 / 0.40, pairwise 0.66 / 0.68; on
     states 11-20, 0.42 / 0.32, pairwise 0.68 / 0.64, before every fling ended with the untangling
-    pass, and 0.47 / 0.32, pairwise 0.69 / 0.65, with it. So about one label in three disagrees
-    with the physics, far from the 0.8 aimed at.
+    pass, and 0.47 / 0.32, pairwise 0.69 / 0.65, with it; judged by the mean of three rollouts
+    (``--repeats 3``, as ``robot_worker.sim.coarse`` explains), 0.48 / 0.32. So about one label
+    in three disagrees with the physics, far from the 0.8 aimed at.
 
     The physics itself allows far more: the same pairs flung again with each grasp 1-2 cm off
     ranked like the first rollouts at 0.88 / 0.87 (0.91 / 0.91 of comparisons), and at 0.85 /
