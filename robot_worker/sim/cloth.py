@@ -29,6 +29,7 @@ World frame: metres, z up, table plane at z = 0.
 from __future__ import annotations
 
 import heapq
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -44,6 +45,13 @@ from robot_worker.sim.untangle import untangle
 # the contact search runs on all cores; OpenMP first, as it is thread-safe and ships with numba's
 # wheels (an older TBB that another package brings would only be refused with a warning)
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+# OpenMP threads waiting for the next search sleep instead of spinning, unless the user chose:
+# FoldLoop's processes share the machine (worker, annotator rollouts, learner), and with two
+# simulating processes on two cores, spinning threads took each other's cores: a fling took 21-24 s
+# instead of 5.0-6.5 s. Alone, sleeping costs 5-10 % (a mean of 4.0-4.2 s a fling against
+# 3.7-3.9 s over four flings, twice each). libgomp reads it when it loads, at the first parallel
+# search, so it is set here, before that.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 GRAVITY = -9.81
 
