@@ -13,7 +13,8 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
   result, cached per pair within a sample), from the same fling on coarse twins of the garment
   laid in that state (``coarse``: a fraction of the cost, and most of the rollout's ranking; see
-  ``robot_worker.sim.coarse``), or from the keypoint proxy (``keypoints``: how wide across the
+  ``robot_worker.sim.coarse``), from the same fling on the garment at half the solver's substeps
+  (``quick``: 72 % of the cost, ranking like the rollout), or from the keypoint proxy (``keypoints``: how wide across the
   garment, in ground-truth NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a
   rough ranking). Within a margin the pairs are "equal".
 - "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
@@ -23,7 +24,7 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   sometimes unsure (``cant_tell``).
 
 At the end it prints throughput and how often its submitted labels agree with the rollout
-oracle (with ``coarse`` or ``keypoints``, on every ``audit_every``-th sample it also runs the rollouts).
+oracle (with ``quick``, ``coarse`` or ``keypoints``, on every ``audit_every``-th sample it also runs the rollouts).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ if TYPE_CHECKING:  # the simulator (numba) loads only when a sample is answered
 
 log = logging.getLogger(__name__)
 
-OracleKind = Literal["rollout", "coarse", "keypoints"]
+OracleKind = Literal["rollout", "quick", "coarse", "keypoints"]
 # rollout: R_CA rewards (units of metrics.REWARD_SCALE) closer than this are "equal"
 ROLLOUT_EQUAL_MARGIN = 0.25
 # keypoints: grasp widths across the garment (NOCS x, 0 to 1) closer than this are "equal"
@@ -228,17 +229,30 @@ class RewardOracle(ABC):
 class RolloutOracle(RewardOracle):
     """Fork the simulator state and fling: the honest oracle, seconds a pair."""
 
-    def __init__(self, sample: SimSample) -> None:
+    def __init__(self, sample: SimSample, rig: Any = None) -> None:
         super().__init__(sample)
-        self.before = sample.rig.metrics()
+        self.rig = sample.rig if rig is None else rig
+        self.rig.cloth.set_state(sample.state)
+        self.before = self.rig.metrics()
 
     def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
-        rig = self.sample.rig
-        rig.cloth.set_state(self.sample.state)
-        outcome = rig.fling(p1, p2)
-        reward = self.r_ca(self.before, rig.metrics()) if outcome.ok else None
-        rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
+        self.rig.cloth.set_state(self.sample.state)
+        outcome = self.rig.fling(p1, p2)
+        reward = self.r_ca(self.before, self.rig.metrics()) if outcome.ok else None
+        self.rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
         return reward
+
+
+class QuickOracle(RolloutOracle):
+    """The same fling on a rig of its own with the solver at half its substeps
+    (``robot_worker.sim.coarse.HALF_SUBSTEPS``): 72 % of the rollout's cost, and it ranks the
+    rollouts' mean outcome about as well as one rollout does (the figures are there)."""
+
+    def __init__(self, sample: SimSample) -> None:
+        from robot_worker.sim.coarse import HALF_SUBSTEPS
+        from robot_worker.sim.rig import SimRig
+
+        super().__init__(sample, SimRig(sample.rig.template, 0, camera=sample.rig.camera, cloth_config=HALF_SUBSTEPS))
 
 
 class CoarseOracle(RewardOracle):
@@ -288,6 +302,8 @@ def make_oracle(kind: OracleKind, sample: SimSample) -> PairOracle:
 
     if kind == "keypoints":
         return KeypointOracle(sample)
+    if kind == "quick":
+        return QuickOracle(sample)
     coarser = [spacing for spacing in TWIN_SPACINGS if spacing > sample.rig.template.spacing]
     return CoarseOracle(sample, coarser) if kind == "coarse" and coarser else RolloutOracle(sample)
 
@@ -379,7 +395,7 @@ class AnnotatorConfig:
     cant_tell: float = 0.0
     max_samples: int | None = None  # stop after this many answers (None: run until stopped)
     stop_when_empty: bool = False  # stop when the queue is empty instead of waiting for samples
-    audit_every: int = 5  # coarse or keypoints oracle: also roll out every n-th sample to measure agreement
+    audit_every: int = 5  # quick, coarse or keypoints oracle: also roll out every n-th sample to measure agreement
     poll_seconds: float = 5.0
     seed: int | None = None
 
@@ -507,7 +523,7 @@ class SimAnnotator:
         """Count how many submitted labels the rollout oracle agrees with."""
         if not result.truths:
             return
-        if isinstance(oracle, RolloutOracle):
+        if type(oracle) is RolloutOracle:  # the labels are the rollout's own
             rollout, truths = oracle, result.truths
         elif self.config.audit_every and self.summary.annotated % self.config.audit_every == 0:
             rollout = RolloutOracle(sample)
@@ -533,9 +549,11 @@ class SimAnnotator:
 @click.option("--url", required=True, help="The web app, e.g. http://127.0.0.1:5000")
 @click.option("--token", envvar="FOLDLOOP_API_TOKEN", required=True,
               help="An annotator's API token ('foldloop tokens create'); or set FOLDLOOP_API_TOKEN.")
-@click.option("--oracle", type=click.Choice(["rollout", "coarse", "keypoints"]), default="rollout", show_default=True,
-              help="What ranks fling pairs: the rollout; the fling on coarse twins of the garment (cheaper; the "
-                   "rollout itself on a grid as coarse as they are); or the grasps' width (cheapest, rough).")
+@click.option("--oracle", type=click.Choice(["rollout", "quick", "coarse", "keypoints"]), default="rollout",
+              show_default=True,
+              help="What ranks fling pairs: the rollout; the rollout at half the solver's substeps (72 % of its "
+                   "cost); the fling on coarse twins of the garment (cheaper, rougher; the rollout itself on a grid "
+                   "as coarse as they are); or the grasps' width (cheapest, rough).")
 @click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Chance a comparison's label is wrong.")
 @click.option("--cant-tell", type=click.FloatRange(0, 1), default=0.0, show_default=True,
@@ -543,7 +561,7 @@ class SimAnnotator:
 @click.option("--max", "max_samples", type=click.IntRange(1), default=None, help="Stop after N answers.")
 @click.option("--stop-when-empty", is_flag=True, help="Stop when the queue is empty instead of waiting.")
 @click.option("--audit-every", type=click.IntRange(0), default=5, show_default=True,
-              help="With --oracle coarse or keypoints, roll out every N-th sample too, to measure agreement (0: never).")
+              help="With --oracle quick, coarse or keypoints, roll out every N-th sample too, to measure agreement (0: never).")
 @click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=5.0, show_default=True,
               help="Seconds between looks at an empty queue.")
 @click.option("--seed", type=int, default=None, help="Seed of the noise and can't-tell draws.")

@@ -31,7 +31,10 @@ differs (bias), not by the rollout's noise. Nothing cheaper than a rollout reach
 that mean (states 0-9): the fine garment at half its substeps or fewer 0.67-0.79 for 55-75 % of
 the rollout's cost; the twins with bending compliance scaled to the grid step (squared or to the
 fourth power) 0.74-0.78 / 0.70; the mean of a half-substep rollout and the twins 0.82 / 0.86,
-for more than the rollout costs. Labels that must stand for the physics come from the rollout
+for more than the rollout costs, except the garment itself at half its substeps
+(``HALF_SUBSTEPS``): on states 11-20, 0.81 / 0.85 against the mean of three rollouts (0.87 /
+0.93 pairwise; 0.77 / 0.81 against one), for 72 % of a rollout's cost. That is the annotator's
+``quick`` oracle; labels that must be the physics' own come from the rollout
 (``learner.sim_annotator``'s default).
 
 Before every fling ended with the untangling pass the mean was 0.66 / 0.72; a third twin at
@@ -50,6 +53,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from robot_worker.sim.cloth import ClothConfig
 from robot_worker.sim.garment import BACK, FRONT, SEAM, GarmentMesh, GarmentTemplate
 from robot_worker.sim.metrics import Metrics
 from robot_worker.sim.rig import SimRig
@@ -57,6 +61,9 @@ from robot_worker.sim.rig import SimRig
 # m, the grid steps of the twins the coarse oracle averages (a fine shirt's is 1.5-3.5 cm); see
 # the figures above
 TWIN_SPACINGS = (0.04, 0.045)
+# the solver at half its substeps (primitives and landings), for a fling on the garment itself that
+# ranks like the rollout for 72 % of its cost; see the figures above
+HALF_SUBSTEPS = ClothConfig(substeps=ClothConfig.substeps // 2, landing_substeps=ClothConfig.landing_substeps // 2)
 
 
 def layer_faces(mesh: GarmentMesh, layer: int) -> np.ndarray:

@@ -34,7 +34,7 @@ from learner.sim_annotator import (
     make_oracle,
 )
 from robot_worker.rig import camera_fields, frame_arrays
-from robot_worker.sim.coarse import TWIN_SPACINGS, CoarseTwin
+from robot_worker.sim.coarse import HALF_SUBSTEPS, TWIN_SPACINGS, CoarseTwin
 from robot_worker.sim.expert import expert_action, fling_pair_score
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.metrics import rewards
@@ -251,6 +251,21 @@ def test_coarse_labels_are_the_flings_of_the_garments_coarse_twin(served: Served
     assert len(ranking) == summary.comparisons > 0
     for comparison in ranking:
         a, b = reward(comparison["first"]["xyz"]), reward(comparison["second"]["xyz"])
+        assert comparison["label"] == ("equal" if abs(a - b) < 0.25 else "first_better" if a > b else "second_better")
+
+
+@pytest.mark.slow
+def test_quick_labels_are_the_flings_at_half_the_solvers_substeps(served: Served) -> None:
+    logged = log_sim_sample(served.db, served.blobs)
+    summary = SimAnnotator(AnnotatorConfig(url=served.url, token=served.token, oracle="quick",
+                                           audit_every=0, stop_when_empty=True, seed=0)).run()
+    assert summary.annotated == 1 and summary.rollouts == 0  # no fling at the solver's full substeps
+    quick = SimRig(logged.rig.template, 0, cloth_config=HALF_SUBSTEPS)
+    state = logged.rig.positions.astype(np.float32)
+    ranking = _ranking(_annotation(served.db, logged.sample.id))
+    assert len(ranking) == summary.comparisons > 0
+    for comparison in ranking:
+        a, b = _rca(quick, state, comparison["first"]["xyz"]), _rca(quick, state, comparison["second"]["xyz"])
         assert comparison["label"] == ("equal" if abs(a - b) < 0.25 else "first_better" if a > b else "second_better")
 
 
