@@ -29,7 +29,8 @@ ranking is then measured against the mean of all N, the expected outcome a label
 ``--coarse SPACING`` (repeatable) also flings every pair on a coarse twin of the garment at that
 grid step (``robot_worker.sim.coarse``) and prints how well the twin's coverage ranks the real
 one's, and with several, how well their mean does: ``--coarse 0.04 --coarse 0.045`` is the
-coarse oracle (``TWIN_SPACINGS``).
+coarse oracle (``TWIN_SPACINGS``). ``--quick`` also flings every pair on the garment at half the
+solver's substeps (``HALF_SUBSTEPS``, the annotator's ``quick`` oracle).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot_worker.sim.coarse import CoarseTwin
+from robot_worker.sim.coarse import HALF_SUBSTEPS, CoarseTwin
 from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import fling_pair_score
 from robot_worker.sim.garment import garment_set
@@ -170,6 +171,8 @@ def main() -> None:
                         help="also fling every pair on a coarse twin of the garment with this grid step (m; repeatable)")
     parser.add_argument("--ceiling", action="store_true",
                         help="also fling every pair with its grasps moved by a click's error (twice the flings)")
+    parser.add_argument("--quick", action="store_true",
+                        help="also fling every pair on the garment at half the solver's substeps (HALF_SUBSTEPS)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="judge each pair by the mean of this many rollouts, all but the first from the state "
                              "moved by STATE_NOISE (N times the flings)")
@@ -181,16 +184,18 @@ def main() -> None:
         oracle, ceiling, itself, claimed, flings, knots = Agreement(), Agreement(), Agreement(), 0, 0, []
         twin_agreement = {spacing: Agreement() for spacing in args.coarse}
         twin_seconds, together, rollout_seconds = dict.fromkeys(args.coarse, 0.0), Agreement(), 0.0
+        quick, quick_seconds = Agreement(), 0.0
         start = time.perf_counter()
         garments = garment_set(category, "train", args.first_state + args.states)
         for seed, template in enumerate(garments[args.first_state:], start=args.first_state):
             rig = SimRig(template, seed)
             rig.reset()
             twins = {spacing: CoarseTwin(template, rig.mesh, spacing) for spacing in args.coarse}
+            halved = SimRig(template, seed, cloth_config=HALF_SUBSTEPS) if args.quick else None
             state, before = rig.positions.copy(), rig.metrics().coverage
             obs = rig.observe()
             pairs = candidate_pairs(rig, obs.points_xyz, obs.points_nocs, args.pairs, np.random.default_rng(seed))
-            scores, reached, reruns, expected, repeated = [], [], [], [], []
+            scores, reached, reruns, expected, repeated, quickly = [], [], [], [], [], []
             twinned = defaultdict(list)
             nudge, noise = np.random.default_rng(10_000 + seed), np.random.default_rng(20_000 + seed)
             for i, j in pairs:
@@ -209,6 +214,10 @@ def main() -> None:
                 if args.ceiling:
                     i2, j2 = nudged(obs.points_xyz, i, nudge), nudged(obs.points_xyz, j, nudge)
                     repeated.append(coverage_of(fling_from(rig, state, obs.points_xyz[i2], obs.points_xyz[j2])))
+                if halved is not None:
+                    began = time.perf_counter()
+                    quickly.append(coverage_of(fling_from(halved, state, p1, p2)))
+                    quick_seconds += time.perf_counter() - began
                 for spacing, twin in twins.items():
                     began = time.perf_counter()
                     metrics = twin.fling(state, p1, p2)  # as the coarse oracle does
@@ -231,6 +240,8 @@ def main() -> None:
                 itself.add(reached, reruns)
             if args.ceiling:
                 ceiling.add(repeated, expected)
+            if args.quick:
+                quick.add(quickly, expected)
             for spacing in args.coarse:
                 twin_agreement[spacing].add(twinned[spacing], expected)
             if len(args.coarse) > 1:  # the coarse oracle's ranking: the twins' mean
@@ -246,6 +257,9 @@ def main() -> None:
         if args.ceiling:
             print(f"  ceiling, the rollout against itself with grasps {CLICK_ERROR[0] * 100:.0f}-"
                   f"{CLICK_ERROR[1] * 100:.0f} cm off, against the outcome: {ceiling.summary()}")
+        if args.quick:
+            print(f"  at half the substeps ({quick_seconds / max(flings, 1):.2f} s a fling) against the outcome: "
+                  f"{quick.summary()}")
         for spacing, agreement in twin_agreement.items():
             print(f"  coarse twin ({spacing * 100:g} cm grid, {twin_seconds[spacing] / max(flings, 1):.2f} s a fling) "
                   f"against the outcome: {agreement.summary()}")

@@ -27,15 +27,15 @@ states 0-2), so a rollout ranks the mean of two such reruns at only 0.92 / 0.90 
 pairwise, states 11-20), the rollout oracle's own agreement with the expected outcome. Judged
 by that mean of three rollouts instead, the twins' mean scores 0.71 / 0.73 (0.81 / 0.84
 pairwise) and the width score 0.48 / 0.32: the twins fall short by how their coarser physics
-differs (bias), not by the rollout's noise. Nothing cheaper than a rollout reached 0.8 against
-that mean (states 0-9): the fine garment at half its substeps or fewer 0.67-0.79 for 55-75 % of
-the rollout's cost; the twins with bending compliance scaled to the grid step (squared or to the
-fourth power) 0.74-0.78 / 0.70; the mean of a half-substep rollout and the twins 0.82 / 0.86,
-for more than the rollout costs, except the garment itself at half its substeps
-(``HALF_SUBSTEPS``): on states 11-20, 0.81 / 0.85 against the mean of three rollouts (0.87 /
-0.93 pairwise; 0.77 / 0.81 against one), for 72 % of a rollout's cost. That is the annotator's
-``quick`` oracle; labels that must be the physics' own come from the rollout
-(``learner.sim_annotator``'s default).
+differs (bias), not by the rollout's noise. Other stand-ins, against that mean on states 0-9:
+the twins with bending compliance scaled to the grid step (squared or to the fourth power)
+0.76-0.79 / 0.70; the fine garment at 6 and 4 substeps (landings at 8) 0.77 / 0.76 and 0.70 /
+0.72, for 60-70 % and 55-60 % of a rollout's cost; the mean of a half-substep rollout and the twins
+0.84 / 0.86, for more than a rollout costs. The garment itself at half its substeps
+(``HALF_SUBSTEPS``, 6 and landings at 12) 0.81 / 0.79 there, and on states 11-20 (``--quick
+--repeats 3``) 0.81 / 0.85 (0.87 / 0.93 pairwise; 0.77 / 0.81 against one rollout), for 72 % of
+a rollout's cost: the annotator's ``quick`` oracle. Labels that must be the physics' own come from
+the rollout (``learner.sim_annotator``'s default).
 
 Before every fling ended with the untangling pass the mean was 0.66 / 0.72; a third twin at
 3.5 cm lifted it to 0.74 / 0.75 then, at 3.5 / 4.4 s a fling, too near the rollout's cost to be
