@@ -13,10 +13,10 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   simulator state executing each fling (``rollout``, the honest oracle; the R_CA reward of the
   result, cached per pair within a sample), from the same fling on coarse twins of the garment
   laid in that state (``coarse``: a fraction of the cost, and most of the rollout's ranking; see
-  ``robot_worker.sim.coarse``), from the same fling on the garment at half the solver's substeps
-  (``quick``: 72 % of the cost, ranking like the rollout), or from the keypoint proxy (``keypoints``: how wide across the
-  garment, in ground-truth NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a
-  rough ranking). Within a margin the pairs are "equal".
+  ``robot_worker.sim.coarse``), from the same fling on the garment at half the solver's
+  substeps (``quick``: 72 % of the cost, and it ranks the rollouts' mean outcome at 0.8 or
+  more), or from the keypoint proxy (``keypoints``: how wide across the garment, in ground-truth
+  NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a rough ranking). Within a margin the pairs are "equal".
 - "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
   expert's own pair beats, by the same oracle, each pair that a "yes" stands for
   (``store.questions.best_vs_all``).
@@ -561,7 +561,8 @@ class SimAnnotator:
 @click.option("--max", "max_samples", type=click.IntRange(1), default=None, help="Stop after N answers.")
 @click.option("--stop-when-empty", is_flag=True, help="Stop when the queue is empty instead of waiting.")
 @click.option("--audit-every", type=click.IntRange(0), default=5, show_default=True,
-              help="With --oracle quick, coarse or keypoints, roll out every N-th sample too, to measure agreement (0: never).")
+              help="With --oracle quick, coarse or keypoints, roll out every N-th sample too, to measure "
+                   "agreement (0: never).")
 @click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=5.0, show_default=True,
               help="Seconds between looks at an empty queue.")
 @click.option("--seed", type=int, default=None, help="Seed of the noise and can't-tell draws.")
