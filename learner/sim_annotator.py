@@ -16,7 +16,8 @@ cloth's vertex positions at the step and the ground-truth NOCS of every observed
   ``robot_worker.sim.coarse``), from the same fling on the garment at half the solver's
   substeps (``quick``: 72 % of the cost, and it ranks the rollouts' mean outcome at 0.8 or
   more), or from the keypoint proxy (``keypoints``: how wide across the garment, in ground-truth
-  NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a rough ranking). Within a margin the pairs are "equal".
+  NOCS x, the two grasps are, ``fling_pair_score``; cheapest, and a rough ranking). Within a
+  margin the pairs are "equal".
 - "My pair beats every predicted pair" (best-vs-all, fling answers only): yes only when the
   expert's own pair beats, by the same oracle, each pair that a "yes" stands for
   (``store.questions.best_vs_all``).
@@ -245,8 +246,9 @@ class RolloutOracle(RewardOracle):
 
 class QuickOracle(RolloutOracle):
     """The same fling on a rig of its own with the solver at half its substeps
-    (``robot_worker.sim.coarse.HALF_SUBSTEPS``): 72 % of the rollout's cost, and it ranks the
-    rollouts' mean outcome about as well as one rollout does (the figures are there)."""
+    (``robot_worker.sim.coarse.HALF_SUBSTEPS``): 72 % of the rollout's cost; it ranks the mean
+    outcome of three rollouts at 0.81 / 0.85, where one rollout ranks it at 0.92 / 0.90 (the
+    figures are there)."""
 
     def __init__(self, sample: SimSample) -> None:
         from robot_worker.sim.coarse import HALF_SUBSTEPS

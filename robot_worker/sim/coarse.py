@@ -61,8 +61,8 @@ from robot_worker.sim.rig import SimRig
 # m, the grid steps of the twins the coarse oracle averages (a fine shirt's is 1.5-3.5 cm); see
 # the figures above
 TWIN_SPACINGS = (0.04, 0.045)
-# the solver at half its substeps (primitives and landings), for a fling on the garment itself that
-# ranks like the rollout for 72 % of its cost; see the figures above
+# the solver at half its substeps (primitives and landings), for a fling on the garment itself at
+# 72 % of a rollout's cost that ranks the rollouts' mean outcome at 0.81 / 0.85; see the figures above
 HALF_SUBSTEPS = ClothConfig(substeps=ClothConfig.substeps // 2, landing_substeps=ClothConfig.landing_substeps // 2)
 
 

@@ -23,6 +23,7 @@ from werkzeug.serving import make_server
 from app import create_app
 from foldloop.cli import main
 from learner.sim_annotator import (
+    ROLLOUT_EQUAL_MARGIN,
     AnnotatorConfig,
     ApiClient,
     ApiError,
@@ -226,6 +227,11 @@ def test_keypoints_labels_follow_the_width_proxy(served: Served) -> None:
     assert annotation.best_vs_all is all(beaten)
 
 
+def _label(a: float, b: float) -> str:
+    """The label two rewards call for, by the reward oracles' margin."""
+    return "equal" if abs(a - b) < ROLLOUT_EQUAL_MARGIN else "first_better" if a > b else "second_better"
+
+
 @pytest.mark.slow
 def test_coarse_labels_are_the_flings_of_the_garments_coarse_twin(served: Served) -> None:
     logged = log_sim_sample(served.db, served.blobs)
@@ -251,7 +257,7 @@ def test_coarse_labels_are_the_flings_of_the_garments_coarse_twin(served: Served
     assert len(ranking) == summary.comparisons > 0
     for comparison in ranking:
         a, b = reward(comparison["first"]["xyz"]), reward(comparison["second"]["xyz"])
-        assert comparison["label"] == ("equal" if abs(a - b) < 0.25 else "first_better" if a > b else "second_better")
+        assert comparison["label"] == _label(a, b)
 
 
 @pytest.mark.slow
@@ -266,7 +272,7 @@ def test_quick_labels_are_the_flings_at_half_the_solvers_substeps(served: Served
     assert len(ranking) == summary.comparisons > 0
     for comparison in ranking:
         a, b = _rca(quick, state, comparison["first"]["xyz"]), _rca(quick, state, comparison["second"]["xyz"])
-        assert comparison["label"] == ("equal" if abs(a - b) < 0.25 else "first_better" if a > b else "second_better")
+        assert comparison["label"] == _label(a, b)
 
 
 def test_a_sample_logged_with_a_worker_grid_step_is_answered(served: Served) -> None:
