@@ -31,6 +31,7 @@ from learner.datasets import (
     feedback_records,
 )
 from learner.evaluation import GateTolerance, gate, summary, validation_scores
+from learner.scorer import ScorerConfig, comparisons, train_scorer
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
 from store.blobs import BlobStore
@@ -50,9 +51,11 @@ from store.models import Annotation, AuditEvent, Checkpoint, CollectionRound, Ep
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt; at most
-# 90 s of steps so that feedback reaches the workers within ~2 minutes (bench.feedback_latency)
-STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=90.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4)
+# the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt, and do
+# not train the pair scorer (HybridWeights says why); at most 90 s of steps so that feedback
+# reaches the workers within ~2 minutes (bench.feedback_latency)
+STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=90.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4,
+                           demo_terms={"reward_c": 0.0, "reward_a": 0.0})
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ class LearnerConfig:
         category: the garment category this learner trains.
         min_new: annotations since the current checkpoint's watermark that start a training.
         train: the training loop's settings.
+        scorer: the scorer pass after the hybrid steps (``learner.scorer``).
         tolerance: the validation gate's.
         split: which data is held out (recorded in every checkpoint).
         state_dir: where the resumable training state lives (one file per category).
@@ -70,6 +74,7 @@ class LearnerConfig:
     category: GarmentCategory
     min_new: int = 20
     train: TrainConfig = STAGE2_TRAIN
+    scorer: ScorerConfig = field(default_factory=ScorerConfig)
     tolerance: GateTolerance = field(default_factory=GateTolerance)
     split: SplitRule = field(default_factory=SplitRule)
     state_dir: Path = Path("var/learner")
@@ -209,6 +214,10 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
         return None  # rank 0 validates and publishes
     mark = time.monotonic()
     model = model.to("cpu").eval()
+    scorer_losses = train_scorer(model, comparisons(model, datasets["train"][1], settings.recency_half_life),
+                                 config.scorer, seed=settings.seed)
+    seconds["scorer"] = time.monotonic() - mark
+    mark = time.monotonic()
     scores = validation_scores(model, *datasets["validation"])
     parent_scores = validation_scores(load_checkpoint(parent).model, *datasets["validation"])
     reasons = gate(scores, parent_scores, config.tolerance)
@@ -218,7 +227,8 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
         "stage": 2, "parent": current.version, "annotation_watermark": watermark,
         "demonstrations": len(demos["train"]), "annotations": len(feedback["train"]),
         "steps": result.steps, "seconds": round(result.seconds, 2), "resumed_from": result.resumed_from,
-        "losses": result.losses, "samples_per_second": result.samples_per_second,
+        "losses": {**result.losses, **scorer_losses}, "scorer": config.scorer.to_dict(),
+        "samples_per_second": result.samples_per_second,
         "train_config": settings.to_dict(), "split": config.split.to_dict(),
         "held_out": {"demonstrations": len(demos["validation"]), "annotations": len(feedback["validation"])},
     }

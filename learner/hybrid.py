@@ -9,6 +9,7 @@ no feedback batch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -22,29 +23,44 @@ from policy.ufonet import UFONet, interpolation_weights
 # targets the store's data has only for some items: their losses are taken over those items
 # (HAS_POINTS, HAS_REWARD) here, not by ufonet_losses, which would average them over the batch
 _MASKED = frozenset({keys.POINTS_TARGET, keys.SIM_R_C_TARGET, keys.SIM_R_A_TARGET})
+# the simulator-reward pairs and their targets, left out of a pass whose reward terms weigh 0
+_REWARD_KEYS = frozenset({keys.SIM_PAIRS, keys.SIM_R_C_TARGET, keys.SIM_R_A_TARGET})
 # what the model's forward needs beside the cloud: the point pairs it scores
 _PAIR_TARGETS = (keys.SIM_PAIRS, keys.PREF_PAIRS1, keys.PREF_PAIRS2)
 
 
 @dataclass(frozen=True)
 class HybridWeights:
-    """Per-source weights and per-term overrides of ``learner.losses.DEFAULT_WEIGHTS``.
+    """Per-source weights, and per-source overrides of ``learner.losses.DEFAULT_WEIGHTS``.
 
     The paper trains demonstrations with "a relatively small learning rate" during fine-tuning
     so folding is not forgotten: here a smaller weight on the demonstration loss, which is the
-    same thing for plain SGD and close to it for Adam."""
+    same thing for plain SGD and close to it for Adam. Stage 2 also zeroes the demonstrations'
+    reward terms (``demo_terms``): a demonstration has one executed pair per state, so its R_C /
+    R_A regression teaches the scorer a state value, and on the same weights it cancelled the
+    preference gradient (held-out pairwise accuracy stayed at chance)."""
 
     demo: float = 1.0
     feedback: float = 1.0
-    terms: dict[str, float] = field(default_factory=dict)
+    demo_terms: dict[str, float] = field(default_factory=dict)
+    feedback_terms: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.demo < 0 or self.feedback < 0 or self.demo + self.feedback <= 0:
             raise ValueError(f"source weights must be >= 0 and not both 0, got demo={self.demo}, "
                              f"feedback={self.feedback}")
-        unknown = sorted(set(self.terms) - set(DEFAULT_WEIGHTS))
-        if unknown:
-            raise ValueError(f"unknown loss terms {unknown}; known: {sorted(DEFAULT_WEIGHTS)}")
+        check_terms(self.demo_terms)
+        check_terms(self.feedback_terms)
+
+
+def check_terms(terms: dict[str, float]) -> None:
+    """A ``ValueError`` naming any unknown loss term or a negative or non-finite weight."""
+    unknown = sorted(set(terms) - set(DEFAULT_WEIGHTS))
+    if unknown:
+        raise ValueError(f"unknown loss terms {unknown}; known: {sorted(DEFAULT_WEIGHTS)}")
+    bad = {name: weight for name, weight in terms.items() if not (weight >= 0 and math.isfinite(weight))}
+    if bad:
+        raise ValueError(f"loss term weights must be finite and >= 0, got {bad}")
 
 
 def nocs_at(points: torch.Tensor, xyz: torch.Tensor, nocs: torch.Tensor, alpha: float) -> torch.Tensor:
@@ -63,6 +79,9 @@ def source_losses(model: UFONet, batch: dict[str, torch.Tensor], weights: dict[s
 
     Feedback has no ground-truth NOCS: its fling pair's NOCS target comes from ``nocs_at``."""
     w = {**DEFAULT_WEIGHTS, **(weights or {})}
+    # a term weighted 0 is not computed: its scorer pass would cost time and train nothing
+    if w["reward_c"] == 0 and w["reward_a"] == 0:
+        batch = {name: value for name, value in batch.items() if name not in _REWARD_KEYS}
     pairs = {name: batch[name] for name in _PAIR_TARGETS if name in batch}
     out = model({keys.XYZ: batch[keys.XYZ]}, pairs)
     targets = {name: value for name, value in batch.items() if name in keys.TARGETS and name not in _MASKED}
@@ -107,10 +126,12 @@ class HybridObjective(nn.Module):
             raise ValueError("a hybrid step needs a demonstration batch, a feedback batch or both")
         out: dict[str, torch.Tensor] = {}
         total = None
-        for name, batch, weight in (("demo", demo, self.weights.demo), ("feedback", feedback, self.weights.feedback)):
+        sources = (("demo", demo, self.weights.demo, self.weights.demo_terms),
+                   ("feedback", feedback, self.weights.feedback, self.weights.feedback_terms))
+        for name, batch, weight, terms in sources:
             if batch is None or weight == 0:
                 continue
-            losses = source_losses(self.model, batch, self.weights.terms, feedback=name == "feedback")
+            losses = source_losses(self.model, batch, terms, feedback=name == "feedback")
             out.update({f"{name}/{term}": value for term, value in losses.items()})
             total = weight * losses["total"] if total is None else total + weight * losses["total"]
         assert total is not None

@@ -12,7 +12,7 @@ import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, WeightedRandomSampler
 from tqdm import tqdm
 
 from learner.datasets import DemonstrationDataset, FeedbackDataset, make_loader
-from learner.hybrid import HybridObjective, HybridWeights
+from learner.hybrid import HybridObjective, HybridWeights, check_terms
 from policy import keys
 from policy.ufonet import UFONet
 
@@ -37,6 +37,8 @@ class TrainConfig:
         batch_size: per source and per device (a hybrid step sees one batch of each).
         lr, weight_decay: AdamW.
         demo_weight, feedback_weight: the hybrid loss's per-source weights (stage 1: feedback 0).
+        demo_terms, feedback_terms: per-source overrides of ``learner.losses.DEFAULT_WEIGHTS``
+            (``learner.hybrid.HybridWeights``; stage 2 zeroes the demonstrations' reward terms).
         recency_half_life: feedback sampling weight halves every this many annotations back.
         num_workers: blob-reading processes per loader (0: in the training process).
         save_every: steps between resumable states and progress log lines (0: never).
@@ -52,6 +54,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     demo_weight: float = 1.0
     feedback_weight: float = 1.0
+    demo_terms: dict[str, float] = field(default_factory=dict)
+    feedback_terms: dict[str, float] = field(default_factory=dict)
     recency_half_life: float = 200.0
     num_workers: int = 0
     save_every: int = 25
@@ -69,6 +73,11 @@ class TrainConfig:
                             f"save_every={self.save_every} >= 0")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             problems.append(f"lr={self.lr} must be a positive number")
+        for terms in (self.demo_terms, self.feedback_terms):
+            try:
+                check_terms(terms)
+            except ValueError as error:
+                problems.append(str(error))
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
 
@@ -139,7 +148,9 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
     watermark) goes on from it instead of starting over. ``on_step(step, losses)`` is called
     after every step on rank 0 (progress, tests)."""
     fabric.seed_everything(config.seed + fabric.global_rank)
-    objective = HybridObjective(model, HybridWeights(demo=config.demo_weight, feedback=config.feedback_weight))
+    objective = HybridObjective(model, HybridWeights(demo=config.demo_weight, feedback=config.feedback_weight,
+                                                     demo_terms=config.demo_terms,
+                                                     feedback_terms=config.feedback_terms))
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     objective, optimizer = fabric.setup(objective, optimizer)
     demo_loader, feedback_loader = _loaders(demo, feedback, config)

@@ -111,10 +111,20 @@ class PairScorer(nn.Module):
     def forward(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor,
                 pairs: torch.Tensor) -> dict[str, torch.Tensor]:
         """dense (B, N, F), nocs (B, N, 3), xyz (B, N, 3), pairs (B, P, 2, 3) world frame -> (B, P)."""
+        return self.score(self.inputs(dense, nocs, xyz, pairs))
+
+    def inputs(self, dense: torch.Tensor, nocs: torch.Tensor, xyz: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+        """What the scorer's own weights see of each pair end: the features and NOCS interpolated
+        there and its xyz, (B, P, 2, F + 6). Nothing here is learnt by the scorer, so the learner
+        can compute it once and train the scorer alone on it (``learner.scorer``)."""
         b, p = pairs.shape[:2]
         ends = pairs.reshape(b, 2 * p, 3)  # (B, 2P, 3)
         w = interpolation_weights(ends, xyz, self.alpha)  # (B, 2P, N)
-        point = torch.cat([w @ dense, ends, w @ nocs], dim=-1).view(b, p, 2, -1)  # (B, P, 2, F+6)
+        return torch.cat([w @ dense, ends, w @ nocs], dim=-1).view(b, p, 2, -1)
+
+    def score(self, point: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``inputs``' (B, P, 2, F + 6) -> R_C, R_A, beta and R_CA, each (B, P)."""
+        b, p = point.shape[:2]
         # both orders, averaged: a pair scores the same whichever arm is listed first
         e = self.embed(torch.cat([point.flatten(2), point.flip(2).flatten(2)], dim=0))  # (2B, P, E)
         r_c = self.r_c(e).squeeze(-1).view(2, b, p).mean(0)

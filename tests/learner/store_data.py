@@ -201,3 +201,47 @@ def run_python(args: list[str], timeout: float = 300) -> subprocess.CompletedPro
         os.killpg(process.pid, signal.SIGKILL)
         out, err = process.communicate()
     return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+
+def grasp_width(pair: Sequence[Sequence[float]]) -> float:
+    """The known rule the ranking tests teach: a pair held wider apart across the table (x) is
+    the better fling, as the keypoint oracle's width across the garment says."""
+    return abs(float(pair[0][0]) - float(pair[1][0]))
+
+
+WIDTH_EQUAL_M = 0.03  # pairs within 3 cm of each other's width are "equal"
+
+
+def width_label(first: Sequence[Sequence[float]], second: Sequence[Sequence[float]]) -> str:
+    difference = grasp_width(first) - grasp_width(second)
+    if abs(difference) < WIDTH_EQUAL_M:
+        return "equal"
+    return "first_better" if difference > 0 else "second_better"
+
+
+def make_ranked_feedback(db: Database, blobs: BlobStore, annotator: int, episodes: int, samples: int,
+                         seed: int = 2) -> list[Annotation]:
+    """``episodes`` UFONet episodes of ``samples`` fling steps on a train garment, each answered
+    with the comparisons the annotate page asks (``store.questions.questions_for``) labelled by
+    ``width_label``: labels the scorer can learn, on held-out episodes too."""
+    from store.questions import questions_for
+
+    rng = np.random.default_rng(seed)
+    garment = add_garment(db, f"ls-ranked-{seed}", Split.train)
+    rows = []
+    for episode in start_episodes(db, [garment], episodes, RoundPolicy.checkpoint):
+        for step in range(samples):
+            sample = log_policy_sample(db, blobs, episode, step, rng)
+            comparisons = [{"first": q["first"], "second": q["second"],
+                            "label": width_label(q["first"]["xyz"], q["second"]["xyz"]),
+                            "shown_first": q["shown_first"], "source": "ranking"}
+                           for q in questions_for(sample.prediction, seed=sample.id)]
+            candidates = sample.prediction["candidates_xyz"]
+            widest = max(((a, b) for a in candidates for b in candidates), key=grasp_width)
+            with db.transaction() as session:
+                row = Annotation(sample_id=sample.id, user_id=annotator, action=AnnotationAction.fling,
+                                 action_points=[list(widest[0]), list(widest[1])], comparisons=comparisons,
+                                 best_vs_all=False, idempotency_key=f"ranked-{sample.id}-{rng_key()}")
+                session.add(row)
+            rows.append(row)
+    return rows

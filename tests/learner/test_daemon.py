@@ -84,7 +84,7 @@ def test_a_candidate_made_worse_on_purpose_is_rejected_with_its_reason(store, tm
     assert rejected.status is CheckpointStatus.rejected
     assert rejected.validation_metrics["gate"]["decision"] == "reject"
     assert "demo_loss" in event.details["reason"]
-    assert set(outcome.seconds) == {"data", "train", "validation", "publish"}
+    assert set(outcome.seconds) == {"data", "train", "scorer", "validation", "publish"}
 
 
 def _kill(db, blobs, tmp_path: Path, when: str) -> None:

@@ -83,6 +83,6 @@ def test_preference_reaches_the_backbone_only_when_configured(batches, reaches):
 
 def test_bad_weights_are_refused():
     with pytest.raises(ValueError, match="unknown loss terms"):
-        HybridWeights(terms={"nocz": 1.0})
+        HybridWeights(demo_terms={"nocz": 1.0})
     with pytest.raises(ValueError, match="not both 0"):
         HybridWeights(demo=0.0, feedback=0.0)

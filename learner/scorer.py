@@ -1,0 +1,117 @@
+"""Stage 2's scorer pass: the pair scorer trained alone on the preference loss, over features
+the network computes once.
+
+The hybrid steps train every parameter, but a CPU affords only tens of them per update, and
+the pair ranking needs hundreds (a scorer on detached features reached 0.79-0.85 held-out
+pairwise accuracy in 200-300 steps, where 60 hybrid steps stayed near chance). The preference
+loss sees detached backbone features anyway (``UFONetConfig.preference_reaches_backbone``), so
+after the hybrid steps the scorer's inputs at every compared pair end
+(``PairScorer.inputs``: interpolated features, NOCS and xyz) are computed once, with the network
+as it will be published (eval mode), and the scorer's small MLPs take many cheap steps on them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from learner.datasets import FeedbackDataset, make_loader
+from learner.losses import COMPARISON_CODES, preference_loss
+from policy import keys
+from policy.ufonet import UFONet
+from store.enums import ComparisonLabel
+
+_CANT_TELL = COMPARISON_CODES[ComparisonLabel.cant_tell]
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """Args:
+        steps: scorer steps after the hybrid steps (0: none, as stage 1).
+        batch_size: comparisons per step.
+        lr, weight_decay: AdamW on the scorer's parameters only.
+    A comparison is drawn with its annotation's recency weight (``TrainConfig.recency_half_life``).
+    """
+
+    steps: int = 300
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-2
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.batch_size < 1 or not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"invalid ScorerConfig: steps={self.steps} must be >= 0, batch_size="
+                             f"{self.batch_size} >= 1 and lr={self.lr} a positive number")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Comparisons:
+    """Every definite or equal comparison of a feedback dataset as the scorer sees it: each
+    side's pair inputs (C, 1, 2, F + 6), the label codes (C,) and the sampling weights (C,)."""
+
+    first: torch.Tensor
+    second: torch.Tensor
+    labels: torch.Tensor
+    weights: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+@torch.no_grad()
+def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, batch_size: int = 8) -> Comparisons:
+    """The scorer's inputs at every comparison of ``dataset``, from one eval-mode forward pass
+    per item (``can't tell`` and the collate padding left out)."""
+    model.eval()
+    item_weights = dataset.recency_weights(half_life) if len(dataset) else torch.zeros(0)
+    first, second, labels, weights = [], [], [], []
+    start = 0
+    for batch in make_loader(dataset, batch_size):
+        xyz = batch[keys.XYZ]
+        out = model({keys.XYZ: xyz})
+        scorer = model.pair_scorer
+        inputs = [scorer.inputs(out[keys.DENSE], out[keys.NOCS], xyz, batch[name])
+                  for name in (keys.PREF_PAIRS1, keys.PREF_PAIRS2)]  # (B, P, 2, F + 6) each
+        keep = batch[keys.PREF_LABELS] != _CANT_TELL  # (B, P)
+        first.append(inputs[0][keep])
+        second.append(inputs[1][keep])
+        labels.append(batch[keys.PREF_LABELS][keep])
+        weights.append(item_weights[start:start + len(xyz), None].expand_as(keep)[keep])
+        start += len(xyz)
+    if not labels:
+        empty = torch.zeros(0)
+        return Comparisons(empty, empty, torch.zeros(0, dtype=torch.int64), empty)
+    return Comparisons(torch.cat(first)[:, None], torch.cat(second)[:, None], torch.cat(labels),
+                       torch.cat(weights).float())
+
+
+def train_scorer(model: UFONet, data: Comparisons, config: ScorerConfig, seed: int = 0) -> dict[str, float]:
+    """``config.steps`` AdamW steps of the pair scorer alone on the preference loss; the mean
+    loss of the first and of the last tenth of the steps (``scorer/first``, ``scorer/last``)."""
+    if config.steps == 0 or len(data) == 0:
+        return {}
+    scorer = model.pair_scorer
+    scorer.train()
+    optimizer = torch.optim.AdamW(scorer.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    generator = torch.Generator().manual_seed(seed)
+    tenth = max(config.steps // 10, 1)
+    losses = []
+    for _ in range(config.steps):
+        pick = torch.multinomial(data.weights, min(config.batch_size, len(data)), replacement=True,
+                                 generator=generator)
+        r1 = scorer.score(data.first[pick])[keys.R_CA]
+        r2 = scorer.score(data.second[pick])[keys.R_CA]
+        loss = preference_loss(r1, r2, data.labels[pick, None])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    model.eval()
+    return {"scorer/first": sum(losses[:tenth]) / tenth, "scorer/last": sum(losses[-tenth:]) / tenth,
+            "scorer/comparisons": float(len(data))}
