@@ -13,9 +13,34 @@ from pathlib import Path
 
 import click
 
+from learner.scorer import ScorerConfig
 from store.enums import GarmentCategory
 
 CATEGORIES = click.Choice([c.value for c in GarmentCategory])
+
+
+def _term_weights(values: tuple[str, ...], demo: dict[str, float],
+                  feedback: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+    """``--term SOURCE.TERM=WEIGHT`` values on top of a config's own per-source overrides."""
+    from learner.hybrid import check_terms
+
+    merged = {"demo": dict(demo), "feedback": dict(feedback)}
+    for value in values:
+        name, _, weight = value.partition("=")
+        source, _, term = name.partition(".")
+        if source not in merged or not term or not weight:
+            raise click.BadParameter(f"{value!r} is not SOURCE.TERM=WEIGHT with SOURCE demo or feedback "
+                                     f"(e.g. demo.reward_c=0)", param_hint="--term")
+        try:
+            merged[source][term] = float(weight)
+            check_terms(merged[source])
+        except ValueError as error:
+            raise click.BadParameter(f"{value!r}: {error}", param_hint="--term") from None
+    return merged["demo"], merged["feedback"]
+
+
+TERM_HELP = ("Override one loss term's weight for one source, as SOURCE.TERM=WEIGHT (demo or feedback; "
+             "e.g. demo.reward_c=0). Repeat for several.")
 
 
 def _devices(value: str) -> int | str:
@@ -49,11 +74,12 @@ def _devices(value: str) -> int | str:
 @click.option("--sim-spacing", type=click.FloatRange(0.01, 0.1), default=0.04, show_default=True,
               help="Simulated cloth grid step in metres for collection and evaluation.")
 @click.option("--devices", default="1", show_default=True, help="'auto' or how many devices to train on.")
+@click.option("--term", "terms", multiple=True, metavar="SOURCE.TERM=WEIGHT", help=TERM_HELP)
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
               show_default=True, help="Where the resumable training state lives.")
 def pretrain(category: str, config_name: str, episodes: int, workers: int, steps: int, minutes: float,
              batch_size: int, lr: float, eval_episodes: int, baselines: bool, sim_spacing: float, devices: str,
-             state_dir: Path) -> None:
+             terms: tuple[str, ...], state_dir: Path) -> None:
     """Stage 1: collect expert episodes, train on them, evaluate on the test garments and
     publish version 1. Run it again after an interruption: it goes on where it stopped."""
     from learner.pretrain import STAGE1_TRAIN, PretrainConfig, expert_baseline
@@ -65,10 +91,12 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
     from store.db import open_database
 
     sim = SimEvalConfig(episodes=eval_episodes, sim_spacing=sim_spacing) if eval_episodes else None
+    demo_terms, feedback_terms = _term_weights(terms, STAGE1_TRAIN.demo_terms, STAGE1_TRAIN.feedback_terms)
     config = PretrainConfig(
         GarmentCategory(category), config_name=config_name, episodes=episodes, workers=workers,
         train=dataclasses.replace(STAGE1_TRAIN, max_steps=steps, max_seconds=minutes * 60, batch_size=batch_size,
-                                  lr=lr, devices=_devices(devices)),
+                                  lr=lr, devices=_devices(devices), demo_terms=demo_terms,
+                                  feedback_terms=feedback_terms),
         sim_eval=sim, sim_spacing=sim_spacing, state_dir=state_dir.resolve())
     db, blobs = open_database(), open_blob_store()
     signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the episode in flight is given back
@@ -117,10 +145,13 @@ def _sim_line(scores: dict) -> str:
               help="Processes reading blobs for each data loader.")
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
               show_default=True, help="Where the resumable training state lives.")
+@click.option("--term", "terms", multiple=True, metavar="SOURCE.TERM=WEIGHT", help=TERM_HELP)
+@click.option("--scorer-steps", type=click.IntRange(0), default=ScorerConfig.steps, show_default=True,
+              help="Steps of the pair scorer alone on the comparisons after the hybrid steps (0: none).")
 @click.option("--once", is_flag=True, help="Look once (train if due, else evaluate), then exit.")
 def learner(category: str, min_new: int, steps: int, max_seconds: float, batch_size: int, demo_weight: float,
             eval_episodes: int, poll_seconds: float, devices: str, loader_workers: int, state_dir: Path,
-            once: bool) -> None:
+            terms: tuple[str, ...], scorer_steps: int, once: bool) -> None:
     """Stage 2: fine-tune the current checkpoint on the hybrid loss whenever enough new
     annotations arrived (or "train now" was pressed), publish or reject it by the validation
     gate, and between trainings evaluate it in simulation and roll back a worse one."""
@@ -129,10 +160,13 @@ def learner(category: str, min_new: int, steps: int, max_seconds: float, batch_s
     from store.blobs import open_blob_store
     from store.db import open_database
 
+    demo_terms, feedback_terms = _term_weights(terms, STAGE2_TRAIN.demo_terms, STAGE2_TRAIN.feedback_terms)
     config = LearnerConfig(
         GarmentCategory(category), min_new=min_new, poll_seconds=poll_seconds, state_dir=state_dir.resolve(),
         train=dataclasses.replace(STAGE2_TRAIN, max_steps=steps, max_seconds=max_seconds, batch_size=batch_size,
-                                  demo_weight=demo_weight, devices=_devices(devices), num_workers=loader_workers))
+                                  demo_weight=demo_weight, devices=_devices(devices), num_workers=loader_workers,
+                                  demo_terms=demo_terms, feedback_terms=feedback_terms),
+        scorer=ScorerConfig(steps=scorer_steps))
     db, blobs = open_database(), open_blob_store()
     sim = SimEvalConfig(episodes=eval_episodes) if eval_episodes else None
     evaluate = None if sim is None else (lambda: check_current(db, blobs, config.category, sim))

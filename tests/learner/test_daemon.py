@@ -125,3 +125,25 @@ def test_a_training_the_data_cannot_support_is_logged_not_fatal(db, blobs, annot
     run(db, blobs, cfg, once=True)
     assert "nothing to train on" in caplog.text
     assert current_checkpoint(db, CATEGORY).version == 1
+
+
+def test_loss_term_overrides_from_the_command_line_reach_the_training(store, tmp_path):
+    from click.testing import CliRunner
+
+    from foldloop.cli import main
+
+    db, blobs = store
+    env = {"FOLDLOOP_DATABASE_URL": db.url, "FOLDLOOP_BLOB_DIR": str(blobs.root)}
+    args = ["learner", "--category", CATEGORY.value, "--min-new", "1", "--once", "--steps", "2", "--batch-size", "2",
+            "--eval-episodes", "0", "--state-dir", str(tmp_path / "state"), "--scorer-steps", "7"]
+    refused = CliRunner().invoke(main, [*args, "--term", "demo.reward=0"], env=env)
+    assert refused.exit_code == 1 and "unknown loss terms ['reward']" in refused.output
+    assert current_checkpoint(db, CATEGORY).version == 1  # nothing trained
+    result = CliRunner().invoke(main, [*args, "--term", "feedback.nocs=3", "--term", "demo.reward_a=0.5"], env=env)
+    assert result.exit_code == 0, result.output
+    with db.session() as session:
+        summary = session.scalar(select(Checkpoint).where(Checkpoint.version == 2)).training_summary
+    # the stage-2 default (reward_c 0) stays where the command line says nothing of it
+    assert summary["train_config"]["demo_terms"] == {"reward_c": 0.0, "reward_a": 0.5}
+    assert summary["train_config"]["feedback_terms"] == {"nocs": 3.0}
+    assert summary["scorer"]["steps"] == 7
