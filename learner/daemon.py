@@ -132,14 +132,28 @@ def watermark_of(checkpoint: Checkpoint) -> int:
     return int((checkpoint.training_summary or {}).get("annotation_watermark", 0))
 
 
+def tried_watermark(db: Database, category: GarmentCategory) -> tuple[int, int | None]:
+    """The newest annotation any checkpoint of ``category`` was trained up to, published,
+    rejected or rolled back alike, and that checkpoint's version (0, None: none yet)."""
+    with db.session() as session:
+        checkpoints = session.scalars(select(Checkpoint).where(Checkpoint.category == category)).all()
+    tried = max(checkpoints, key=lambda c: (watermark_of(c), c.version), default=None)
+    return (0, None) if tried is None else (watermark_of(tried), tried.version)
+
+
 def due(db: Database, config: LearnerConfig) -> str | None:
-    """Why a training should start now (None: not yet)."""
+    """Why a training should start now (None: not yet). Annotations count as new only past the
+    data of the newest training, whatever became of it: a rejected or rolled-back candidate
+    retrained from the same data would only be rejected again (the daemon used to train one
+    after another, each on "14 new annotations since v1", and never got to its simulation check)."""
     current = current_checkpoint(db, config.category)
     if current is None:
         return None
-    fresh = new_annotations(db, config.category, watermark_of(current))
+    watermark, version = tried_watermark(db, config.category)
+    fresh = new_annotations(db, config.category, max(watermark, watermark_of(current)))
     if fresh >= config.min_new:
-        return f"{fresh} new annotations since v{current.version} (min {config.min_new})"
+        since = f"v{current.version}" if version in (None, current.version) else f"v{version}'s data"
+        return f"{fresh} new annotations since {since} (min {config.min_new})"
     if _train_requested(db, config.category, _last_training(db, config.category, current)):
         return f"train now requested ({fresh} new annotations since v{current.version})"
     return None

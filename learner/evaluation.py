@@ -101,6 +101,17 @@ class GateTolerance:
         return asdict(self)
 
 
+def regression(name: str, new: float, old: float, *, higher_is_better: bool, allowed: float,
+               against: str = "current") -> str | None:
+    """The one rule by which a checkpoint is worse than the one it would replace (the gate's, and
+    the simulation check's before a rollback): why ``new`` is worse than ``old`` by more than
+    ``allowed``, or None. A NaN on either side is worse: a broken score never passes."""
+    worse_by = old - new if higher_is_better else new - old
+    if worse_by <= allowed:  # False for NaN
+        return None
+    return f"{name} {new:.4g} vs {against} {old:.4g} (worse by {worse_by:.4g}, tolerance {allowed:.4g})"
+
+
 def gate(candidate: dict[str, float], current: dict[str, float], tolerance: GateTolerance) -> list[str]:
     """Why the candidate may not be published (empty: publish). A score either side lacks (no
     held-out feedback yet) is not compared."""
@@ -108,14 +119,11 @@ def gate(candidate: dict[str, float], current: dict[str, float], tolerance: Gate
     for name, higher_is_better in SCORES.items():
         if name not in candidate or name not in current:
             continue
-        new, old = candidate[name], current[name]
-        if higher_is_better:
-            worse_by, allowed = old - new, tolerance.accuracy
-        else:
-            worse_by, allowed = new - old, tolerance.demo_loss_fraction * abs(old)
-        if not new == new or worse_by > allowed:  # NaN never passes
-            reasons.append(f"{name} {new:.4g} vs current {old:.4g} (worse by {worse_by:.4g}, "
-                           f"tolerance {allowed:.4g})")
+        old = current[name]
+        allowed = tolerance.accuracy if higher_is_better else tolerance.demo_loss_fraction * abs(old)
+        reason = regression(name, candidate[name], old, higher_is_better=higher_is_better, allowed=allowed)
+        if reason is not None:
+            reasons.append(reason)
     return reasons
 
 

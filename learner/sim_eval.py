@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
+from learner.evaluation import regression
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
 from policy.policy import Policy
 from policy.ufonet import UFONet
@@ -183,9 +184,11 @@ def _sim_scores(db: Database, blobs: BlobStore, version: int, config: SimEvalCon
 
 
 def worse_by(child: dict[str, Any], parent: dict[str, Any], tolerance: float) -> list[str]:
-    """The scores on which ``child`` is lower than ``parent`` by more than ``tolerance``."""
-    return [f"{name} {child[name]:.3f} vs parent {parent[name]:.3f}" for name in SIM_SCORES
-            if parent[name] - child[name] > tolerance]
+    """The scores on which ``child`` is lower than ``parent`` by more than ``tolerance`` (or NaN),
+    by the gate's own rule (``learner.evaluation.regression``)."""
+    reasons = (regression(name, child[name], parent[name], higher_is_better=True, allowed=tolerance,
+                          against="parent") for name in SIM_SCORES)
+    return [reason for reason in reasons if reason is not None]
 
 
 def check_current(db: Database, blobs: BlobStore, category: GarmentCategory, config: SimEvalConfig) -> int | None:

@@ -147,3 +147,13 @@ def test_loss_term_overrides_from_the_command_line_reach_the_training(store, tmp
     assert summary["train_config"]["demo_terms"] == {"reward_c": 0.0, "reward_a": 0.5}
     assert summary["train_config"]["feedback_terms"] == {"nocs": 3.0}
     assert summary["scorer"]["steps"] == 7
+
+
+def test_a_rejected_candidate_is_not_retrained_from_the_same_data(store, annotators, tmp_path):
+    db, blobs = store
+    cfg = config(tmp_path, tolerance=GateTolerance())
+    outcome = train_once(db, blobs, cfg, train_config=dataclasses.replace(KILL_TRAIN, lr=5.0))  # wrecked
+    assert not outcome.published
+    assert due(db, cfg) is None  # the same 6 annotations again would make the same candidate
+    make_feedback(db, blobs, annotators[1], samples=4, seed=7)
+    assert "4 new annotations since v2's data" in due(db, cfg)

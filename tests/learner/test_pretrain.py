@@ -80,6 +80,9 @@ def test_worse_by_names_each_score_beyond_the_tolerance():
     child = {"coverage_after_unfolding": 0.7, "iou_after_unfolding": 0.58, "success_rate": 0.5}
     assert [r.split()[0] for r in worse_by(child, parent, 0.05)] == ["coverage_after_unfolding"]
     assert worse_by(parent, child, 0.05) == []
+    broken = {**parent, "success_rate": float("nan")}  # a NaN score never passes, either side
+    assert [r.split()[0] for r in worse_by(broken, parent, 0.05)] == ["success_rate"]
+    assert [r.split()[0] for r in worse_by(parent, broken, 0.05)] == ["success_rate"]
 
 
 def test_an_interrupted_pretrain_goes_on_with_its_round(db, tmp_path):
