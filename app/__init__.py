@@ -41,6 +41,11 @@ NAV: tuple[tuple[str, str, frozenset[str]], ...] = (
 )
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+# The largest body any request may send (413 beyond; ``foldloop web`` has waitress refuse it
+# too, before buffering it). The largest legitimate one is an answer with the 256 comparisons
+# its payload allows, at most 17 significant digits a coordinate: about 125 kB. Everything the
+# edge checks before login is linear in the body, and bounded by this: at most ~0.2 s of work.
+MAX_BODY_BYTES = 256 * 1024
 
 
 def create_app(test_config: dict[str, Any] | None = None) -> Flask:
@@ -58,7 +63,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         SESSION_COOKIE_SECURE=settings.secure_cookies,
         REMEMBER_COOKIE_SECURE=settings.secure_cookies,
         PROXY_HOPS=settings.proxy_hops,
-        MAX_CONTENT_LENGTH=2 * 1024 * 1024,
+        MAX_CONTENT_LENGTH=MAX_BODY_BYTES,
     )
     if test_config is None:
         app.config["SECRET_KEY"] = settings.secret_key or _instance_secret(Path(app.instance_path))

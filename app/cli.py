@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -35,7 +36,14 @@ def web(host: str, port: int, threads: int, viser_port: int, no_viewer: bool) ->
         viewer = start_viewer(application, host, viser_port)
         click.echo(f"FoldLoop 3D view (viser) on port {viewer.port}, embedded in the annotation page")
     click.echo(f"FoldLoop web app on http://{host}:{port}/")
-    serve(application, host=host, port=port, threads=threads, ident="foldloop")
+    serve(application, host=host, port=port, threads=threads, **waitress_options(application))
+
+
+def waitress_options(application: Any) -> dict[str, Any]:
+    """How waitress serves the app. Waitress itself would take request bodies of up to 1 GiB,
+    buffered to disk past 512 kB, before the app's limit refuses them: it refuses a body over
+    the app's limit as its headers arrive (413) instead."""
+    return {"ident": "foldloop", "max_request_body_size": application.config["MAX_CONTENT_LENGTH"]}
 
 
 def is_loopback(host: str) -> bool:

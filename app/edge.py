@@ -15,7 +15,10 @@ repeat these checks, and no malformed value reaches the database, where it used 
   fields the store bounds (``FIELD_MAX_LENGTH``) are checked for length;
 - no text anywhere (path, query, form, JSON keys and values) may contain a NUL character,
   which PostgreSQL cannot store;
-- the body size is bounded by Flask's ``MAX_CONTENT_LENGTH`` (413).
+- the body size is bounded by Flask's ``MAX_CONTENT_LENGTH`` (413; ``app.MAX_BODY_BYTES``).
+
+These checks run before authentication, on whatever anyone sends, so each takes time linear in
+the request (no pattern that can backtrack; see below) and the body size bounds them all.
 
 The JSON body is parsed here once more under these rules; views then read it with
 ``request.get_json`` as usual, so the edge and the views agree on what was sent.
@@ -40,9 +43,16 @@ FIELD_MAX_LENGTH = {"idempotency_key": 128, "token": 128, "view": 64}
 # fields whose text is never a number, however it looks: a password made of digits is still a password
 FREE_TEXT_FIELDS = frozenset({"password", "csrf_token", "username", "token", "idempotency_key", "invalid_reason",
                               "name", "view", "label"})
-_DIGITS = re.compile(r"^\s*[-+]?\d+\s*$")
-# a JSON string literal, or a bracket outside one
-_JSON_TOKENS = re.compile(r'"(?:[^"\\]|\\.)*"|[\[\]{}]', re.DOTALL)
+# Every pattern below runs on what anyone sends before logging in, so each must take time linear
+# in its input. Possessive quantifiers (*+, ++) never give back what they matched, so a pattern
+# cannot backtrack; where a match attempt might fail, it fails at once.
+_DIGITS = re.compile(r"\s*+[-+]?\d++\s*+\Z")  # used with match(): anchored at the start
+# A JSON string literal, or a bracket outside one. The closing quote is optional, so once a
+# quote opens a string the match cannot fail: an unclosed string runs to the end of the text
+# (the parser refuses it) and is scanned once. With the quote required, every escaped quote
+# inside an unclosed string started a new attempt that scanned to the end: quadratic time
+# (a 64 kB body of \" took 18 s).
+_JSON_TOKENS = re.compile(r'"[^"\\]*+(?:\\.[^"\\]*+)*+"?|[\[\]{}]', re.DOTALL)
 
 
 class Refused(UnprocessableEntity):
@@ -81,14 +91,19 @@ def _no_constant(name: str) -> float:
     raise Refused(f"{name} is non-finite; send finite numbers only")
 
 
-def json_depth(text: str) -> int:
-    """How deep the arrays and objects of a JSON text nest (brackets inside strings ignored)."""
+def json_depth(text: str, stop_above: int | None = None) -> int:
+    """How deep the arrays and objects of a JSON text nest (brackets inside strings ignored;
+    an unclosed string runs to the end). Linear time: each character is scanned once. With
+    ``stop_above``, the scan stops at the first bracket deeper than that (the depth returned)."""
     depth = deepest = 0
     for token in _JSON_TOKENS.finditer(text):
         char = token.group()
         if char in "[{":
             depth += 1
-            deepest = max(deepest, depth)
+            if depth > deepest:
+                deepest = depth
+                if stop_above is not None and deepest > stop_above:
+                    break
         elif char in "]}":
             depth -= 1
     return deepest
@@ -115,7 +130,7 @@ def _check_text(values: Iterable[str], where: str) -> None:
 
 def parse_strict_json(text: str) -> Any:
     """Parse a JSON body under the edge's rules; ``Refused`` says what is wrong."""
-    if json_depth(text) > MAX_JSON_DEPTH:
+    if json_depth(text, stop_above=MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
         raise Malformed(f"the JSON body is nested more than {MAX_JSON_DEPTH} levels deep")
     try:
         body = json.loads(text, parse_int=_checked_int, parse_float=_checked_float, parse_constant=_no_constant)
