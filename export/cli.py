@@ -1,17 +1,23 @@
 """``foldloop export mcap`` and ``foldloop import mcap``: datasets to and from MCAP files.
 
 Thin commands over ``export.mcap_writer`` and ``export.importer``; errors a user can cause
-surface as one line and exit code 1 (see ``foldloop.cli.LazyGroup``).
+surface as one line and exit code 1 (see ``foldloop.cli.LazyGroup``). An export that fails
+midway (the database or the disk) says so in one line too, exit code 1, and leaves no file:
+the traceback is logged at debug level (``foldloop -v``).
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import click
+from sqlalchemy.exc import DBAPIError
 from tqdm import tqdm
 
 from export.importer import import_mcap
@@ -21,6 +27,8 @@ from store.blobs import open_blob_store
 from store.db import open_database
 from store.enums import GarmentCategory
 from store.errors import InvalidInput
+
+log = logging.getLogger(__name__)
 
 
 def parse_time(text: str | None, option: str) -> dt.datetime | None:
@@ -68,22 +76,43 @@ def export_mcap(out: Path, round_id: int | None, episode_id: int | None, categor
         annotated_only=annotated_only,
     )
     db, blobs = open_database(), open_blob_store()
-    total = count_samples(db, filters)
-    if total == 0:  # an empty file would only look like an export
-        raise InvalidInput(f"no samples match these filters, so nothing was exported and {out} was not written")
+    try:
+        total = count_samples(db, filters)
+        if total == 0:  # an empty file would only look like an export
+            raise InvalidInput(f"no samples match these filters, so nothing was exported and {out} was not written")
+        size = _write_whole(out, total, lambda stream, bar: write_export(
+            db, blobs, stream, filters, compression=compression, on_sample=bar.update))  # type: ignore[arg-type]
+    except (DBAPIError, OSError) as error:  # the database or the disk failed, maybe midway
+        log.debug("the export to %s failed", out, exc_info=True)
+        raise click.ClickException(f"the export failed, so {out} was not written: {_reason(error)}") from None
+    finally:
+        db.dispose()
+    click.echo(f"exported {total} samples to {out} ({size / 1e6:.1f} MB, {compression})")
+
+
+def _write_whole(out: Path, total: int, write: Callable[[BinaryIO, tqdm], int]) -> int:
+    """Write OUT with ``write(stream, progress bar)``, whole or not at all: written beside OUT
+    and renamed at the end, so a failed export never leaves half a file."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    # written beside OUT and renamed at the end, so a failed export never leaves half a file
     fd, partial = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial")
     try:
         with os.fdopen(fd, "wb") as stream, tqdm(total=total, unit="sample", desc="export", disable=None) as bar:
-            size = write_export(db, blobs, stream, filters, compression=compression, on_sample=bar.update)  # type: ignore[arg-type]
+            size = write(stream, bar)
         # mkstemp makes the file private (0600); an export is shared like any file the user writes
         os.chmod(partial, 0o666 & ~_umask())
         os.replace(partial, out)
     except BaseException:
         Path(partial).unlink(missing_ok=True)
         raise
-    click.echo(f"exported {total} samples to {out} ({size / 1e6:.1f} MB, {compression})")
+    return size
+
+
+def _reason(error: BaseException) -> str:
+    """The first line of what went wrong: the database's own message for a database error."""
+    if isinstance(error, DBAPIError) and error.orig is not None:
+        error = error.orig
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
 
 
 @click.group("import")

@@ -3,7 +3,8 @@
 ``iter_export`` is the one writer: it yields the file's bytes as they are made, sample by
 sample, so the CLI writes them to a file and the web app sends them as a response body, and
 neither ever holds more than one sample and one MCAP chunk in memory. Rows are read in batches
-(``yield_per``), arrays one sample at a time.
+(``yield_per``, a server-side cursor on PostgreSQL) in one ``Database.snapshot()``, arrays one
+sample at a time.
 
 What goes where is described in ``export.schemas``.
 """
@@ -391,11 +392,15 @@ def iter_export(
             "compression": compression,
         },
     )
-    yield from sink.take()
     statement = _where(select(Sample), filters).order_by(CollectionRound.id, Episode.index, Sample.step)
-    with db.session() as session:
-        last_episode: int | None = None
+    # one snapshot for the whole file (the rows streamed, their annotations, episodes and
+    # rounds agree with each other), and the query runs before the first bytes are yielded:
+    # whoever starts the iteration (the web view does, before it answers) learns that the
+    # database cannot serve the export while nothing has been sent yet
+    with db.snapshot() as session:
         batches = session.scalars(statement.execution_options(yield_per=ROWS_PER_BATCH)).partitions()
+        yield from sink.take()
+        last_episode: int | None = None
         for batch in batches:
             annotations = _annotations_by_sample(session, [sample.id for sample in batch])
             for sample in batch:

@@ -9,6 +9,11 @@ A web request runs inside ``Database.scope()``: its sessions and transactions, e
 own, share one connection, taken from the pool at the first of them and given back when the
 request ends. Every checkout costs a round trip (the pool's pre-ping) and a request used to
 check out two or three.
+
+``snapshot()`` is the read that needs one transaction: a consistent view of the store for a
+reader that runs many statements or streams rows with a server-side cursor (``yield_per``),
+which PostgreSQL allows only inside a transaction block, so never in the autocommit of
+``session()``.
 """
 
 from __future__ import annotations
@@ -60,6 +65,12 @@ def _sqlite_engine(url: str, **kwargs: Any) -> Engine:
     return engine
 
 
+def _repeatable_read_only(_session: Session, _transaction: Any, connection: Connection) -> None:
+    """The first statement of a snapshot's transaction on PostgreSQL (psycopg sends its BEGIN
+    with it), so it sets the whole transaction."""
+    connection.exec_driver_sql("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
+
+
 class _Scope:
     """The connection of one ``Database.scope()``, checked out at its first use."""
 
@@ -86,6 +97,12 @@ class Database:
             self._write_options = self._read_options = {}
         self._writer, self._reader = (self.engine.execution_options(**options)
                                       for options in (self._write_options, self._read_options))
+        # a snapshot is a transaction (SQLite: deferred, as reads), on PostgreSQL made repeatable
+        # read and read-only as it begins
+        self._snapshots = sessionmaker(self.engine.execution_options(
+            **(self._read_options if self.dialect == "sqlite" else self._write_options)), expire_on_commit=False)
+        if self.dialect == "postgresql":
+            event.listen(self._snapshots, "after_begin", _repeatable_read_only)
         # per thread (and per asyncio task): the scope this thread's request runs in, if any
         self._scope: ContextVar[_Scope | None] = ContextVar(f"foldloop_scope_{id(self)}", default=None)
 
@@ -100,8 +117,23 @@ class Database:
             yield session
 
     def session(self) -> Session:
-        """A plain session for read-only use by callers that manage it themselves."""
+        """A plain session for read-only use by callers that manage it themselves. On
+        PostgreSQL its statements run in autocommit, each seeing what was committed before it:
+        a reader that needs one consistent view, or streams rows, takes ``snapshot()``."""
         return self._session(write=False)
+
+    @contextmanager
+    def snapshot(self) -> Iterator[Session]:
+        """A read-only session in one transaction: every statement in it sees the store as it
+        was at its first, and it may stream rows with a server-side cursor (``yield_per``),
+        which PostgreSQL refuses outside a transaction block. PostgreSQL runs it REPEATABLE READ,
+        READ ONLY (a write in it fails); SQLite in its deferred read transaction, whose snapshot
+        is taken at the first read. Rolled back at the end: it has nothing to commit.
+
+        Always on a connection of its own, never a ``scope()``'s: a snapshot that streams a
+        response body outlives the request's scope, which closes its connection at the end."""
+        with self._snapshots() as session:  # closing it rolls back its one transaction
+            yield session
 
     @contextmanager
     def scope(self) -> Iterator[None]:

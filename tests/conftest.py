@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -50,6 +50,30 @@ def postgres_server() -> Iterator[str]:
     yield url
     with admin.connect() as connection:
         connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def postgres_databases(postgres_server: str) -> Iterator[Callable[[str], str]]:
+    """Makes migrated PostgreSQL databases of their own (the URL of each) for session-scoped
+    stores that tests only read, which ``any_db``'s emptying of the shared one would wipe;
+    all are dropped at the end of the run."""
+    admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    names: list[str] = []
+
+    def make(purpose: str) -> str:
+        name = f"foldloop_test_{purpose}_{uuid.uuid4().hex[:8]}"
+        with admin.connect() as connection:
+            connection.execute(text(f'CREATE DATABASE "{name}"'))
+        names.append(name)
+        url = _postgres_url(name)
+        upgrade(url)
+        return url
+
+    yield make
+    with admin.connect() as connection:
+        for name in names:
+            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
 
 

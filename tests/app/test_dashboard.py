@@ -1,3 +1,7 @@
+"""The dashboard's plots and JSON, on SQLite and PostgreSQL: every feature that reads the store
+is tested on both databases (issue 29)."""
+
+import pytest
 from factories import make_samples
 
 from app.dashboard import PLOTS
@@ -5,6 +9,15 @@ from store.accounts import create_token
 from store.enums import EpisodeStatus
 from store.leasing import lease_next_sample, submit_annotation
 from store.rounds import finish_episode
+
+
+
+@pytest.fixture
+def db(any_db):
+    """This module's app, accounts and samples on both databases (tests/app/conftest.py builds
+    them on ``db``)."""
+    return any_db
+
 
 # each plot and what it says while the database holds nothing for it
 EMPTY = {"rounds": b"no finished episodes yet", "checkpoints": b"no finished episodes yet",

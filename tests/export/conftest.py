@@ -1,6 +1,11 @@
 """A small but complete store to export: two rounds of two categories, annotated samples
 (one with an edit, one a gold sample), and one sample whose arrays do not fit any Foxglove
-topic exactly (so they travel as attachments)."""
+topic exactly (so they travel as attachments).
+
+Every test that exports or imports runs on SQLite and on PostgreSQL (``export_backend``): the
+store to export and the empty store to import into are of the same kind. The exports used to
+be tested on SQLite only, and broke on PostgreSQL unseen (issue 29: its autocommit reads
+refused the export's server-side cursor)."""
 
 from __future__ import annotations
 
@@ -80,12 +85,23 @@ def _odd_sample(db: Database, blobs: LocalBlobStore, episode_id: int, step: int)
     return log_sample(db, blobs, episode_id, step, arrays, fields).id
 
 
+@pytest.fixture(scope="session", params=["sqlite", "postgresql"])
+def export_backend(request: pytest.FixtureRequest) -> str:
+    """The database kind of the stores an export test reads and writes."""
+    return request.param
+
+
 @pytest.fixture(scope="session")
-def exportable(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Exportable]:
-    """Built once per run (accounts hash passwords slowly); tests only read it."""
+def exportable(export_backend: str, tmp_path_factory: pytest.TempPathFactory,
+               request: pytest.FixtureRequest) -> Iterator[Exportable]:
+    """Built once per run and database kind (accounts hash passwords slowly); tests only read
+    it. On PostgreSQL in a database of its own, which no other test empties."""
     root = tmp_path_factory.mktemp("exportable")
-    url = f"sqlite:///{root / 'source.db'}"
-    upgrade(url)
+    if export_backend == "sqlite":
+        url = f"sqlite:///{root / 'source.db'}"
+        upgrade(url)
+    else:
+        url = request.getfixturevalue("postgres_databases")("exportable")
     db, blobs = Database(url), LocalBlobStore(root / "blobs")
     accounts = make_accounts(db, annotators=2)
     long_sleeve = make_samples(db, blobs, 3, points=POINTS, seed=1)
@@ -116,10 +132,11 @@ def exportable(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Exportable]
 
 
 @pytest.fixture
-def empty_store(tmp_path: Path) -> Iterator[tuple[Database, LocalBlobStore]]:
-    """A second, empty, migrated store to import into."""
-    url = f"sqlite:///{tmp_path / 'target.db'}"
-    upgrade(url)
-    database = Database(url)
+def empty_store(export_backend: str, tmp_path: Path,
+                request: pytest.FixtureRequest) -> Iterator[tuple[Database, LocalBlobStore]]:
+    """A second, empty, migrated store to import into, of the exported store's kind."""
+    from conftest import make_database  # tests/conftest.py
+
+    database = make_database(export_backend, tmp_path, request)
     yield database, LocalBlobStore(tmp_path / "target-blobs")
     database.dispose()

@@ -176,10 +176,10 @@ def test_each_json_channel_schema_is_its_records_and_every_message_matches_it(go
     assert seen == set(JSON_RECORDS)
 
 
-def test_the_writer_refuses_a_stored_prediction_that_is_not_the_policys(db, blobs, tmp_path):
-    (sample,) = make_samples(db, blobs, 1, points=200)
-    with db.transaction() as session:
+def test_the_writer_refuses_a_stored_prediction_that_is_not_the_policys(any_db, blobs, tmp_path):
+    (sample,) = make_samples(any_db, blobs, 1, points=200)
+    with any_db.transaction() as session:
         session.execute(update(Sample).where(Sample.id == sample.id).values(prediction={"candidates_xyz": []}))
     with pytest.raises(InvalidInput, match=f"sample {sample.id}'s prediction is not a policy Prediction: "
                                            "not a Prediction dict: missing"), (tmp_path / "x.mcap").open("wb") as out:
-        write_export(db, blobs, out, ExportFilters())
+        write_export(any_db, blobs, out, ExportFilters())

@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import pytest
 from factories import make_accounts
 from sqlalchemy import event, func, select, update
 
@@ -131,4 +132,70 @@ def test_postgresql_reads_open_no_transaction_and_writes_do(request, tmp_path):
                 assert server_side(session) == ("INTRANS", "read committed")
             with pg.session() as session:
                 assert server_side(session)[0] == "IDLE"
+    pg.dispose()
+
+
+# --- snapshot(): one transaction for a reader that streams (issue 29) -------------------------
+
+
+def _add_user(db: Database, name: str) -> None:
+    from store.accounts import create_user
+
+    create_user(db, name, "a-password-of-sorts", "annotator")
+
+
+def test_a_snapshot_streams_with_a_server_side_cursor_and_sees_one_state(any_db):
+    """``yield_per`` (a server-side cursor on PostgreSQL, which refused it in the autocommit of
+    ``session()``: DECLARE CURSOR can only be used in transaction blocks) works in a snapshot,
+    and rows committed while it streams are not in it, streamed or counted."""
+    make_accounts(any_db, annotators=3)
+    before = _users(any_db)
+    streamed: list[str] = []
+    with any_db.snapshot() as session:
+        rows = session.scalars(select(User.username).order_by(User.id).execution_options(yield_per=1))
+        streamed.append(next(rows))
+        writer = threading.Thread(target=_add_user, args=(any_db, "late"))  # another connection commits now
+        writer.start()
+        writer.join()
+        streamed.extend(rows)
+        counted = session.scalar(select(func.count(User.id)))
+    assert len(streamed) == before == counted and "late" not in streamed
+    assert _users(any_db) == before + 1  # committed, and seen by the next reader
+
+
+def test_a_snapshot_outlives_the_scope_it_was_opened_in(any_db):
+    """A streamed response body starts its snapshot inside the request's scope and reads on
+    after the scope has closed its connection: the snapshot has a connection of its own."""
+    make_accounts(any_db, annotators=3)
+
+    def names() -> Iterator[str]:
+        with any_db.snapshot() as session:
+            yield from session.scalars(select(User.username).order_by(User.id).execution_options(yield_per=1))
+
+    with recorded(any_db) as seen, any_db.scope():
+        _users(any_db)
+        stream = names()
+        first = next(stream)
+        with any_db.transaction() as session:  # the scope's connection is still the request's to write on
+            session.execute(update(User).values(session_version=3))
+    assert seen.count("checkout") == 2
+    assert [first, *stream] == ["admin", "operator", "annotator0", "annotator1", "annotator2"]
+    assert _version(any_db) == 3
+
+
+def test_a_postgresql_snapshot_is_repeatable_read_and_read_only_and_leaves_the_pool_as_it_was(request, tmp_path):
+    from conftest import make_database  # tests/conftest.py
+    from sqlalchemy.exc import InternalError
+
+    pg = make_database("postgresql", tmp_path, request)
+    make_accounts(pg, annotators=1)
+    settings = (func.current_setting("transaction_isolation"), func.current_setting("transaction_read_only"))
+    with pg.snapshot() as session:
+        assert tuple(session.execute(select(*settings)).one()) == ("repeatable read", "on")
+        with pytest.raises(InternalError, match="read-only transaction"):
+            session.execute(update(User).values(session_version=9))
+    with pg.transaction() as session:  # the pooled connection the snapshot used writes again
+        assert tuple(session.execute(select(*settings)).one()) == ("read committed", "off")
+        session.execute(update(User).values(session_version=4))
+    assert _version(pg) == 4
     pg.dispose()
