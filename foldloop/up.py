@@ -237,7 +237,8 @@ def children(config: UpConfig, annotator_token: str | None = None) -> list[Child
 
 
 # the first-run checkpoint of ``--prepare``: tiny UFONet on a few expert episodes, a few minutes
-FIRST_PRETRAIN = ("--config", "tiny", "--episodes", "6", "--steps", "200", "--minutes", "2", "--eval-episodes", "0")
+FIRST_PRETRAIN = ("--config", "tiny", "--episodes", "6", "--steps", "200", "--minutes", "2", "--eval-episodes", "0",
+                  "--fling-states", "8", "--fling-pairs", "4")
 FIRST_ROUND_EPISODES = 100  # about 40 minutes of samples for one worker: time to annotate
 
 

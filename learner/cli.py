@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from learner.fling_stage import FlingStageConfig
 from learner.scorer import ScorerConfig
 from store.enums import GarmentCategory
 
@@ -75,11 +76,19 @@ def _devices(value: str) -> int | str:
               help="Simulated cloth grid step in metres for collection and evaluation.")
 @click.option("--devices", default="1", show_default=True, help="'auto' or how many devices to train on.")
 @click.option("--term", "terms", multiple=True, metavar="SOURCE.TERM=WEIGHT", help=TERM_HELP)
+@click.option("--fling-states", type=click.IntRange(0), default=FlingStageConfig.states, show_default=True,
+              help="Stage 1b: logged states flung from several pairs each in the simulator, to teach the pair "
+                   "scorer a ranking (0: skip).")
+@click.option("--fling-pairs", type=click.IntRange(2, 28), default=FlingStageConfig.pairs, show_default=True,
+              help="Pairs flung from each of those states.")
+@click.option("--fling-oracle", type=click.Choice(["quick", "rollout"]), default=FlingStageConfig.oracle,
+              show_default=True, help="quick: the solver at half its substeps (72 %% of the cost); rollout: the "
+                                      "worker's own.")
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
               show_default=True, help="Where the resumable training state lives.")
 def pretrain(category: str, config_name: str, episodes: int, workers: int, steps: int, minutes: float,
              batch_size: int, lr: float, eval_episodes: int, baselines: bool, sim_spacing: float, devices: str,
-             terms: tuple[str, ...], state_dir: Path) -> None:
+             terms: tuple[str, ...], fling_states: int, fling_pairs: int, fling_oracle: str, state_dir: Path) -> None:
     """Stage 1: collect expert episodes, train on them, evaluate on the test garments and
     publish version 1. Run it again after an interruption: it goes on where it stopped."""
     from learner.pretrain import STAGE1_TRAIN, PretrainConfig, expert_baseline
@@ -97,6 +106,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
         train=dataclasses.replace(STAGE1_TRAIN, max_steps=steps, max_seconds=minutes * 60, batch_size=batch_size,
                                   lr=lr, devices=_devices(devices), demo_terms=demo_terms,
                                   feedback_terms=feedback_terms),
+        fling=FlingStageConfig(states=fling_states, pairs=fling_pairs, oracle=fling_oracle, workers=workers),  # type: ignore[arg-type]
         sim_eval=sim, sim_spacing=sim_spacing, state_dir=state_dir.resolve())
     db, blobs = open_database(), open_blob_store()
     signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the episode in flight is given back
@@ -107,6 +117,11 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
     click.echo(f"published v{result.version}: {result.train.steps} steps in {result.train.seconds:.0f} s; "
                f"held-out demonstration loss {result.scores['demo_loss']:.4g} "
                f"(untrained {result.untrained_scores['demo_loss']:.4g})")
+    if result.fling is not None:
+        fling = result.fling
+        click.echo(f"fling stage: {fling['flings']} flings from {fling['states']} states; held-out pair ranking "
+                   f"accuracy {fling['ranking_accuracy_before']:.3f} -> {fling['ranking_accuracy_after']:.3f} "
+                   f"({fling['held_out_comparisons']} comparisons of {fling['held_out_states']} states)")
     if result.sim is not None:
         click.echo("held-out garments: " + _sim_line(result.sim))
         if baselines:

@@ -232,8 +232,9 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
                                  config.scorer, seed=settings.seed)
     seconds["scorer"] = time.monotonic() - mark
     mark = time.monotonic()
-    scores = validation_scores(model, *datasets["validation"])
-    parent_scores = validation_scores(load_checkpoint(parent).model, *datasets["validation"])
+    scores = validation_scores(model, *datasets["validation"], demo_terms=settings.demo_terms)
+    parent_scores = validation_scores(load_checkpoint(parent).model, *datasets["validation"],
+                                      demo_terms=settings.demo_terms)
     reasons = gate(scores, parent_scores, config.tolerance)
     seconds["validation"] = time.monotonic() - mark
     mark = time.monotonic()

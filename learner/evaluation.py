@@ -29,12 +29,15 @@ _SECOND = COMPARISON_CODES[ComparisonLabel.second_better]
 
 
 @torch.no_grad()
-def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 8) -> dict[str, float]:
-    """Mean supervised loss per term (``demo_loss`` is the weighted total) over ``dataset``."""
+def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 8,
+                terms: dict[str, float] | None = None) -> dict[str, float]:
+    """Mean supervised loss per term (``demo_loss`` is the weighted total) over ``dataset``,
+    with the training's own term weights (``terms``): stage 2 does not train the scorer on
+    demonstrations, so its validation does not count their reward terms either."""
     model.eval()
     sums: dict[str, float] = defaultdict(float)
     for batch in make_loader(dataset, batch_size):
-        losses = source_losses(model, batch, feedback=False)
+        losses = source_losses(model, batch, terms, feedback=False)
         for name, value in losses.items():
             sums["demo_loss" if name == "total" else f"demo_{name}"] += float(value) * len(batch[keys.XYZ])
     return {name: value / max(len(dataset), 1) for name, value in sums.items()}
@@ -74,12 +77,12 @@ def predicted_actions(out: dict[str, torch.Tensor], threshold: float) -> torch.T
     return torch.where(smoothed, fold, unfold).to(out[keys.UNFOLD_LOGITS].device)
 
 
-def validation_scores(model: UFONet, demo: DemonstrationDataset | None,
-                      feedback: FeedbackDataset | None) -> dict[str, float]:
+def validation_scores(model: UFONet, demo: DemonstrationDataset | None, feedback: FeedbackDataset | None,
+                      demo_terms: dict[str, float] | None = None) -> dict[str, float]:
     """Every score the gate compares, on whichever held-out data exists."""
     scores: dict[str, float] = {}
     if demo is not None and len(demo):
-        scores.update(demo_scores(model, demo))
+        scores.update(demo_scores(model, demo, terms=demo_terms))
     if feedback is not None and len(feedback):
         scores.update(feedback_scores(model, feedback))
     return scores

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from learner.datasets import DemonstrationDataset, SplitRule, demo_records
 from learner.evaluation import demo_scores
+from learner.fling_stage import FlingStageConfig, fling_stage
 from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider, sim_garments
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes
@@ -55,6 +56,7 @@ class PretrainConfig:
         workers: in-process workers running them (threads; the simulator and torch release the GIL).
         train: the training loop's settings.
         split: which demonstrations are held out for the validation loss.
+        fling: stage 1b, the scorer trained on flings of the logged states (``learner.fling_stage``).
         sim_eval: the evaluation on the held-out garments after training (None: skip it).
         sim_spacing: the collection's cloth grid step (m); None keeps each garment's own (~2 cm).
         max_steps: executed actions per collected episode.
@@ -68,6 +70,7 @@ class PretrainConfig:
     workers: int = 1
     train: TrainConfig = STAGE1_TRAIN
     split: SplitRule = field(default_factory=SplitRule)
+    fling: FlingStageConfig = field(default_factory=FlingStageConfig)
     sim_eval: SimEvalConfig | None = field(default_factory=SimEvalConfig)
     sim_spacing: float | None = 0.04
     max_steps: int = 10
@@ -157,6 +160,7 @@ class PretrainResult:
     train: TrainResult
     scores: dict[str, float]
     untrained_scores: dict[str, float]
+    fling: dict[str, Any] | None
     sim: dict[str, Any] | None
 
 
@@ -190,6 +194,8 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
     state_path = config.state_dir / f"pretrain-{config.category.value}.state"
     result = train(make_fabric(config.train), model, train_set, None, config.train, state_path=state_path, state_key=key)
     model = model.to("cpu").eval()
+    rollouts_path = config.state_dir / f"fling-{config.category.value}.jsonl"
+    fling = fling_stage(db, blobs, model, config.category, config.split, config.fling, rollouts_path)
     scores, untrained = demo_scores(model, validation), demo_scores(_initial_model(config), validation)
     sim = None
     if config.sim_eval is not None:
@@ -201,7 +207,7 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
                "steps": result.steps,
                "seconds": round(result.seconds, 2), "resumed_from": result.resumed_from, "losses": result.losses,
                "samples_per_second": result.samples_per_second, "train_config": config.train.to_dict(),
-               "split": config.split.to_dict()}
+               "split": config.split.to_dict(), "fling_stage": fling}
     metrics: dict[str, Any] = {"scores": scores, "untrained_scores": untrained}
     if sim is not None:
         metrics["sim"] = sim
@@ -210,10 +216,11 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
                                training_summary=summary, validation_metrics=metrics)
     publish_checkpoint(db, candidate.version, actor=ACTOR)
     state_path.unlink(missing_ok=True)
+    rollouts_path.unlink(missing_ok=True)
     log.info("stage 1 published v%d after %d steps in %.0f s: held-out demo loss %.4g (untrained %.4g)",
              candidate.version, result.steps, result.seconds, scores["demo_loss"],
              untrained["demo_loss"])
-    return PretrainResult(candidate.version, result, scores, untrained, sim)
+    return PretrainResult(candidate.version, result, scores, untrained, fling, sim)
 
 
 def expert_baseline(db: Database, category: GarmentCategory, config: SimEvalConfig) -> dict[str, Any]:

@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 
 from learner.datasets import FeedbackDataset, make_loader
-from learner.losses import COMPARISON_CODES, preference_loss
+from learner.losses import COMPARISON_CODES, DEFAULT_WEIGHTS, preference_loss, reward_regression_loss
 from policy import keys
-from policy.ufonet import UFONet
+from policy.ufonet import PairScorer, UFONet
 from store.enums import ComparisonLabel
 
 _CANT_TELL = COMPARISON_CODES[ComparisonLabel.cant_tell]
@@ -63,6 +63,47 @@ class Comparisons:
     def __len__(self) -> int:
         return len(self.labels)
 
+    def loss(self, scorer: PairScorer, pick: torch.Tensor) -> torch.Tensor:
+        """The preference loss of the comparisons ``pick``."""
+        r1 = scorer.score(self.first[pick])[keys.R_CA]
+        r2 = scorer.score(self.second[pick])[keys.R_CA]
+        return preference_loss(r1, r2, self.labels[pick, None])
+
+
+@dataclass(frozen=True)
+class Outcomes:
+    """Fling pairs with the R_C / R_A their rollouts gave (``learner.fling_stage``): each pair's
+    inputs (M, 1, 2, F + 6), its rewards (M,) each, and the state it was flung from (M,)."""
+
+    inputs: torch.Tensor
+    r_c: torch.Tensor
+    r_a: torch.Tensor
+    state: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.r_c)
+
+    @property
+    def weights(self) -> torch.Tensor:
+        return torch.ones(len(self))
+
+    def loss(self, scorer: PairScorer, pick: torch.Tensor) -> torch.Tensor:
+        """The stage-1 reward regression (``DEFAULT_WEIGHTS``' reward_c and reward_a) of ``pick``."""
+        scores = scorer.score(self.inputs[pick])
+        return (DEFAULT_WEIGHTS["reward_c"] * reward_regression_loss(scores[keys.R_C][:, 0], self.r_c[pick])
+                + DEFAULT_WEIGHTS["reward_a"] * reward_regression_loss(scores[keys.R_A][:, 0], self.r_a[pick]))
+
+
+class ScorerData(Protocol):
+    """What the scorer pass trains on: a length, per-item sampling weights and a loss of items."""
+
+    @property
+    def weights(self) -> torch.Tensor: ...
+
+    def __len__(self) -> int: ...
+
+    def loss(self, scorer: PairScorer, pick: torch.Tensor) -> torch.Tensor: ...
+
 
 @torch.no_grad()
 def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, batch_size: int = 8) -> Comparisons:
@@ -74,10 +115,7 @@ def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, batch
     start = 0
     for batch in make_loader(dataset, batch_size):
         xyz = batch[keys.XYZ]
-        out = model({keys.XYZ: xyz})
-        scorer = model.pair_scorer
-        inputs = [scorer.inputs(out[keys.DENSE], out[keys.NOCS], xyz, batch[name])
-                  for name in (keys.PREF_PAIRS1, keys.PREF_PAIRS2)]  # (B, P, 2, F + 6) each
+        inputs = pair_inputs(model, xyz, batch[keys.PREF_PAIRS1], batch[keys.PREF_PAIRS2])
         keep = batch[keys.PREF_LABELS] != _CANT_TELL  # (B, P)
         first.append(inputs[0][keep])
         second.append(inputs[1][keep])
@@ -91,27 +129,34 @@ def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, batch
                        torch.cat(weights).float())
 
 
-def train_scorer(model: UFONet, data: Comparisons, config: ScorerConfig, seed: int = 0) -> dict[str, float]:
-    """``config.steps`` AdamW steps of the pair scorer alone on the preference loss; the mean
-    loss of the first and of the last tenth of the steps (``scorer/first``, ``scorer/last``)."""
+@torch.no_grad()
+def pair_inputs(model: UFONet, xyz: torch.Tensor, *pairs: torch.Tensor) -> list[torch.Tensor]:
+    """``PairScorer.inputs`` of each of ``pairs`` (B, P, 2, 3) on the clouds ``xyz`` (B, N, 3),
+    from one pass of the network in eval mode: (B, P, 2, F + 6) each."""
+    model.eval()
+    out = model({keys.XYZ: xyz})
+    return [model.pair_scorer.inputs(out[keys.DENSE], out[keys.NOCS], xyz, p) for p in pairs]
+
+
+def train_scorer(model: UFONet, data: ScorerData, config: ScorerConfig, seed: int = 0) -> dict[str, float]:
+    """``config.steps`` AdamW steps of the pair scorer alone on ``data``'s loss; the mean loss of
+    the first and of the last tenth of the steps (``scorer/first``, ``scorer/last``)."""
     if config.steps == 0 or len(data) == 0:
         return {}
     scorer = model.pair_scorer
     scorer.train()
     optimizer = torch.optim.AdamW(scorer.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(seed)
+    weights = data.weights
     tenth = max(config.steps // 10, 1)
     losses = []
     for _ in range(config.steps):
-        pick = torch.multinomial(data.weights, min(config.batch_size, len(data)), replacement=True,
-                                 generator=generator)
-        r1 = scorer.score(data.first[pick])[keys.R_CA]
-        r2 = scorer.score(data.second[pick])[keys.R_CA]
-        loss = preference_loss(r1, r2, data.labels[pick, None])
+        pick = torch.multinomial(weights, min(config.batch_size, len(data)), replacement=True, generator=generator)
+        loss = data.loss(scorer, pick)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         losses.append(float(loss.detach()))
     model.eval()
     return {"scorer/first": sum(losses[:tenth]) / tenth, "scorer/last": sum(losses[-tenth:]) / tenth,
-            "scorer/comparisons": float(len(data))}
+            "scorer/items": float(len(data))}

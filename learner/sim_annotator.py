@@ -150,34 +150,44 @@ class Unanswerable(FoldLoopError):
     """The sample cannot be rebuilt in this simulator; it is skipped, as a person skips."""
 
 
-def rebuild(truth: dict[str, Any]) -> SimSample:
-    """The simulator at the sample's step, from ``GET /api/sim/sample``'s reply: the garment
-    rebuilt from its template, seen by the camera that took the frame, the cloth restored."""
-    from robot_worker.rig import Frame
+def rig_at(template_params: dict[str, Any], sim_spacing: float | None, seed: int, camera: dict[str, Any],
+           state: np.ndarray, what: str) -> Any:
+    """A simulator rig with the garment of ``template_params`` (at the grid step the worker ran
+    it with, when it overrode the garment's), seen by the logged ``camera``, its cloth at
+    ``state``; ``Unanswerable`` naming ``what`` when the state does not fit the garment."""
     from robot_worker.sim.camera import Camera
     from robot_worker.sim.garment import GarmentTemplate
     from robot_worker.sim.rig import SimRig
 
-    arrays = {name: decode_npy(text) for name, text in truth["arrays"].items()}
-    fields = truth["camera"] or {}
-    intrinsics, extrinsics = np.asarray(fields["intrinsics"]), np.asarray(fields["extrinsics"])
+    intrinsics, extrinsics = np.asarray(camera["intrinsics"]), np.asarray(camera["extrinsics"])
     # a simulated camera is fixed by its image size, focal length and height above the table
-    camera = Camera(width=int(fields["width"]), height_px=int(fields["height"]), focal=float(intrinsics[0, 0]),
-                    height=float(extrinsics[2, 3]))
-    template = GarmentTemplate.from_params(truth["garment"]["template_params"])
-    if truth["episode"].get("sim_spacing") is not None:  # the worker ran it with --sim-spacing
-        template = dataclasses.replace(template, spacing=float(truth["episode"]["sim_spacing"]))
-    rig = SimRig(template, int(truth["episode"]["seed"]), camera=camera)
-    state = arrays["sim_state"]
+    lens = Camera(width=int(camera["width"]), height_px=int(camera["height"]), focal=float(intrinsics[0, 0]),
+                  height=float(extrinsics[2, 3]))
+    template = GarmentTemplate.from_params(template_params)
+    if sim_spacing is not None:
+        template = dataclasses.replace(template, spacing=float(sim_spacing))
+    rig = SimRig(template, seed, camera=lens)
     if state.shape != rig.positions.shape:
-        raise Unanswerable(f"sample {truth['sample_id']}: its cloth state has {len(state)} vertices but garment "
-                           f"{truth['garment']['name']}'s template builds {len(rig.positions)} at grid step "
-                           f"{template.spacing} m")
+        raise Unanswerable(f"{what}: its cloth state has {len(state)} vertices but the garment's template builds "
+                           f"{len(rig.positions)} at grid step {template.spacing} m")
     rig.cloth.set_state(state)
+    return rig
+
+
+def rebuild(truth: dict[str, Any]) -> SimSample:
+    """The simulator at the sample's step, from ``GET /api/sim/sample``'s reply: the garment
+    rebuilt from its template, seen by the camera that took the frame, the cloth restored."""
+    from robot_worker.rig import Frame
+
+    arrays = {name: decode_npy(text) for name, text in truth["arrays"].items()}
+    camera = truth["camera"] or {}
+    rig = rig_at(truth["garment"]["template_params"], truth["episode"].get("sim_spacing"),
+                 int(truth["episode"]["seed"]), camera, arrays["sim_state"],
+                 f"sample {truth['sample_id']} of garment {truth['garment']['name']}")
     frame = Frame(rgb=arrays["image"], depth=arrays["depth"], mask=arrays["mask"], points_xyz=arrays["xyz"],
                   points_rgb=arrays["rgb"], points_nocs=arrays["nocs"], points_vertex=arrays["vertex"],
-                  intrinsics=intrinsics, extrinsics=extrinsics)
-    return SimSample(int(truth["sample_id"]), rig, state, frame)
+                  intrinsics=np.asarray(camera["intrinsics"]), extrinsics=np.asarray(camera["extrinsics"]))
+    return SimSample(int(truth["sample_id"]), rig, arrays["sim_state"], frame)
 
 
 # ---- oracles -------------------------------------------------------------------------------
@@ -237,11 +247,18 @@ class RolloutOracle(RewardOracle):
         self.before = self.rig.metrics()
 
     def _reward(self, p1: np.ndarray, p2: np.ndarray) -> float | None:
+        outcome = self.rewards(p1, p2)
+        return None if outcome is None else (1 - self.beta) * outcome[0] + self.beta * outcome[1]
+
+    def rewards(self, p1: np.ndarray, p2: np.ndarray) -> tuple[float, float] | None:
+        """(R_C, R_A) of flinging by p1 and p2 from the sample's state; None when the rig refuses."""
+        from robot_worker.sim.metrics import rewards
+
         self.rig.cloth.set_state(self.sample.state)
         outcome = self.rig.fling(p1, p2)
-        reward = self.r_ca(self.before, self.rig.metrics()) if outcome.ok else None
+        result = rewards(self.before, self.rig.metrics()) if outcome.ok else None
         self.rig.cloth.set_state(self.sample.state)  # the rig stays at the sample's step
-        return reward
+        return result
 
 
 class QuickOracle(RolloutOracle):

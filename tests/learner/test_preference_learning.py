@@ -27,3 +27,6 @@ def test_the_production_update_learns_held_out_rankings(db, blobs, annotators, t
     assert after["comparisons"] >= 50
     assert after["preference_accuracy"] >= 0.65
     assert after["preference_accuracy"] >= before["preference_accuracy"] + 0.10
+    # the gate's demonstration loss is the one stage 2 trains: the demonstrations' reward terms
+    # (off in stage 2) are not counted, though the held-out demonstrations have flings
+    assert after["demo_variety_xyz"] > 0 and "demo_reward_c" not in after and "demo_reward_c" not in before

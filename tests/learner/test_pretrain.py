@@ -6,8 +6,10 @@ import pytest
 from sqlalchemy import select
 
 from learner.datasets import SplitRule
+from learner.fling_stage import FlingStageConfig
 from learner.pretrain import PretrainConfig, _pretrain_round, collect, pretrain
 from learner.sim_eval import SimEvalConfig, check_current, worse_by
+from learner.scorer import ScorerConfig
 from learner.train import TrainConfig
 from store.checkpoints import add_checkpoint, current_checkpoint, load_checkpoint_bytes, publish_checkpoint, record_metrics
 from store.enums import CheckpointStatus, RoundPolicy, RoundStatus
@@ -24,6 +26,7 @@ def test_stage1_on_a_handful_of_expert_episodes_beats_the_untrained_network(db, 
     register_sim_garments(db)
     config = PretrainConfig(CATEGORY, episodes=3, max_steps=4, sim_spacing=0.05, sim_eval=None,
                             split=SplitRule(holdout_every=3), state_dir=tmp_path,
+                            fling=FlingStageConfig(states=3, pairs=2, scorer=ScorerConfig(steps=5)),
                             train=TrainConfig(max_steps=15, batch_size=4, lr=1e-3, save_every=10, accelerator="cpu"))
     assert collect(db, blobs, config) == 3
     assert collect(db, blobs, config) == 0  # a restarted pretrain collects only what is missing
@@ -33,6 +36,11 @@ def test_stage1_on_a_handful_of_expert_episodes_beats_the_untrained_network(db, 
     summary = current_checkpoint(db, CATEGORY).training_summary
     assert summary["stage"] == 1 and summary["steps"] == 15 and summary["demonstrations"] > 0
     assert summary["held_out"]["demonstrations"] > 0
+    # stage 1b flung two pairs from each of three logged states in the simulator, and kept nothing after
+    fling = summary["fling_stage"]
+    assert fling["states"] == 3 and fling["flings"] == 6 and fling["held_out_states"] >= 1
+    assert 0 < fling["losses"]["scorer/items"] <= 6 - 2 * fling["held_out_states"]
+    assert not list(tmp_path.glob("fling-*"))
     with pytest.raises(Conflict, match="already has checkpoints"):
         pretrain(db, blobs, config)
 
