@@ -14,6 +14,7 @@ from pathlib import Path
 import click
 
 from learner.fling_stage import FlingStageConfig
+from learner.pretrain import STAGE1_TRAIN
 from learner.scorer import ScorerConfig
 from store.enums import GarmentCategory
 
@@ -64,7 +65,9 @@ def _devices(value: str) -> int | str:
               help="Expert episodes on the training garments (in all, over restarts).")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="In-process simulator workers collecting them.")
-@click.option("--steps", type=click.IntRange(1), default=300, show_default=True, help="Training steps at most.")
+@click.option("--steps", type=click.IntRange(1), default=STAGE1_TRAIN.max_steps, show_default=True,
+              help="Training steps at most; training stops sooner once the held-out demonstration loss has "
+                   "stopped falling (checked every 25 steps).")
 @click.option("--minutes", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
               help="Training minutes at most.")
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
@@ -91,7 +94,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
              terms: tuple[str, ...], fling_states: int, fling_pairs: int, fling_oracle: str, state_dir: Path) -> None:
     """Stage 1: collect expert episodes, train on them, evaluate on the test garments and
     publish version 1. Run it again after an interruption: it goes on where it stopped."""
-    from learner.pretrain import STAGE1_TRAIN, PretrainConfig, expert_baseline
+    from learner.pretrain import PretrainConfig, expert_baseline
     from learner.pretrain import pretrain as run_pretrain
     from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
     from policy.config import get_config
@@ -114,7 +117,8 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
     if result is None:
         click.echo("a stopped pretrain had stored version 1; it is published now")
         return
-    click.echo(f"published v{result.version}: {result.train.steps} steps in {result.train.seconds:.0f} s; "
+    kept = "" if result.train.best_step is None else f" (kept step {result.train.best_step}'s weights)"
+    click.echo(f"published v{result.version}: {result.train.steps} steps in {result.train.seconds:.0f} s{kept}; "
                f"held-out demonstration loss {result.scores['demo_loss']:.4g} "
                f"(untrained {result.untrained_scores['demo_loss']:.4g})")
     if result.fling is not None:

@@ -35,9 +35,11 @@ def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 
     with the training's own term weights (``terms``): stage 2 does not train the scorer on
     demonstrations, so its validation does not count their reward terms either."""
     model.eval()
+    device = next(model.parameters()).device  # mid-training (early stopping) it may be on a GPU
     sums: dict[str, float] = defaultdict(float)
     for batch in make_loader(dataset, batch_size):
-        losses = source_losses(model, batch, terms, feedback=False)
+        losses = source_losses(model, {name: value.to(device) for name, value in batch.items()}, terms,
+                               feedback=False)
         for name, value in losses.items():
             sums["demo_loss" if name == "total" else f"demo_{name}"] += float(value) * len(batch[keys.XYZ])
     return {name: value / max(len(dataset), 1) for name, value in sums.items()}

@@ -43,7 +43,9 @@ from store.rounds import RoundSpec, change_round, start_round
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-STAGE1_TRAIN = TrainConfig(max_steps=300, max_seconds=1800.0, lr=1e-3, demo_weight=1.0, feedback_weight=0.0)
+# until the held-out demonstration loss has not improved for 4 checks 25 steps apart, or 3,000 steps
+STAGE1_TRAIN = TrainConfig(max_steps=3000, max_seconds=1800.0, lr=1e-3, demo_weight=1.0, feedback_weight=0.0,
+                           eval_every=25, patience=4)
 FINISHED = (EpisodeStatus.succeeded, EpisodeStatus.failed)
 
 
@@ -192,7 +194,8 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
     key = {"stage": 1, "category": config.category.value, "config": config.config_name,
            "last_demonstration": demos["train"][-1].sample_id}
     state_path = config.state_dir / f"pretrain-{config.category.value}.state"
-    result = train(make_fabric(config.train), model, train_set, None, config.train, state_path=state_path, state_key=key)
+    result = train(make_fabric(config.train), model, train_set, None, config.train, state_path=state_path,
+                   state_key=key, validate=lambda m: demo_scores(m, validation)["demo_loss"])
     model = model.to("cpu").eval()
     rollouts_path = config.state_dir / f"fling-{config.category.value}.jsonl"
     fling = fling_stage(db, blobs, model, config.category, config.split, config.fling, rollouts_path)
@@ -204,7 +207,7 @@ def pretrain(db: Database, blobs: BlobStore, config: PretrainConfig) -> Pretrain
     summary = {"stage": 1, "annotation_watermark": 0, "demonstrations": len(demos["train"]),
                "held_out": {"demonstrations": len(demos["validation"])},
                "validation_on": "held-out episodes" if demos["validation"] else "training demonstrations",
-               "steps": result.steps,
+               "steps": result.steps, "best_step": result.best_step, "held_out_losses": result.validation,
                "seconds": round(result.seconds, 2), "resumed_from": result.resumed_from, "losses": result.losses,
                "samples_per_second": result.samples_per_second, "train_config": config.train.to_dict(),
                "split": config.split.to_dict(), "fling_stage": fling}

@@ -42,6 +42,9 @@ class TrainConfig:
         recency_half_life: feedback sampling weight halves every this many annotations back.
         num_workers: blob-reading processes per loader (0: in the training process).
         save_every: steps between resumable states and progress log lines (0: never).
+        eval_every, patience: with a ``validate`` callback, the held-out loss is taken every
+            ``eval_every`` steps (0: never) and training stops once ``patience`` of them in a row
+            have not bettered the best, which the model then gets back.
         accelerator, devices, precision: Fabric's; ``precision="auto"`` is 16-bit mixed on a GPU
             and 32-bit on a CPU.
         seed: weights of nothing here (they come from the parent), but sampling and shuffling.
@@ -59,6 +62,8 @@ class TrainConfig:
     recency_half_life: float = 200.0
     num_workers: int = 0
     save_every: int = 25
+    eval_every: int = 0
+    patience: int = 4
     accelerator: str = "auto"
     devices: int | str = 1
     precision: str = "auto"
@@ -68,6 +73,8 @@ class TrainConfig:
         problems = []
         if self.max_steps < 1 or not self.max_seconds > 0:
             problems.append(f"max_steps={self.max_steps} must be >= 1 and max_seconds={self.max_seconds} > 0")
+        if self.eval_every < 0 or self.patience < 1:
+            problems.append(f"eval_every={self.eval_every} must be >= 0 and patience={self.patience} >= 1")
         if self.batch_size < 1 or self.num_workers < 0 or self.save_every < 0:
             problems.append(f"batch_size={self.batch_size} must be >= 1, num_workers={self.num_workers} and "
                             f"save_every={self.save_every} >= 0")
@@ -96,6 +103,8 @@ class TrainResult:
     losses: dict[str, float]
     samples_per_second: float
     resumed_from: int
+    validation: list[tuple[int, float]] = field(default_factory=list)  # (step, held-out loss) when taken
+    best_step: int | None = None  # the step whose weights the model kept, when validated
 
 
 def make_fabric(config: TrainConfig) -> Fabric:
@@ -138,7 +147,8 @@ def _loaders(demo: DemonstrationDataset | None, feedback: FeedbackDataset | None
 
 def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feedback: FeedbackDataset | None,
           config: TrainConfig, *, state_path: Path | None = None, state_key: dict[str, Any] | None = None,
-          on_step: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
+          on_step: Callable[[int, dict[str, float]], None] | None = None,
+          validate: Callable[[UFONet], float] | None = None) -> TrainResult:
     """Train ``model`` in place on the hybrid objective for ``config.max_steps`` or
     ``config.max_seconds``.
 
@@ -146,7 +156,8 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
     ``save_every`` steps (written beside it, then renamed: a kill never leaves half a state), and
     a run whose state file carries the same ``state_key`` (e.g. parent version and data
     watermark) goes on from it instead of starting over. ``on_step(step, losses)`` is called
-    after every step on rank 0 (progress, tests)."""
+    after every step on rank 0 (progress, tests). ``validate(model)`` is the held-out loss
+    ``config.eval_every`` and ``config.patience`` stop on (rank 0 takes it; every rank stops)."""
     fabric.seed_everything(config.seed + fabric.global_rank)
     objective = HybridObjective(model, HybridWeights(demo=config.demo_weight, feedback=config.feedback_weight,
                                                      demo_terms=config.demo_terms,
@@ -165,6 +176,7 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
     data_seconds = 0.0
     run_start = time.monotonic()
     start = run_start - state["elapsed"]
+    stopper = _EarlyStop(config, validate) if validate is not None and config.eval_every else None
     objective.train()
     bar = tqdm(total=config.max_steps, initial=state["step"], desc="training", unit="step",
                disable=not fabric.is_global_zero or not os.isatty(2), leave=False)
@@ -186,6 +198,13 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
         bar.update(1)
         if on_step is not None and fabric.is_global_zero:
             on_step(state["step"], values)
+        if stopper is not None and state["step"] % config.eval_every == 0:
+            stop = fabric.broadcast(stopper.check(model, state["step"]) if fabric.is_global_zero else None)
+            objective.train()
+            if stop:
+                log.info("held-out loss has not improved for %d checks: stopping at step %d (best step %d)",
+                         config.patience, state["step"], stopper.best_step)
+                break
         if config.save_every and state["step"] % config.save_every == 0:
             state["elapsed"] = time.monotonic() - start
             if fabric.is_global_zero:
@@ -195,13 +214,41 @@ def train(fabric: Fabric, model: UFONet, demo: DemonstrationDataset | None, feed
                 _sync_buffers(fabric, model)
                 _save(fabric, state, state_path)
     bar.close()
+    if stopper is not None:
+        stopper.restore(fabric, model)
     _sync_buffers(fabric, model)
     seconds = time.monotonic() - start
     samples *= fabric.world_size
     run_seconds = time.monotonic() - run_start
     return TrainResult(steps=state["step"], seconds=seconds, data_seconds=data_seconds,
                        losses={name: value / max(counted, 1) for name, value in sums.items()},
-                       samples_per_second=samples / max(run_seconds, 1e-9), resumed_from=resumed)
+                       samples_per_second=samples / max(run_seconds, 1e-9), resumed_from=resumed,
+                       validation=stopper.history if stopper else [], best_step=stopper.best_step if stopper else None)
+
+
+class _EarlyStop:
+    """The best held-out loss so far, the weights that had it, and whether to stop."""
+
+    def __init__(self, config: TrainConfig, validate: Callable[[UFONet], float]) -> None:
+        self.validate, self.patience = validate, config.patience
+        self.best = math.inf
+        self.best_step: int | None = None
+        self.best_weights: dict[str, torch.Tensor] | None = None
+        self.history: list[tuple[int, float]] = []
+
+    def check(self, model: UFONet, step: int) -> bool:
+        loss = float(self.validate(model))
+        self.history.append((step, loss))
+        if loss < self.best:  # a NaN never is
+            self.best, self.best_step = loss, step
+            self.best_weights = {name: value.detach().clone() for name, value in model.state_dict().items()}
+        return sum(1 for s, _ in self.history if s > (self.best_step or 0)) >= self.patience
+
+    def restore(self, fabric: Fabric, model: UFONet) -> None:
+        """Give the model the best weights (rank 0's, on every rank)."""
+        weights = fabric.broadcast(self.best_weights if fabric.is_global_zero else None)
+        if weights is not None:
+            model.load_state_dict(weights)
 
 
 def _sync_buffers(fabric: Fabric, model: UFONet) -> None:
