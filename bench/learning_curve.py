@@ -6,7 +6,7 @@ Every arm starts from the same stage-1 checkpoint (``foldloop pretrain``, made a
 in a base store and copied) and collects the same number of episodes per step with the current
 checkpoint, all on the same cloth grid (``--sim-spacing``, stage 1's):
 
-- ``rollout`` / ``keypoints``: the simulated annotator (``foldloop annotate-sim``'s client, over
+- ``rollout`` / ``quick`` / ``keypoints``: the simulated annotator (``foldloop annotate-sim``'s client, over
   HTTP against a served ``foldloop web``, with people's noise and can't-tell rates) answers up to
   ``per_step`` of the new samples; the learner's own ``train_once`` fine-tunes on the hybrid loss
   and publishes (or its gate rejects) as in production;
@@ -15,8 +15,12 @@ checkpoint, all on the same cloth grid (``--sim-spacing``, stage 1's):
 
 After each step the current checkpoint is evaluated on the held-out (test) garments with fixed
 seeds (``learner.sim_eval``): coverage after unfolding, IoU and success (both folds within 10
-steps), each with a bootstrap 95 % interval over the evaluation episodes. It prints the table and
-writes ``curve.png`` and ``curve.json`` under ``--out``.
+steps), each with a bootstrap 95 % interval over the evaluation episodes. Every arm and every
+point runs the same episodes (garment ``i % n`` with seed ``seed + i``), so arms are compared
+**paired**: the per-episode differences of a feedback arm and the ablation at the same step,
+with a bootstrap 95 % interval of their mean (unpaired intervals of 20 episodes were +-0.1 wide,
+too wide to see the effects that matter). It prints both tables and writes ``curve.png`` (the
+scores, and below them the paired differences) and ``curve.json`` under ``--out``.
 
 Arms can run side by side, one process each (``--arms keypoints`` ...), and ``--report`` prints
 and plots what they recorded.
@@ -48,7 +52,9 @@ from tqdm import tqdm
 
 log = logging.getLogger("bench.learning_curve")
 
-ARMS = ("rollout", "keypoints", "ablation", "expert")
+ARMS = ("rollout", "quick", "keypoints", "ablation", "expert")
+FEEDBACK_ARMS = ("rollout", "quick", "keypoints")
+BASELINE_ARM = "ablation"  # what a feedback arm is compared with, episode by episode
 METRICS = ("coverage", "iou", "success")
 
 
@@ -59,7 +65,7 @@ class CurveConfig:
     budget: int = 300  # feedback samples per feedback arm, in all
     per_step: int = 50  # feedback samples between two checkpoints
     episodes_per_step: int = 10  # episodes collected per step, the same in every arm
-    eval_episodes: int = 20
+    eval_episodes: int = 40
     noise: float = 0.1  # people's label noise and can't-tell rates for the simulated annotator
     cant_tell: float = 0.1
     pretrain_episodes: int = 20
@@ -252,8 +258,27 @@ def point(scores: dict[str, Any], feedback: int, version: int | None, seconds: f
     rng = np.random.default_rng(seed)
     per = scores["per_episode"]
     values = {"coverage": per["coverage"], "iou": per["iou"], "success": [float(s) for s in per["success"]]}
-    return {"feedback": feedback, "version": version, "seconds": round(seconds, 1),
+    return {"feedback": feedback, "version": version, "seconds": round(seconds, 1), "per_episode": values,
             **{name: bootstrap(values[name], rng) for name in METRICS}}
+
+
+def paired(arm: list[dict[str, Any]], baseline: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]:
+    """Per step both arms reached: the mean per-episode difference arm - baseline of each metric
+    with its bootstrap 95 % interval (the same evaluation episodes, so the pairs match)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for mine, theirs in zip(arm, baseline):
+        if "per_episode" not in mine or "per_episode" not in theirs:
+            continue  # a point recorded before per-episode values were kept
+        row: dict[str, Any] = {"feedback": mine["feedback"], "episodes": len(mine["per_episode"]["success"])}
+        for name in METRICS:
+            a, b = np.asarray(mine["per_episode"][name], float), np.asarray(theirs["per_episode"][name], float)
+            if a.shape != b.shape:
+                raise ValueError(f"step at {mine['feedback']} feedback: {len(a)} and {len(b)} evaluation episodes "
+                                 "cannot be paired; run the arms with the same --eval-episodes")
+            row[name] = bootstrap(list(a - b), rng)
+        rows.append(row)
+    return rows
 
 
 def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
@@ -284,7 +309,7 @@ def run_arm(config: CurveConfig, arm: str) -> list[dict[str, Any]]:
         else:
             collect(db, blobs, config, step)
             until = min(points[-1]["feedback"] + config.per_step, config.budget)
-            if arm in ("rollout", "keypoints"):
+            if arm in FEEDBACK_ARMS:
                 feedback = annotate(root, db, config, arm, until)
             else:
                 feedback = until  # the budget the feedback arms spent by this step
@@ -310,39 +335,76 @@ def table(curves: dict[str, list[dict[str, Any]]]) -> str:
                 p["version"], "published" if p["published"] else "rejected", p["current"])
             cells = " ".join(f"{p[name][0]:.3f} [{p[name][1]:.3f},{p[name][2]:.3f}]" for name in METRICS)
             lines.append(f"{arm:<10} {p['feedback']:>8} {version:>7} {gate:>9} {serving:>7} {cells} {p['seconds']:>8.0f}")
+    differences = paired_differences(curves)
+    if differences:
+        lines.append(f"\npaired, per evaluation episode: arm - {BASELINE_ARM} (mean [95 % bootstrap interval])")
+        lines.append(f"{'arm':<10} {'feedback':>8} {'episodes':>8} " + " ".join(f"{name:>24}" for name in METRICS))
+        for arm, rows in differences.items():
+            for row in rows:
+                cells = " ".join(f"{row[name][0]:+.3f} [{row[name][1]:+.3f},{row[name][2]:+.3f}]" for name in METRICS)
+                lines.append(f"{arm:<10} {row['feedback']:>8} {row['episodes']:>8} {cells}")
     return "\n".join(lines)
 
 
+def paired_differences(curves: dict[str, list[dict[str, Any]]]) -> dict[str, list[dict[str, Any]]]:
+    """Each feedback arm's paired differences from the baseline arm, when both were run."""
+    if BASELINE_ARM not in curves:
+        return {}
+    return {arm: paired(curves[arm], curves[BASELINE_ARM]) for arm in curves if arm in FEEDBACK_ARMS}
+
+
 def plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    """The scores per arm (top row) and, when the ablation ran, each feedback arm's paired
+    difference from it (bottom row, 0 dashed): what the feedback changed, episode by episode."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 4), constrained_layout=True)
+    differences = paired_differences(curves)
+    rows = 2 if any(differences.values()) else 1
+    figure, axes = plt.subplots(rows, len(METRICS), figsize=(5 * len(METRICS), 4 * rows), constrained_layout=True,
+                                squeeze=False)
     learning = [arm for arm in curves if arm != "expert"]
     widest = max((p["feedback"] for arm in learning for p in curves[arm]), default=0) or 1
-    for axis, name in zip(axes, METRICS):
+    colours = {arm: f"C{i}" for i, arm in enumerate(learning)}
+    for axis, name in zip(axes[0], METRICS):
         for arm, points in curves.items():
             if arm == "expert":
                 mean, low, high = points[0][name]
                 axis.axhspan(low, high, color="grey", alpha=0.2)
                 axis.axhline(mean, color="grey", linestyle="--", label="expert")
                 continue
-            dodge = (learning.index(arm) - (len(learning) - 1) / 2) * 0.012 * widest  # arms at one x stay apart
-            x = [p["feedback"] + dodge for p in points]
+            x = [p["feedback"] + _dodge(arm, learning, widest) for p in points]
             mean = np.array([p[name][0] for p in points])
             error = np.array([[p[name][0] - p[name][1], p[name][2] - p[name][0]] for p in points]).T
-            line = axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm)
+            axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=arm, color=colours[arm])
             rejected = [k for k, p in enumerate(points) if not p["published"]]
             axis.plot([x[k] for k in rejected], mean[rejected], "o", markerfacecolor="white",
-                      markeredgecolor=line.lines[0].get_color(), zorder=3)
+                      markeredgecolor=colours[arm], zorder=3)
         axis.set_xlabel("feedback samples (hollow: the gate rejected that candidate)")
         axis.set_title({"coverage": "coverage after unfolding", "iou": "IoU after unfolding",
                         "success": "success (both folds, <= 10 steps)"}[name])
         axis.set_ylim(0, 1)
-    axes[0].legend()
+    axes[0][0].legend()
+    if rows == 2:
+        for axis, name in zip(axes[1], METRICS):
+            axis.axhline(0.0, color="grey", linestyle="--")
+            for arm, diffs in differences.items():
+                x = [row["feedback"] + _dodge(arm, learning, widest) for row in diffs]
+                mean = np.array([row[name][0] for row in diffs])
+                error = np.array([[row[name][0] - row[name][1], row[name][2] - row[name][0]] for row in diffs]).T
+                axis.errorbar(x, mean, yerr=error, marker="o", capsize=3, label=f"{arm} - {BASELINE_ARM}",
+                              color=colours[arm])
+            axis.set_xlabel("feedback samples")
+            axis.set_title(f"{name} minus the {BASELINE_ARM}, paired (95 %)")
+        axes[1][0].legend()
     figure.savefig(path, dpi=120)
+
+
+def _dodge(arm: str, learning: list[str], widest: int) -> float:
+    """A small x offset per arm, so arms at one x stay apart."""
+    return (learning.index(arm) - (len(learning) - 1) / 2) * 0.012 * widest
 
 
 def main() -> None:
