@@ -4,7 +4,8 @@ checkpoint is published.
 Scores (all on validation data no checkpoint trains on, see ``learner.datasets.SplitRule``):
 ``preference_accuracy`` (comparisons with a strict answer whose order R_CA gets right),
 ``action_accuracy`` (annotated action types the network's stage head picks), and the mean
-``demo_loss`` (the stage-1 supervised loss on held-out demonstrations).
+``demo_loss`` (the stage-1 supervised loss on held-out demonstrations). ``point_error`` (how far
+the network's points are from the annotators' folds and drags) is reported, not gated.
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ from typing import Any
 
 import torch
 
-from learner.datasets import DemonstrationDataset, FeedbackDataset, make_loader
+from learner.datasets import HAS_POINTS, DemonstrationDataset, FeedbackDataset, make_loader
 from learner.hybrid import source_losses
-from learner.losses import ACTION_CODES, COMPARISON_CODES
+from learner.losses import ACTION_CODES, COMPARISON_CODES, own_action_points
 from policy import keys
 from policy.ufonet import FOLDING_ACTIONS, UNFOLDING_ACTIONS, UFONet
 from store.enums import ComparisonLabel
@@ -47,9 +48,12 @@ def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 
 
 @torch.no_grad()
 def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8) -> dict[str, float]:
-    """Preference and action-type accuracy on held-out annotations, with how many each counted."""
+    """Preference and action-type accuracy on held-out annotations, with how many each counted,
+    and ``point_error``: the mean distance (m) from the annotator's pick and place points to the
+    network's for the annotated action (fold1, fold2, drag, pick-and-place answers)."""
     model.eval()
     right_pairs = pairs = right_actions = 0
+    distance, pointed = 0.0, 0
     threshold = model.config.smoothed_threshold
     for batch in make_loader(dataset, batch_size):
         out = model({keys.XYZ: batch[keys.XYZ]},
@@ -60,7 +64,13 @@ def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8
         right_pairs += int((strict & (first_wins == (labels == _FIRST))).sum())
         pairs += int(strict.sum())
         right_actions += int((predicted_actions(out, threshold) == batch[keys.ACTION]).sum())
-    scores = {"comparisons": float(pairs), "annotations": float(len(dataset))}
+        points, has_points = own_action_points(out[keys.ACTION_POINTS], batch[keys.ACTION])
+        known = has_points & (batch[HAS_POINTS] > 0.5)
+        distance += float((points[known] - batch[keys.POINTS_TARGET][known]).norm(dim=-1).mean(dim=(1, 2)).sum())
+        pointed += int(known.sum())
+    scores = {"comparisons": float(pairs), "annotations": float(len(dataset)), "pointed": float(pointed)}
+    if pointed:
+        scores["point_error"] = distance / pointed
     if pairs:
         scores["preference_accuracy"] = right_pairs / pairs
     if len(dataset):

@@ -190,9 +190,15 @@ def action_points_loss(points: torch.Tensor, target: torch.Tensor, action: torch
     """Point regression of each sample's own action: ``points`` (B, len(POINT_ACTIONS), 2, 2, 3)
     from UFONet, ``target`` (B, 2, 2, 3) pick/place x left/right, ``action`` (B,) ACTION_CODES.
     Samples whose action has no points (fling, done) are left out."""
+    mine, has_points = own_action_points(points, action)
+    return point_regression_loss(mine, target, has_points)
+
+
+def own_action_points(points: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sample's own action's points out of UFONet's ``ACTION_POINTS`` (B, len(POINT_ACTIONS),
+    2, 2, 3): (B, 2, 2, 3), and (B,) whether its action has points at all."""
     slot = _stage_index(action, POINT_ACTIONS)  # (B,) position in POINT_ACTIONS or -1
-    mine = points[torch.arange(points.shape[0]), slot.clamp(min=0)]  # (B, 2, 2, 3)
-    return point_regression_loss(mine, target, slot >= 0)
+    return points[torch.arange(points.shape[0]), slot.clamp(min=0)], slot >= 0
 
 
 def ufonet_losses(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],

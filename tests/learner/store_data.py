@@ -245,3 +245,31 @@ def make_ranked_feedback(db: Database, blobs: BlobStore, annotator: int, episode
                 session.add(row)
             rows.append(row)
     return rows
+
+
+def fold_points(xyz: np.ndarray) -> list[list[float]]:
+    """The known rule the fold-feedback test teaches: pick the two sleeve ends (the cloud's
+    extremes across the table) and lay them 25 cm in towards the middle; left pick, right pick,
+    left place, right place, as the store orders them."""
+    left, right = xyz[np.argmax(xyz[:, 0])], xyz[np.argmin(xyz[:, 0])]
+    inward = np.array([0.25, 0.0, 0.0], np.float32)
+    return [p.tolist() for p in (left, right, left - inward, right + inward)]
+
+
+def make_fold_feedback(db: Database, blobs: BlobStore, annotator: int, episodes: int, samples: int,
+                       seed: int = 3) -> list[Annotation]:
+    """UFONet steps of smooth shirts, each answered "fold1" with ``fold_points`` of its cloud."""
+    rng = np.random.default_rng(seed)
+    garment = add_garment(db, f"ls-folds-{seed}", Split.train)
+    rows = []
+    for episode in start_episodes(db, [garment], episodes, RoundPolicy.checkpoint):
+        for step in range(samples):
+            sample = log_policy_sample(db, blobs, episode, step, rng)
+            xyz = blobs.get_array(sample.blobs["xyz"])
+            with db.transaction() as session:
+                row = Annotation(sample_id=sample.id, user_id=annotator, action=AnnotationAction.fold1,
+                                 action_points=fold_points(xyz), comparisons=[],
+                                 idempotency_key=f"folds-{sample.id}-{rng_key()}")
+                session.add(row)
+            rows.append(row)
+    return rows
