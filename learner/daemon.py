@@ -54,7 +54,7 @@ ACTOR = "learner"
 # the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt, and do
 # not train the pair scorer (HybridWeights says why); at most 90 s of steps so that feedback
 # reaches the workers within ~2 minutes (bench.feedback_latency)
-STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=90.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4,
+STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=15.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4,
                            demo_terms={"reward_c": 0.0, "reward_a": 0.0})
 
 
@@ -228,8 +228,9 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
         return None  # rank 0 validates and publishes
     mark = time.monotonic()
     model = model.to("cpu").eval()
-    scorer_losses = train_scorer(model, comparisons(model, datasets["train"][1], settings.recency_half_life),
-                                 config.scorer, seed=settings.seed)
+    data = comparisons(model, datasets["train"][1], settings.recency_half_life, config.scorer.max_items,
+                       seed=settings.seed)
+    scorer_losses = train_scorer(model, data, config.scorer, seed=settings.seed)
     seconds["scorer"] = time.monotonic() - mark
     mark = time.monotonic()
     scores = validation_scores(model, *datasets["validation"], demo_terms=settings.demo_terms)

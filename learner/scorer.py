@@ -33,6 +33,9 @@ class ScorerConfig:
         steps: scorer steps after the hybrid steps (0: none, as stage 1).
         batch_size: comparisons per step.
         lr, weight_decay: AdamW on the scorer's parameters only.
+        max_items: feedback items whose features are computed (one forward pass each, the
+            pass's main cost), drawn by recency weight when there are more, so an update's time
+            does not grow with the store.
     A comparison is drawn with its annotation's recency weight (``TrainConfig.recency_half_life``).
     """
 
@@ -40,11 +43,13 @@ class ScorerConfig:
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-2
+    max_items: int = 256
 
     def __post_init__(self) -> None:
-        if self.steps < 0 or self.batch_size < 1 or not (self.lr > 0 and math.isfinite(self.lr)):
+        if self.steps < 0 or self.batch_size < 1 or self.max_items < 1 or not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"invalid ScorerConfig: steps={self.steps} must be >= 0, batch_size="
-                             f"{self.batch_size} >= 1 and lr={self.lr} a positive number")
+                             f"{self.batch_size} and max_items={self.max_items} >= 1 and lr={self.lr} a positive "
+                             "number")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -106,11 +111,18 @@ class ScorerData(Protocol):
 
 
 @torch.no_grad()
-def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, batch_size: int = 8) -> Comparisons:
-    """The scorer's inputs at every comparison of ``dataset``, from one eval-mode forward pass
-    per item (``can't tell`` and the collate padding left out)."""
+def comparisons(model: UFONet, dataset: FeedbackDataset, half_life: float, max_items: int | None = None,
+                batch_size: int = 8, seed: int = 0) -> Comparisons:
+    """The scorer's inputs at every comparison of ``dataset`` (at most ``max_items`` items,
+    drawn by recency weight), from one eval-mode forward pass per item (``can't tell`` and the
+    collate padding left out). Drawn items weigh alike: the draw already followed recency."""
     model.eval()
     item_weights = dataset.recency_weights(half_life) if len(dataset) else torch.zeros(0)
+    if max_items is not None and len(dataset) > max_items:
+        chosen = torch.multinomial(item_weights, max_items, generator=torch.Generator().manual_seed(seed))
+        dataset = FeedbackDataset([dataset.records[i] for i in chosen.tolist()], dataset.blobs, dataset.config,
+                                  dataset.seed)
+        item_weights = torch.ones(max_items, dtype=item_weights.dtype)
     first, second, labels, weights = [], [], [], []
     start = 0
     for batch in make_loader(dataset, batch_size):

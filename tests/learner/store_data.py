@@ -9,7 +9,7 @@ import os
 import signal
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -226,22 +226,33 @@ def make_ranked_feedback(db: Database, blobs: BlobStore, annotator: int, episode
     ``width_label``: labels the scorer can learn, on held-out episodes too."""
     from store.questions import questions_for
 
+    def ranked(sample: Sample, _xyz: np.ndarray) -> dict:
+        comparisons = [{"first": q["first"], "second": q["second"],
+                        "label": width_label(q["first"]["xyz"], q["second"]["xyz"]),
+                        "shown_first": q["shown_first"], "source": "ranking"}
+                       for q in questions_for(sample.prediction, seed=sample.id)]
+        candidates = sample.prediction["candidates_xyz"]
+        widest = max(((a, b) for a in candidates for b in candidates), key=grasp_width)
+        return {"action": AnnotationAction.fling, "action_points": [list(widest[0]), list(widest[1])],
+                "comparisons": comparisons, "best_vs_all": False}
+
+    return _answered(db, blobs, annotator, episodes, samples, seed, "ranked", ranked)
+
+
+def _answered(db: Database, blobs: BlobStore, annotator: int, episodes: int, samples: int, seed: int, name: str,
+              answer: Callable[[Sample, np.ndarray], dict]) -> list[Annotation]:
+    """UFONet steps on a train garment of their own, each answered by ``annotator`` with the
+    annotation fields ``answer(sample, its cloud)`` gives."""
     rng = np.random.default_rng(seed)
-    garment = add_garment(db, f"ls-ranked-{seed}", Split.train)
+    garment = add_garment(db, f"ls-{name}-{seed}", Split.train)
     rows = []
     for episode in start_episodes(db, [garment], episodes, RoundPolicy.checkpoint):
         for step in range(samples):
             sample = log_policy_sample(db, blobs, episode, step, rng)
-            comparisons = [{"first": q["first"], "second": q["second"],
-                            "label": width_label(q["first"]["xyz"], q["second"]["xyz"]),
-                            "shown_first": q["shown_first"], "source": "ranking"}
-                           for q in questions_for(sample.prediction, seed=sample.id)]
-            candidates = sample.prediction["candidates_xyz"]
-            widest = max(((a, b) for a in candidates for b in candidates), key=grasp_width)
+            fields = answer(sample, blobs.get_array(sample.blobs["xyz"]))
             with db.transaction() as session:
-                row = Annotation(sample_id=sample.id, user_id=annotator, action=AnnotationAction.fling,
-                                 action_points=[list(widest[0]), list(widest[1])], comparisons=comparisons,
-                                 best_vs_all=False, idempotency_key=f"ranked-{sample.id}-{rng_key()}")
+                row = Annotation(sample_id=sample.id, user_id=annotator, idempotency_key=f"{name}-{sample.id}-{rng_key()}",
+                                 **fields)
                 session.add(row)
             rows.append(row)
     return rows
@@ -259,17 +270,6 @@ def fold_points(xyz: np.ndarray) -> list[list[float]]:
 def make_fold_feedback(db: Database, blobs: BlobStore, annotator: int, episodes: int, samples: int,
                        seed: int = 3) -> list[Annotation]:
     """UFONet steps of smooth shirts, each answered "fold1" with ``fold_points`` of its cloud."""
-    rng = np.random.default_rng(seed)
-    garment = add_garment(db, f"ls-folds-{seed}", Split.train)
-    rows = []
-    for episode in start_episodes(db, [garment], episodes, RoundPolicy.checkpoint):
-        for step in range(samples):
-            sample = log_policy_sample(db, blobs, episode, step, rng)
-            xyz = blobs.get_array(sample.blobs["xyz"])
-            with db.transaction() as session:
-                row = Annotation(sample_id=sample.id, user_id=annotator, action=AnnotationAction.fold1,
-                                 action_points=fold_points(xyz), comparisons=[],
-                                 idempotency_key=f"folds-{sample.id}-{rng_key()}")
-                session.add(row)
-            rows.append(row)
-    return rows
+    return _answered(db, blobs, annotator, episodes, samples, seed, "folds",
+                     lambda _sample, xyz: {"action": AnnotationAction.fold1, "action_points": fold_points(xyz),
+                                           "comparisons": []})
