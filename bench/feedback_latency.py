@@ -8,7 +8,7 @@ Setup (not timed): a throwaway store in a temporary folder, the simulator's garm
 stage 1 (expert episodes + a few training steps, published as v1), a UFONet round whose samples
 are then annotated through the store's lease/submit operations with answers on the questions the
 annotate page would ask. Timed: the learner's look (``due``), its training (data loading,
-training steps, validation, publish), and a worker's checkpoint cache loading the new version.
+training steps, the scorer pass, validation, publish), and a worker's checkpoint cache loading the new version.
 The daemon polls every ``--poll`` seconds, so a running daemon adds up to that much on top.
 Also prints stage-2 training samples/s against ``bench.policy_speed``'s training figure (the
 bare forward + backward of one loss on one batch) as the baseline. The load average is printed:
@@ -135,7 +135,8 @@ def main() -> None:
     load = os.getloadavg()
     rows = [("look (due)", noticed - t0), ("data loading", outcome.seconds["data"]),
             ("training steps", outcome.seconds["train"] - outcome.train.data_seconds),
-            ("validation", outcome.seconds["validation"]), ("publish", outcome.seconds["publish"]),
+            ("scorer pass", outcome.seconds["scorer"]), ("validation", outcome.seconds["validation"]),
+            ("publish", outcome.seconds["publish"]),
             ("worker loads it", loaded - trained)]
     print(f"\nM = {args.min_new} annotations ({reason}); {outcome.train.steps} of at most {args.steps} steps "
           f"(at most {args.max_seconds:g} s) of batch {args.batch_size} per source; load average "
