@@ -33,6 +33,12 @@ from tests.learner.store_data import (
     start_episodes,
 )
 
+
+@pytest.fixture
+def db(any_db):
+    """This module's store on both databases: the learner reads it with queries of its own."""
+    return any_db
+
 CATEGORY = GarmentCategory.long_sleeve
 
 

@@ -19,6 +19,12 @@ from store.models import Garment
 from store.samples import SampleFields, log_sample
 from tests.learner.store_data import CATEGORY, CONFIG, shirt_nocs, start_episodes
 
+
+@pytest.fixture
+def db(any_db):
+    """This module's store on both databases: the learner reads it with queries of its own."""
+    return any_db
+
 PAIRS = 6
 
 
