@@ -36,7 +36,9 @@ from learner.datasets import CLOUD, Part, SplitRule
 from learner.scorer import Outcomes, ScorerConfig, pair_inputs, train_scorer
 from learner.sim_annotator import ROLLOUT_EQUAL_MARGIN
 from policy import keys
+from policy.policy import Policy
 from policy.preprocess import sample_points
+from policy.types import Observation
 from policy.ufonet import UNFOLDING_ACTIONS, UFONet
 from store.blobs import BlobStore
 from store.db import Database
@@ -119,22 +121,17 @@ def chosen_states(states: list[FlingState], count: int) -> list[FlingState]:
     return held_out[len(held_out) - held:] + train[max(len(train) - (count - held), 0):]
 
 
-@torch.no_grad()
 def candidate_pairs(model: UFONet, cloud: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` pairs (count, 2, 3) of observed points: the network's safe candidate pairs (a
-    grasp snaps to the nearest observed point, as at inference) in random order, then random
-    pairs of points at least the safe distance apart."""
-    config = model.config
-    idx = sample_points(cloud, config, rng)
-    out = model.eval()({keys.XYZ: torch.from_numpy(cloud[idx])[None]})
-    candidates = out[keys.CANDIDATES_XYZ][0].numpy()
-    snapped = cloud[np.argmin(((cloud[None] - candidates[:, None]) ** 2).sum(-1), axis=1)]
-    pairs = [(a, b) for a in range(len(snapped)) for b in range(a + 1, len(snapped))
-             if np.linalg.norm(snapped[a] - snapped[b]) >= config.min_pair_distance]
-    chosen = [snapped[[a, b]] for a, b in (pairs[i] for i in rng.permutation(len(pairs))[:count])]
+    """``count`` pairs (count, 2, 3) of observed points: the safe pairs of the candidates the
+    policy offers at inference (``Policy.predict``: grasps snapped onto the cloth) in random
+    order, then random pairs of points at least the safe distance apart."""
+    prediction = Policy(model).predict(Observation(cloud), seed=int(rng.integers(2**31)))
+    candidates = np.asarray(prediction.candidates_xyz)
+    safe = np.argwhere(np.triu(~np.asarray(prediction.unsafe), k=1))
+    chosen = [candidates[pair] for pair in safe[rng.permutation(len(safe))[:count]]]
     while len(chosen) < count:
         a, b = cloud[rng.choice(len(cloud), 2, replace=False)]
-        if np.linalg.norm(a - b) >= config.min_pair_distance:
+        if np.linalg.norm(a - b) >= model.config.min_pair_distance:
             chosen.append(np.stack([a, b]))
     return np.stack(chosen).astype(np.float32)
 

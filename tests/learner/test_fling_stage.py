@@ -11,7 +11,7 @@ from factories import camera, tshirt_cloud
 
 from learner import fling_stage
 from learner.datasets import SplitRule
-from learner.fling_stage import FlingStageConfig, fling_states, rollouts
+from learner.fling_stage import FlingStageConfig, fling_states
 from learner.scorer import ScorerConfig
 from policy.ufonet import UFONet
 from store.enums import ActionType, RoundPolicy, Split
