@@ -15,9 +15,10 @@ from store.db import Database
 from store.enums import CheckpointStatus
 from store.models import Checkpoint
 
-# the loss terms plotted (as the learner names them: source/term), when a checkpoint has them
-LOSS_TERMS = ("demo/total", "feedback/total", "feedback/preference", "feedback/classification", "demo/nocs",
-              "demo/classification", "demo/variety_nocs", "demo/action_points")
+# the loss terms plotted (as the learner names them: source/term), when a checkpoint has them;
+# scorer/last is the preference loss at the end of the scorer pass (learner/scorer.py)
+LOSS_TERMS = ("demo/total", "feedback/total", "feedback/preference", "scorer/last", "feedback/classification",
+              "demo/nocs", "demo/classification", "demo/variety_nocs", "demo/action_points")
 # held-out feedback scores and simulation scores, all fractions in [0, 1]
 SCORE_SERIES = {"preference accuracy": ("scores", "preference_accuracy"),
                 "action accuracy": ("scores", "action_accuracy"),
