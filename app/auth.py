@@ -68,8 +68,8 @@ def _load_user(user_id: str) -> SessionUser | None:
         return None  # the token wins; Flask-Login then asks the request loader
     with database().session() as session:
         user = session.get(User, int(user_id))
-    # a disabled account loses its open sessions on the next request, a logged-out one all of
-    # them: session_is_current checks both
+    # a disabled account loses its open sessions on the next request, and a logout, a new password,
+    # a disable or an enable ends every session issued before it: session_is_current checks both
     if user is None or not security.session_is_current(user):
         return None
     return SessionUser.of(user)
@@ -133,15 +133,15 @@ def login():
     form = LoginForm()
     if form.validate_on_submit():
         db, username, address = database(), form.username.data, security.client_address()
-        wait = security.login_wait(db, username, address)
+        # the try is counted before its password is checked, so parallel tries cannot outrun the count
+        wait = security.take_login_try(db, username, address)
         if wait:
             return _too_many_tries(form, wait)
         user = accounts.authenticate(db, username, form.password.data)
         if user is None:
-            security.record_failure(db, username, address)
             flash("Wrong username or password, or the account is disabled.", "error")
         else:
-            security.clear_failures(db, username)
+            security.clear_failures(db, username, address)
             login_user(SessionUser.of(user))
             security.start_session(user)
             return redirect(_safe_next(request.args.get("next")) or url_for(HOME[user.role]))
@@ -152,7 +152,7 @@ def login():
 def _too_many_tries(form: LoginForm, wait: int) -> Response | tuple[Any, int, dict[str, str]]:
     from app.errors import wants_json
 
-    message = f"Too many wrong passwords for this account or from this address; try again in {wait} s."
+    message = f"Too many wrong passwords for this account from this address; try again in {wait} s."
     headers = {"Retry-After": str(wait)}
     if wants_json():
         return jsonify(error=message), 429, headers

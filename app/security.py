@@ -8,11 +8,19 @@
   viser port of the host the browser used.
 - **Sessions end at logout everywhere**: a session cookie carries the user's
   ``session_version`` from the moment it was issued; logout raises the version on the user row,
-  so every copy of the cookie (another tab, a stolen one) stops working.
-- **Login rate limit** per account and per address, counted in the database
-  (``LoginFailure``), so several web processes share one count: ``ACCOUNT_FAILURES`` wrong
-  passwords for one account, or ``ADDRESS_FAILURES`` from one address, within
-  ``FAILURE_WINDOW`` refuse further tries (429 with Retry-After) without checking the password.
+  so every copy of the cookie (another tab, a stolen one) stops working. So do a new password
+  and disabling or enabling the account (``store.accounts``: the CLI runs them), so a cookie
+  from before a disable is not revived by the enable.
+- **Login rate limit** per (account, address), counted in the database (``LoginThrottle``),
+  so several web processes share one count: ``FREE_FAILURES`` wrong passwords in a row from one
+  address for one account cost nothing, each one after that makes the pair wait, ``FIRST_WAIT``
+  doubling up to ``LONGEST_WAIT``, before its next password is checked (429 with Retry-After).
+  An attacker at one address slows to one guess per ``LONGEST_WAIT`` while the account's owner,
+  from another address, logs in as ever; the other people behind a lab's NAT address are not
+  held back by one person's typos, which count only against the names typed. A try takes its
+  turn atomically before its password is checked (``take_login_try``: a row lock, or SQLite's
+  write lock), so parallel tries cannot check more passwords than the count allows. A right
+  password clears the pair's count; ``FORGET_AFTER`` without a wrong one forgets it.
 - **Behind a TLS proxy**: ``FOLDLOOP_PROXY_HOPS`` trusted proxies (werkzeug's ProxyFix; 0, off,
   by default) give the client's address and scheme; ``FOLDLOOP_SECURE_COOKIES`` marks the
   cookies Secure, and HTTPS responses say Strict-Transport-Security.
@@ -23,10 +31,11 @@ from __future__ import annotations
 import datetime as dt
 import math
 from collections.abc import Callable
+from typing import Any
 
 from flask import Flask, Response, current_app, request, session
 from itsdangerous import BadSignature
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import delete, select, tuple_, update
 from werkzeug.http import parse_cookie
 from werkzeug.middleware.proxy_fix import ProxyFix
 
@@ -34,11 +43,13 @@ from app import store_of
 
 from store.db import Database
 from store.leasing import release_all_leases
-from store.models import LoginFailure, User, utcnow
+from store.models import LoginThrottle, User, utcnow
 
-ACCOUNT_FAILURES = 10
-ADDRESS_FAILURES = 30
-FAILURE_WINDOW = dt.timedelta(minutes=15)
+FREE_FAILURES = 5  # wrong passwords in a row one (account, address) makes before it waits
+FIRST_WAIT = dt.timedelta(seconds=1)  # the wait after the FREE_FAILURES-th, doubled after each further one
+LONGEST_WAIT = dt.timedelta(minutes=15)
+FORGET_AFTER = dt.timedelta(hours=1)  # a pair with no wrong password for this long starts again
+PRUNE_BATCH = 100  # forgotten pairs removed by one try at most
 SESSION_VERSION_KEY = "sv"
 HSTS_SECONDS = 180 * 24 * 3600
 
@@ -144,35 +155,54 @@ def client_address() -> str:
     return (request.remote_addr or "unknown")[:64]
 
 
-def login_wait(db: Database, username: str, address: str, *, now: dt.datetime | None = None) -> int:
-    """Seconds until this account and address may try a password again; 0 when they may now."""
+def wait_after(failures: int) -> dt.timedelta:
+    """How long a pair waits before its next try once it has made ``failures`` wrong tries in a row."""
+    if failures < FREE_FAILURES:
+        return dt.timedelta(0)
+    return min(FIRST_WAIT * 2 ** min(failures - FREE_FAILURES, 32), LONGEST_WAIT)
+
+
+def _insert(db: Database) -> Callable[..., Any]:
+    if db.dialect == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    return insert
+
+
+def take_login_try(db: Database, username: str, address: str, *, now: dt.datetime | None = None) -> int:
+    """Whether this account may have a password checked from this address now: 0 when it may,
+    and then the try is counted as a wrong one (``clear_failures`` forgets it when the
+    password is right); else the seconds until it may, and nothing is counted. One
+    transaction with the pair's row locked, so of parallel tries only as many as the count
+    allows get a 0. Pairs not heard from in ``FORGET_AFTER`` are forgotten."""
     now = now or utcnow()
-    since = now - FAILURE_WINDOW
-    wait = 0.0
-    with db.session() as reader:
-        for column, value, limit in ((LoginFailure.username, username, ACCOUNT_FAILURES),
-                                     (LoginFailure.address, address, ADDRESS_FAILURES)):
-            count, oldest = reader.execute(
-                select(func.count(LoginFailure.id), func.min(LoginFailure.at))
-                .where(column == value, LoginFailure.at > since)
-            ).one()
-            if count >= limit:
-                wait = max(wait, (oldest + FAILURE_WINDOW - now).total_seconds())
-    return math.ceil(wait) if wait > 0 else 0
-
-
-def record_failure(db: Database, username: str, address: str, *, now: dt.datetime | None = None) -> None:
-    """Count a wrong password, and forget failures older than the window."""
-    now = now or utcnow()
+    key = {"username": username[:64], "address": address[:64]}
     with db.transaction() as transaction:
-        transaction.execute(delete(LoginFailure).where(LoginFailure.at <= now - FAILURE_WINDOW))
-        transaction.add(LoginFailure(at=now, username=username[:64], address=address))
+        # forget stale pairs, skipping rows another try holds, so this never waits on one
+        stale = (select(LoginThrottle.username, LoginThrottle.address)
+                 .where(LoginThrottle.last_failure_at < now - FORGET_AFTER)
+                 .limit(PRUNE_BATCH).with_for_update(skip_locked=True))
+        transaction.execute(delete(LoginThrottle).where(
+            tuple_(LoginThrottle.username, LoginThrottle.address).in_(stale)))
+        transaction.execute(_insert(db)(LoginThrottle)
+                            .values(**key, failures=0, last_failure_at=now, next_try_at=now)
+                            .on_conflict_do_nothing())
+        row = transaction.scalars(select(LoginThrottle).filter_by(**key).with_for_update()).one()
+        if row.next_try_at > now:
+            return math.ceil((row.next_try_at - now).total_seconds())
+        row.failures = (0 if now - row.last_failure_at > FORGET_AFTER else row.failures) + 1
+        row.last_failure_at = now
+        row.next_try_at = now + wait_after(row.failures)
+    return 0
 
 
-def clear_failures(db: Database, username: str) -> None:
-    """A right password: the account's count starts again (the address's does not)."""
+def clear_failures(db: Database, username: str, address: str) -> None:
+    """A right password: this pair's count starts again (the account's pairs with other
+    addresses, someone else guessing, keep theirs)."""
     with db.transaction() as transaction:
-        transaction.execute(delete(LoginFailure).where(LoginFailure.username == username))
+        transaction.execute(delete(LoginThrottle).where(LoginThrottle.username == username[:64],
+                                                        LoginThrottle.address == address[:64]))
 
 
 def init_app(app: Flask) -> None:

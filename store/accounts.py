@@ -98,6 +98,7 @@ def _unknown_user_hash(method: str) -> str:
 
 
 def set_password(db: Database, username: str, password: str, *, actor: str = "cli") -> None:
+    """A new password; every session logged in with the old one ends (a copied cookie too)."""
     with db.transaction() as session:
         user = session.scalar(select(User).where(User.username == username))
         if user is None:
@@ -106,16 +107,37 @@ def set_password(db: Database, username: str, password: str, *, actor: str = "cl
             user.set_password(password)
         except ValueError as error:
             raise InvalidInput(str(error)) from None
+        _end_sessions(user)
         audit.record(session, actor, "user.set_password", "user", user.id)
 
 
 def set_active(db: Database, username: str, active: bool, *, actor: str = "cli") -> None:
+    """Disable or enable an account. Either ends its sessions, so a cookie from before a
+    disable stays dead after the enable. Disabling also revokes its API tokens (an enable
+    gives back none of the credentials that worked before: new tokens are made for it) and
+    gives its leases back to the queue."""
+    from store.leasing import release_all_leases  # leasing imports this module
+
     with db.transaction() as session:
         user = session.scalar(select(User).where(User.username == username))
         if user is None:
             raise NotFound(f"no user {username!r}")
         user.active = active
-        audit.record(session, actor, "user.enable" if active else "user.disable", "user", user.id)
+        _end_sessions(user)
+        revoked: list[int] = []
+        if not active:
+            revoked = list(session.scalars(
+                update(ApiToken).where(ApiToken.user_id == user.id, ApiToken.revoked_at.is_(None))
+                .values(revoked_at=utcnow()).returning(ApiToken.id)))
+            release_all_leases(session, user.id)
+        audit.record(session, actor, "user.enable" if active else "user.disable", "user", user.id,
+                     **({"revoked_tokens": sorted(revoked)} if revoked else {}))
+
+
+def _end_sessions(user: User) -> None:
+    """Every session cookie issued to ``user`` before now stops working (``app.security``
+    compares the version a cookie carries with the row's); in the caller's transaction."""
+    user.session_version = User.session_version + 1
 
 
 def hash_token(token: str) -> str:

@@ -97,8 +97,9 @@ class User(Base):
     role: Mapped[Role] = mapped_column(_enum(Role))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    # raised at logout: session cookies carry the version they were issued with, so a cookie
-    # copied before a logout stops working after it (app.security)
+    # raised at logout, at a new password, and when the account is disabled or enabled: session
+    # cookies carry the version they were issued with, so a cookie copied before any of these
+    # stops working after it (app.security, store.accounts)
     session_version: Mapped[int] = mapped_column(default=0)
 
     def set_password(self, password: str) -> None:
@@ -112,16 +113,18 @@ class User(Base):
         return check_password_hash(self.password_hash, password)
 
 
-class LoginFailure(Base):
-    """One wrong password, kept for the login rate limit (app.security) so that every web
-    process counts the same failures per account and per address."""
+class LoginThrottle(Base):
+    """Wrong passwords for one account from one address, for the login rate limit
+    (app.security): how many in a row, and when that pair may try again. Counted in the
+    database so that every web process sees the same count, one row per (account, address)."""
 
-    __tablename__ = "login_failures"
+    __tablename__ = "login_throttles"
 
-    id: Mapped[int] = mapped_column(primary_key=True)
-    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
-    username: Mapped[str] = mapped_column(String(64), index=True)
-    address: Mapped[str] = mapped_column(String(64), index=True)
+    username: Mapped[str] = mapped_column(String(64), primary_key=True)
+    address: Mapped[str] = mapped_column(String(64), primary_key=True)
+    failures: Mapped[int] = mapped_column(default=0)
+    last_failure_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    next_try_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class ApiToken(Base):

@@ -4,6 +4,7 @@ unlimited password guessing and the missing security headers."""
 
 from __future__ import annotations
 
+import datetime as dt
 import re
 import time
 
@@ -17,7 +18,7 @@ from app import create_app
 from store.accounts import create_token
 from store.db import Database
 from store.enums import LeaseStatus, RoundStatus
-from store.models import CollectionRound, Lease, LoginFailure, Sample
+from store.models import CollectionRound, Lease, LoginThrottle, Sample, utcnow
 
 INT32_MAX = 2**31 - 1
 
@@ -232,52 +233,194 @@ def test_a_session_cookie_copied_before_logout_is_dead_after_it(app, accounts):
     assert thief.get("/api/whoami").status_code == 401
 
 
-def _failures(db: Database) -> int:
+@pytest.fixture
+def any_accounts_app(any_app, any_db):
+    from factories import make_accounts
+
+    make_accounts(any_db)
+    return any_app
+
+
+def _logged_in(app: Flask, username: str = "annotator0"):
+    client = app.test_client()
+    assert client.post("/auth/login", data={"username": username, "password": PASSWORD}).status_code == 302
+    assert client.get("/api/whoami").status_code == 200
+    return client
+
+
+def _cookie_dead(app: Flask, cookie: str) -> bool:
+    copy = app.test_client()
+    copy.set_cookie("session", cookie)
+    return copy.get("/api/whoami", headers={"Accept": "application/json"}).status_code == 401
+
+
+def test_a_session_made_before_users_set_password_is_refused_after_it(any_accounts_app, any_db, monkeypatch):
+    """Issue 29 item 4. Before: ``foldloop users set-password`` left every session logged in
+    with the old password working, a copied cookie included."""
+    from click.testing import CliRunner
+
+    from foldloop.cli import main
+
+    client = _logged_in(any_accounts_app)
+    copied = client.get_cookie("session").value
+    monkeypatch.setenv("FOLDLOOP_DATABASE_URL", any_db.url)
+    result = CliRunner().invoke(main, ["users", "set-password", "annotator0", "--password", "a-new-password-9"])
+    assert result.exit_code == 0, result.output
+    assert client.get("/api/whoami", headers={"Accept": "application/json"}).status_code == 401
+    assert _cookie_dead(any_accounts_app, copied)
+    # the new password logs in, and that session works
+    fresh = any_accounts_app.test_client()
+    assert fresh.post("/auth/login", data={"username": "annotator0", "password": "a-new-password-9"}).status_code == 302
+    assert fresh.get("/api/whoami").status_code == 200
+
+
+def test_disable_then_enable_does_not_revive_old_sessions(any_accounts_app, any_db):
+    """Before: disabling refused the cookie only while the account was disabled; enabling it
+    again made every old cookie work again."""
+    from store.accounts import set_active
+
+    client = _logged_in(any_accounts_app)
+    copied = client.get_cookie("session").value
+    set_active(any_db, "annotator0", False)
+    set_active(any_db, "annotator0", True)
+    assert client.get("/api/whoami", headers={"Accept": "application/json"}).status_code == 401
+    assert _cookie_dead(any_accounts_app, copied)
+    assert _logged_in(any_accounts_app).get("/api/whoami").get_json()["username"] == "annotator0"
+
+
+def test_enabling_again_ends_sessions_too(any_accounts_app, any_db):
+    """A session is refused while its account is disabled, and one from before the enable (the
+    account was enabled twice, say) is refused after it: every change of the active flag ends them."""
+    from store.accounts import set_active
+
+    client = _logged_in(any_accounts_app)
+    set_active(any_db, "annotator0", True)  # already active: still a new epoch
+    assert client.get("/api/whoami", headers={"Accept": "application/json"}).status_code == 401
+
+
+def test_disabling_revokes_the_accounts_tokens_and_gives_its_leases_back(any_accounts_app, any_db, tmp_path):
+    """Disable is how an admin cuts an account off: its API tokens are revoked (enabling it
+    again brings none back; a new token is made), and its leases go back to the queue at once
+    instead of when they expire."""
+    from store.accounts import list_tokens, set_active
+
+    blobs = any_accounts_app.extensions["foldloop.store"][1]
+    make_samples(any_db, blobs, 1)
+    _, token = create_token(any_db, "annotator0", "script")
+    headers = {"Authorization": f"Bearer {token}", "Accept": "application/json"}
+    client = any_accounts_app.test_client()
+    assert client.post("/api/lease", json={}, headers=headers).get_json()["lease"] is not None
+    assert _live_leases(any_db) == 1
+    set_active(any_db, "annotator0", False)
+    assert _live_leases(any_db) == 0
+    assert client.get("/api/whoami", headers=headers).status_code == 401
+    set_active(any_db, "annotator0", True)
+    assert client.get("/api/whoami", headers=headers).status_code == 401
+    assert all(row.revoked_at is not None for row in list_tokens(any_db))
+    _, fresh = create_token(any_db, "annotator0", "after enabling")
+    assert client.get("/api/whoami", headers={"Authorization": f"Bearer {fresh}"}).status_code == 200
+
+
+# --- the login rate limit: per (account, address), growing waits ------------------------------
+
+
+def _throttle(db: Database, username: str, address: str = "127.0.0.1") -> LoginThrottle | None:
     with db.session() as session:
-        return session.scalar(select(func.count(LoginFailure.id)))
+        return session.get(LoginThrottle, (username, address))
 
 
-def test_wrong_passwords_are_limited_per_account_across_processes(app, db, accounts, tmp_path):
-    """Before: 40 wrong passwords in a row, then the right one logged in. The count lives in
-    the database, so a second web process (a second app on the same database) sees it."""
-    from app.security import ACCOUNT_FAILURES
+def _wrong(client: FlaskClient, username: str = "annotator0", address: str = "127.0.0.1"):
+    return client.post("/auth/login", data={"username": username, "password": "wrong-password"},
+                       environ_base={"REMOTE_ADDR": address}, headers={"Accept": "application/json"})
+
+
+def _right(client: FlaskClient, username: str = "annotator0", address: str = "127.0.0.1"):
+    return client.post("/auth/login", data={"username": username, "password": PASSWORD},
+                       environ_base={"REMOTE_ADDR": address}, headers={"Accept": "application/json"})
+
+
+def test_wrong_passwords_make_one_address_wait_across_processes(app, db, accounts, tmp_path):
+    """Before this limit: 40 wrong passwords in a row, then the right one logged in. The count
+    lives in the database, so a second web process (a second app on the same database) sees it."""
+    from app.security import FREE_FAILURES
 
     client = app.test_client()
-    for attempt in range(ACCOUNT_FAILURES):
-        address = {"REMOTE_ADDR": f"10.0.0.{attempt}"}  # a new address each time: only the account limit applies
-        assert client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"},
-                           environ_base=address).status_code == 200
+    for _ in range(FREE_FAILURES):
+        assert _wrong(client).status_code == 200
     other_process = create_app({"TESTING": True, "DATABASE_URL": db.url, "BLOB_DIR": str(tmp_path / "blobs"),
                                 "SECRET_KEY": "test-secret", "WTF_CSRF_ENABLED": False})
-    response = other_process.test_client().post("/auth/login", data={"username": "annotator0", "password": PASSWORD})
+    response = _right(other_process.test_client())
     assert response.status_code == 429
-    assert int(response.headers["Retry-After"]) > 0
-    assert _failures(db) == ACCOUNT_FAILURES  # a refused try is not checked, so it is not counted either
-
-
-def test_wrong_passwords_are_limited_per_address(app, db, accounts):
-    from app.security import ADDRESS_FAILURES
-
-    client = app.test_client()
-    for attempt in range(ADDRESS_FAILURES):
-        client.post("/auth/login", data={"username": f"guess{attempt}", "password": "wrong-password"})
-    response = client.post("/auth/login", data={"username": "annotator1", "password": PASSWORD},
-                           headers={"Accept": "application/json"})
-    assert response.status_code == 429
+    assert int(response.headers["Retry-After"]) >= 1
     assert "error" in response.get_json()
-    # another address is not held back
-    other = client.post("/auth/login", data={"username": "annotator1", "password": PASSWORD},
-                        environ_base={"REMOTE_ADDR": "10.9.9.9"})
-    assert other.status_code == 302
+    assert _throttle(db, "annotator0").failures == FREE_FAILURES  # a refused try is not checked, nor counted
 
 
-def test_a_right_password_clears_the_account_count(app, db, accounts):
+def test_guesses_from_elsewhere_do_not_lock_the_owner_out(app, db, accounts):
+    """Issue 29 item 3. Before: 10 wrong passwords from any addresses locked the account for
+    15 minutes from every address, its owner's included."""
     client = app.test_client()
-    for _ in range(3):
-        client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"})
-    assert client.post("/auth/login", data={"username": "annotator0", "password": PASSWORD}).status_code == 302
-    with db.session() as session:
-        assert session.scalar(select(func.count(LoginFailure.id)).where(LoginFailure.username == "annotator0")) == 0
+    for attempt in range(12):
+        _wrong(client, address=f"10.0.0.{attempt}")
+    # one attacker's address, far along its waits
+    from app.security import take_login_try
+
+    start = utcnow()
+    for minute in range(60):
+        take_login_try(db, "annotator0", "198.51.100.7", now=start + dt.timedelta(minutes=minute))
+    assert _throttle(db, "annotator0", "198.51.100.7").failures > 10
+    assert _right(client, address="10.9.9.9").status_code == 302
+
+
+def test_one_persons_typos_do_not_lock_out_everyone_behind_their_address(app, db, accounts):
+    """Issue 29 item 3. Before: 30 wrong passwords from one address (a lab's NAT) refused every
+    login from it for 15 minutes, whoever it was. Now they count against the names typed only."""
+    client = app.test_client()
+    for attempt in range(40):
+        _wrong(client, username=["annotatr0", "anotator0", "annotator0 ", "guess"][attempt % 4])
+    assert _right(client, username="annotator1").status_code == 302
+    assert _right(client, username="annotator0").status_code == 302
+
+
+def test_waits_grow_from_the_free_tries_and_stop_at_the_longest(any_db):
+    from app.security import FIRST_WAIT, FORGET_AFTER, FREE_FAILURES, LONGEST_WAIT, take_login_try, wait_after
+
+    assert [wait_after(n) for n in range(FREE_FAILURES)] == [dt.timedelta(0)] * FREE_FAILURES
+    assert wait_after(FREE_FAILURES) == FIRST_WAIT
+    assert wait_after(FREE_FAILURES + 3) == 8 * FIRST_WAIT
+    assert wait_after(FREE_FAILURES + 40) == LONGEST_WAIT
+    now = utcnow()
+    for _ in range(FREE_FAILURES):
+        assert take_login_try(any_db, "annotator0", "10.0.0.1", now=now) == 0
+    waits = []
+    for _ in range(16):  # each try as soon as it is let through
+        wait = take_login_try(any_db, "annotator0", "10.0.0.1", now=now)
+        assert wait > 0
+        assert take_login_try(any_db, "annotator0", "10.0.0.1", now=now + dt.timedelta(seconds=wait - 1)) > 0
+        waits.append(wait)
+        now += dt.timedelta(seconds=wait)
+        assert take_login_try(any_db, "annotator0", "10.0.0.1", now=now) == 0
+    assert waits[:4] == [1, 2, 4, 8]
+    assert max(waits) == LONGEST_WAIT.total_seconds() == waits[-1]
+    # another address, and another account from this address, start with their free tries
+    assert take_login_try(any_db, "annotator0", "10.0.0.2", now=now) == 0
+    assert take_login_try(any_db, "annotator1", "10.0.0.1", now=now) == 0
+    # quiet for FORGET_AFTER: forgotten
+    later = now + FORGET_AFTER + dt.timedelta(seconds=1)
+    assert take_login_try(any_db, "annotator0", "10.0.0.1", now=later) == 0
+    assert _throttle(any_db, "annotator0", "10.0.0.1").failures == 1
+    # and the other forgotten pairs are gone from the table, not only ignored
+    assert _throttle(any_db, "annotator0", "10.0.0.2") is None and _throttle(any_db, "annotator1", "10.0.0.1") is None
+
+
+def test_a_right_password_clears_only_its_own_address(app, db, accounts):
+    client = app.test_client()
+    for address in ("127.0.0.1", "10.0.0.5"):
+        for _ in range(3):
+            _wrong(client, address=address)
+    assert _right(client).status_code == 302
+    assert _throttle(db, "annotator0") is None
+    assert _throttle(db, "annotator0", "10.0.0.5").failures == 3  # someone else guessing keeps their count
 
 
 def test_unknown_and_real_users_cost_the_same_work(app, db, monkeypatch):
@@ -331,7 +474,7 @@ def test_secure_cookies_setting_and_proxy_fix(db, tmp_path, accounts, monkeypatc
     client.post("/auth/login", data={"username": "annotator0", "password": "wrong-password"},
                 headers={"X-Forwarded-For": "203.0.113.7"})
     with db.session() as session:
-        assert session.scalar(select(LoginFailure.address)) == "203.0.113.7"  # the client's, not the proxy's
+        assert session.scalar(select(LoginThrottle.address)) == "203.0.113.7"  # the client's, not the proxy's
     assert "Strict-Transport-Security" in response.headers
 
 

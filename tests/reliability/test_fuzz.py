@@ -5,7 +5,7 @@ NaN / inf coordinates, NUL bytes, own, foreign, expired and made-up lease tokens
 
 Two properties per request: the answer is never a 5xx, and a refused request (4xx) leaves the
 database as it was: every row of every table compared before and after (api_tokens.last_used_at,
-which any authenticated call may refresh, and login_failures, which a refused login is meant
+which any authenticated call may refresh, and login_throttles, which a refused login is meant
 to write, aside). Runs on SQLite and on PostgreSQL, where out-of-range integers and NUL bytes
 used to turn into 500s. ``FOLDLOOP_RELIABILITY_SCALE`` multiplies the number of requests.
 """

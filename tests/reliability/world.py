@@ -100,9 +100,9 @@ def build_world(db: Database, tmp_path: Path, *, samples: int = 3) -> World:
 
 
 # what any request may change without writing anything of its own: the token's last use, and
-# the wrong-password log that a refused login is meant to write
+# the login throttle that a wrong password is meant to write
 IGNORED_COLUMNS = {("api_tokens", "last_used_at")}
-IGNORED_TABLES = {"login_failures"}
+IGNORED_TABLES = {"login_throttles"}
 
 
 def snapshot(db: Database) -> dict[str, list[tuple]]:
