@@ -29,9 +29,14 @@ callback, so the second report of the same ray is dropped (``View.click``). The 
 about picked points by a long poll (``Viewer.wait_state``, served by ``app.annotate``): its
 request waits until the view changes, so a click reaches the page as soon as viser reports
 it instead of at the next poll. A waiting request holds one of the web server's threads, so at
-most ``MAX_WAITING`` wait at once; beyond that a request answers at once and the page asks again
-after ``BUSY_RETRY_MS``. The page moves focus back to itself, so the keyboard keeps working
-after a click in the iframe.
+most ``MAX_WAITING`` wait at once, and at most ``MAX_WAITING_PER_USER`` of one person's, so one
+annotator with many pages open cannot take every slot and leave the others polling; a request
+beyond either answers at once with ``retry_ms`` and the page asks again after ``BUSY_RETRY_MS``.
+Of one person's requests, one for a view opened later takes the slot of one for a view opened
+earlier (that one answers at once, with ``retry_ms``): a reloaded page opens a new view while
+its old request, whose connection the browser closed, still waits on the server, and the new
+page should not poll until that one times out. The page moves focus back to itself, so the
+keyboard keeps working after a click in the iframe.
 
 The view shows a sample only while its user holds a live lease on it: the long poll checks the
 lease every ``LEASE_CHECK_S`` (``lease_held``), and so does a client that connects, so a lease
@@ -55,6 +60,7 @@ Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<
 
 from __future__ import annotations
 
+import itertools
 import logging
 import secrets
 import threading
@@ -109,6 +115,7 @@ LIFT_FRACTION = 0.15
 # the web server's threads: ``foldloop web`` runs 8), and when a page turned away asks again
 LONG_POLL_S = 20.0
 MAX_WAITING = 4
+MAX_WAITING_PER_USER = 1
 BUSY_RETRY_MS = 1000
 LEASE_CHECK_S = 1.0  # how often a waiting request checks that the view's sample is still leased
 CLOUD_COLOURS = 16  # colours of a cloud on the wire (one single-colour cloud each)
@@ -120,6 +127,7 @@ NO_NOCS = "this sample has no predicted NOCS (no model predicted it, or the mode
 LABEL_OFFSETS = {"A": (0.0, 0.03, 0.02), "B": (0.0, -0.03, 0.02)}
 
 Point = tuple[float, float, float]
+_view_serials = itertools.count()  # the order views were opened in, for the long poll's slots
 
 
 class OverlayPair(BaseModel):
@@ -249,6 +257,7 @@ class View:
     id: str
     user_id: int
     created: float = field(default_factory=time.time)
+    serial: int = field(default_factory=lambda: next(_view_serials))  # later views have higher ones
     client: Any = None  # viser.ClientHandle once the iframe connected
     sample_id: int | None = None
     xyz: np.ndarray | None = None  # (N, 3) float32 world frame
@@ -363,6 +372,15 @@ def handshake_request(server: viser.ViserServer, client_id: int) -> Request | No
     return None if connection is None else connection.request
 
 
+@dataclass(eq=False)
+class _Wait:
+    """One waiting long poll. ``turned_out`` (guarded by ``view.lock``) is set when a request of
+    the same person for a later view takes its slot."""
+
+    view: View
+    turned_out: bool = False
+
+
 class Viewer:
     """The views of one web process and the viser server that draws them."""
 
@@ -370,12 +388,13 @@ class Viewer:
                  session_user: Callable[[str], int | None] | None = None,
                  lease_held: Callable[[int, int], bool] | None = None,
                  nocs_of: Callable[[int, np.ndarray], np.ndarray | None] | None = None,
-                 max_waiting: int = MAX_WAITING) -> None:
+                 max_waiting: int = MAX_WAITING, max_waiting_per_user: int = MAX_WAITING_PER_USER) -> None:
         """``session_user`` maps a handshake's Cookie header to the user of its current login
         session (``app.security.cookie_session_user``); None skips that check. ``lease_held(user
         id, sample id)`` says whether that user holds a live lease on that sample; None skips
         that check. ``nocs_of(sample id, xyz)`` gives the predicted NOCS of each point (N, 3)
-        or None (``nocs_loader``). At most ``max_waiting`` long polls wait at once."""
+        or None (``nocs_loader``). At most ``max_waiting`` long polls wait at once, at most
+        ``max_waiting_per_user`` of them one user's."""
         handshake_request(server, -1)  # fail now, not at the first client, on a viser that hides it
         self.server = server
         self._serializer = URLSafeTimedSerializer(secret_key, salt=BIND_SALT)
@@ -383,7 +402,9 @@ class Viewer:
         self._session_user = session_user
         self._lease_held = lease_held
         self._nocs_of = nocs_of
-        self._waiting = threading.BoundedSemaphore(max_waiting)
+        self._max_waiting, self._max_waiting_per_user = max_waiting, max_waiting_per_user
+        self._waits: dict[int, list[_Wait]] = {}  # per user, guarded by _waits_lock
+        self._waits_lock = threading.Lock()
         self._views: dict[str, View] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connected)
@@ -553,21 +574,51 @@ class Viewer:
     def wait_state(self, view_id: str, user_id: int, after: int, *, timeout: float = LONG_POLL_S) -> dict[str, Any]:
         """The long poll: the view's state once its version is no longer ``after`` (a click,
         a connection, a new or ended sample), or after ``timeout`` seconds unchanged. While it
-        waits it checks every LEASE_CHECK_S that the sample is still leased. When MAX_WAITING
-        requests already wait it answers at once, with ``retry_ms`` for the page's next try."""
+        waits it checks every LEASE_CHECK_S that the sample is still leased. When it gets no
+        slot (``_take_slot``), or loses its slot to the same user's request for a later view,
+        it answers at once, with ``retry_ms`` for the page's next try."""
         view = self._own(view_id, user_id)
-        if not self._waiting.acquire(blocking=False):
+        wait = _Wait(view)
+        if not self._take_slot(user_id, wait):
             with view.lock:
                 return {**view.state(), "retry_ms": BUSY_RETRY_MS}
         try:
             deadline = time.monotonic() + timeout
             with view.lock:
-                while view.version == after and (left := deadline - time.monotonic()) > 0:
+                while view.version == after and not wait.turned_out and (left := deadline - time.monotonic()) > 0:
                     view.changed.wait(min(left, LEASE_CHECK_S))
                     self._check_lease(view)
-                return view.state()
+                state = view.state()
+                return {**state, "retry_ms": BUSY_RETRY_MS} if wait.turned_out else state
         finally:
-            self._waiting.release()
+            with self._waits_lock:
+                mine = self._waits.get(user_id, [])
+                if wait in mine:  # not when turned out: the request that took the slot holds it now
+                    mine.remove(wait)
+                if not mine:
+                    self._waits.pop(user_id, None)
+
+    def _take_slot(self, user_id: int, wait: _Wait) -> bool:
+        """A slot for ``wait``: a free one while fewer than MAX_WAITING wait and fewer than
+        MAX_WAITING_PER_USER of them are this user's; else the slot of this user's wait on their
+        earliest view when that view is not later than this one (that wait is turned out); else none."""
+        turned_out = None
+        with self._waits_lock:
+            mine = self._waits.get(user_id, [])
+            if len(mine) >= self._max_waiting_per_user:
+                earliest = min(mine, key=lambda other: other.view.serial)
+                if earliest.view.serial > wait.view.serial:
+                    return False
+                mine.remove(earliest)
+                turned_out = earliest
+            elif sum(len(waits) for waits in self._waits.values()) >= self._max_waiting:
+                return False
+            self._waits.setdefault(user_id, mine).append(wait)
+        if turned_out is not None:
+            with turned_out.view.changed:  # its view.lock
+                turned_out.turned_out = True
+                turned_out.view.changed.notify_all()
+        return True
 
     def _check_lease(self, view: View) -> None:
         """End the view's sample when its user no longer holds a live lease on it (caller holds view.lock)."""

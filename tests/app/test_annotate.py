@@ -433,11 +433,12 @@ def test_a_click_reaches_the_waiting_page_at_once(fresh_viser, monkeypatch):
 def test_at_most_max_waiting_requests_wait_and_the_others_are_told_when_to_ask_again(fresh_viser):
     viewer = Viewer(fresh_viser, "secret", max_waiting=1)
     view_id, _ = viewer.open_view(user_id=1)
+    other_view, _ = viewer.open_view(user_id=2)
     version = viewer.state(view_id, 1)["version"]
     first = threading.Thread(target=lambda: viewer.wait_state(view_id, 1, version, timeout=30))
     first.start()
     turned_away = []
-    _until(lambda: turned_away.append(viewer.wait_state(view_id, 1, version, timeout=0.05)) or
+    _until(lambda: turned_away.append(viewer.wait_state(other_view, 2, version, timeout=0.05)) or
            "retry_ms" in turned_away[-1])
     assert turned_away[-1]["retry_ms"] == BUSY_RETRY_MS
     view = viewer._own(view_id, 1)
@@ -445,6 +446,56 @@ def test_at_most_max_waiting_requests_wait_and_the_others_are_told_when_to_ask_a
         view.bump()  # the first waiter answers
     first.join(timeout=30)
     assert not first.is_alive()
+
+
+def _waiting(viewer: Viewer, view_id: str, user: int, answers: list) -> threading.Thread:
+    version = viewer.state(view_id, user)["version"]
+    thread = threading.Thread(target=lambda: answers.append(viewer.wait_state(view_id, user, version, timeout=30)))
+    thread.start()
+    _until(lambda: any(wait.view.id == view_id for wait in viewer._waits.get(user, [])) or answers)
+    return thread
+
+
+def test_one_annotator_holds_one_waiting_slot_and_the_others_keep_theirs(fresh_viser):
+    """Issue 29 item 5. Before: one annotator's pages took every slot (4 views, 4 waits), and
+    every other annotator's page was answered at once and fell back to polling each second."""
+    viewer = Viewer(fresh_viser, "secret", max_waiting=4)
+    hog = [viewer.open_view(user_id=1)[0] for _ in range(4)]
+    answers: list = []
+    first = _waiting(viewer, hog[-1], 1, answers)  # the latest view holds the annotator's slot
+    for view_id in hog[:-1]:  # earlier views are told to poll
+        assert viewer.wait_state(view_id, 1, viewer.state(view_id, 1)["version"], timeout=5)["retry_ms"] == BUSY_RETRY_MS
+    other, _ = viewer.open_view(user_id=2)
+    theirs: list = []
+    second = _waiting(viewer, other, 2, theirs)
+    assert not theirs  # waiting, not turned away
+    for view_id, user, thread in ((hog[-1], 1, first), (other, 2, second)):
+        view = viewer._own(view_id, user)
+        with view.lock:
+            view.bump()
+        thread.join(timeout=10)
+    assert "retry_ms" not in answers[0] and "retry_ms" not in theirs[0]
+
+
+def test_a_reloaded_page_takes_the_slot_of_its_old_request(fresh_viser):
+    """A reloaded page opens a new view while the old page's request still waits on the server
+    (the browser closed its connection; the server cannot tell): the new view's request takes
+    the slot and the old one answers at once, instead of the new page polling for 20 s."""
+    viewer = Viewer(fresh_viser, "secret")
+    old, _ = viewer.open_view(user_id=1)
+    answers: list = []
+    stale = _waiting(viewer, old, 1, answers)
+    new, _ = viewer.open_view(user_id=1)
+    fresh: list = []
+    current = _waiting(viewer, new, 1, fresh)
+    stale.join(timeout=5)
+    assert not stale.is_alive() and answers[0]["retry_ms"] == BUSY_RETRY_MS
+    assert not fresh and [wait.view.id for wait in viewer._waits[1]] == [new]
+    view = viewer._own(new, 1)
+    with view.lock:
+        view.bump()
+    current.join(timeout=10)
+    assert "retry_ms" not in fresh[0] and viewer._waits == {}
 
 
 @pytest.mark.parametrize("ending", ["released", "submitted", "expired"])
