@@ -54,6 +54,10 @@ MAX_POINT_OFF_CLOUD_M = 0.05
 # about one in five of the simulated annotator's answers in a learning-curve run (109, all folds)
 TABLE_HEIGHT_TOLERANCE_M = 0.03
 MAX_TARGET_REACH_M = 0.6
+# point_problems' first pass: every COARSE_STRIDE-th cloud point (a 20 k cloud: 1,250). Squared
+# in float32, a little inside the limit, so what it accepts the whole cloud accepts too
+COARSE_STRIDE = 16
+_NEAR_SQUARED = (MAX_POINT_OFF_CLOUD_M * (1 - 1e-5)) ** 2
 # a comparison's xyz must be its candidates' xyz up to float rounding
 CANDIDATE_TOLERANCE_M = 1e-4
 
@@ -256,10 +260,22 @@ def point_problems(points: Sequence[Sequence[float]], cloud: np.ndarray,
     """Per action point, why the store refuses it on this (N, 3) cloud, or None where it is
     accepted: the one rule behind submitting, offering the model's points and checking a click.
     A point is on the garment (within MAX_POINT_OFF_CLOUD_M of the cloud); one whose index is
-    in ``targets`` may be on the table plane instead."""
+    in ``targets`` may be on the table plane instead.
+
+    Most points asked about lie on the cloth (the model's grasps snap to observed points, a
+    click lands on the cloud), and a point that near one of every COARSE_STRIDE-th cloud points
+    is near the cloud: those are settled by that share of the work, and only the others are
+    measured against every point. The answers are those of measuring every point against the
+    whole cloud; /api/sample asks them for its 18 suggested points on every request."""
+    coarse = cloud[::COARSE_STRIDE]
     problems: list[str | None] = []
     for i, point in enumerate(points):
-        distance = float(np.min(np.linalg.norm(cloud - np.asarray(point, dtype=np.float32), axis=1)))
+        here = np.asarray(point, dtype=np.float32)
+        offsets = coarse - here
+        if len(coarse) and float(np.einsum("ij,ij->i", offsets, offsets).min()) <= _NEAR_SQUARED:
+            problems.append(None)
+            continue
+        distance = float(np.min(np.linalg.norm(cloud - here, axis=1)))
         if distance <= MAX_POINT_OFF_CLOUD_M:
             problems.append(None)
         elif i not in targets:

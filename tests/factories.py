@@ -158,3 +158,15 @@ def make_samples(
             )
         )
     return samples
+
+
+class CountedCloud(np.ndarray):
+    """A cloud that counts the coordinates its subtractions touch: the work of measuring points against it."""
+
+    touched = 0
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if ufunc is np.subtract:
+            CountedCloud.touched += max(np.size(value) for value in inputs)
+        plain = [np.asarray(value) if isinstance(value, CountedCloud) else value for value in inputs]
+        return getattr(ufunc, method)(*plain, **kwargs)

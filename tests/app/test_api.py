@@ -260,3 +260,29 @@ def test_queue_order_and_gold_rate_come_from_the_settings(world):
     waiting = [r for r in rows if not r.is_gold and r.annotations_done < r.annotations_needed and r.id not in answered]
     assert 0 < len(waiting) < len(rows)
     assert grant["progress"] == {"queue": len(waiting), "done_today": done_today}
+
+
+def test_a_sample_request_measures_its_suggested_points_against_a_share_of_the_cloud(world, monkeypatch):
+    """Issue 29 item 7: /api/sample offers only the model's points the store accepts, and
+    checked each of them (18 for a fling sample) against every point of the cloud on every
+    request. On the cloth they now cost a sixteenth of that; the offer is the same."""
+    import app.api as api
+    from factories import CountedCloud
+
+    grant = lease(world, "annotator3")
+    plain = fetch(world, "annotator3", grant)
+    real = api.load_arrays
+    clouds = []
+
+    def counted(blobs, row, names):
+        arrays = real(blobs, row, names)
+        clouds.append(arrays["xyz"])
+        return {**arrays, "xyz": arrays["xyz"].view(CountedCloud)}
+
+    monkeypatch.setattr(api, "load_arrays", counted)
+    CountedCloud.touched = 0
+    again = fetch(world, "annotator3", grant)
+    assert again["suggested_points"] == plain["suggested_points"] and not again["withheld_points"]
+    points = sum(len(value) for value in again["suggested_points"].values())
+    assert points >= 18
+    assert CountedCloud.touched <= 0.1 * points * clouds[0].size, (CountedCloud.touched, points * clouds[0].size)

@@ -5,7 +5,7 @@ import itertools
 
 import numpy as np
 import pytest
-from factories import make_accounts, make_samples, prediction, tshirt_cloud
+from factories import CountedCloud, make_accounts, make_samples, prediction, tshirt_cloud
 from sqlalchemy import func, select, update
 
 from store import questions
@@ -203,3 +203,54 @@ def test_a_sample_without_a_cloud_or_candidates_takes_no_points_or_best_vs_all(d
         questions.checked_answer(parse_annotation(answer | {"best_vs_all": True}), None,
                                  np.asarray(answer["action_points"], np.float32))
     assert submit_annotation(db, blobs, grant.token, user.id, {"action": "done"}, "done").action.value == "done"
+
+
+def _problems_measured_against_every_point(points, cloud, targets=()):
+    """point_problems as it was: every point measured against the whole cloud."""
+    problems = []
+    for i, point in enumerate(points):
+        distance = float(np.min(np.linalg.norm(cloud - np.asarray(point, dtype=np.float32), axis=1)))
+        if distance <= questions.MAX_POINT_OFF_CLOUD_M:
+            problems.append(None)
+        elif i not in targets:
+            problems.append("off")
+        elif abs(point[2]) <= questions.TABLE_HEIGHT_TOLERANCE_M and distance <= questions.MAX_TARGET_REACH_M:
+            problems.append(None)
+        else:
+            problems.append("off")
+    return problems
+
+
+def test_point_problems_answer_as_measuring_against_every_point():
+    """The coarse first pass changes no answer: points on the cloth, just off it, beside the
+    limit, far off, and place targets on the table, near and far."""
+    rng = np.random.default_rng(3)
+    cloud, _ = tshirt_cloud(rng, 20_000)
+    on = cloud[rng.choice(len(cloud), 40)]
+    near = on + rng.normal(0, 0.03, on.shape).astype(np.float32)
+    far = on + np.float32([0.0, 0.0, 0.3])
+    table = np.concatenate([on[:, :2] + rng.uniform(-0.7, 0.7, (40, 2)), np.zeros((40, 1))], axis=1)
+    for points in (on, near, far, table):
+        for chunk in np.array_split(points.astype(np.float32), 10):
+            targets = (1, 3)
+            got = questions.point_problems(chunk.tolist(), cloud, targets)
+            expected = _problems_measured_against_every_point(chunk.tolist(), cloud, targets)
+            assert [problem is None for problem in got] == [problem is None for problem in expected]
+    # a point right at the limit from its nearest cloud point, along an axis
+    lonely = np.float32([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    for gap in (0.049, 0.0499999, 0.05, 0.0500001, 0.051):
+        point = [gap, 0.0, 0.0]
+        assert (questions.point_problems([point], lonely) == [None]) == (
+            _problems_measured_against_every_point([point], lonely) == [None]), gap
+
+
+def test_points_on_the_cloth_are_not_measured_against_the_whole_cloud():
+    """Issue 29 item 7. Before: each point was measured against every point of the cloud, and
+    /api/sample asks for its 18 suggested points on every request (2.4x slower sample requests:
+    7.1 instead of 10.1 cycles/s with 8 HTTP clients). Points on the cloth now cost a sixteenth."""
+    rng = np.random.default_rng(4)
+    cloud, _ = tshirt_cloud(rng, 20_000)
+    points = (cloud[rng.choice(len(cloud), 18)] + rng.normal(0, 0.005, (18, 3))).astype(np.float32)
+    CountedCloud.touched = 0
+    assert questions.point_problems(points.tolist(), cloud.view(CountedCloud), (2, 3)) == [None] * 18
+    assert CountedCloud.touched <= 0.1 * len(points) * cloud.size, (CountedCloud.touched, len(points) * cloud.size)
