@@ -49,7 +49,7 @@ class BenchConfig:
 
 
 # stage 1b off: its flings would take the quick run's whole budget
-QUICK = {"pretrain_episodes": 6, "pretrain_minutes": 3.0, "pretrain_steps": 120, "fling_states": 0, "episodes": 18}
+QUICK = {"pretrain_episodes": 6, "pretrain_minutes": 3.0, "pretrain_steps": 120, "fling_states": 0, "episodes": 30}
 
 
 def stage1(config: BenchConfig) -> None:
