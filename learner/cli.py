@@ -14,7 +14,8 @@ from pathlib import Path
 import click
 
 from learner.fling_stage import FlingStageConfig
-from learner.pretrain import STAGE1_TRAIN
+from learner.daemon import STAGE2_TRAIN, LearnerConfig
+from learner.pretrain import STAGE1_TRAIN, PretrainConfig
 from learner.scorer import ScorerConfig
 from store.enums import GarmentCategory
 
@@ -61,17 +62,17 @@ def _devices(value: str) -> int | str:
 @click.option("--category", type=CATEGORIES, required=True, help="The garment category to pretrain.")
 @click.option("--config", "config_name", type=click.Choice(["tiny", "paper"]), default="tiny", show_default=True,
               help="The UFONet preset.")
-@click.option("--episodes", type=click.IntRange(1, 10_000), default=20, show_default=True,
+@click.option("--episodes", type=click.IntRange(1, 10_000), default=PretrainConfig.episodes, show_default=True,
               help="Expert episodes on the training garments (in all, over restarts).")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="In-process simulator workers collecting them.")
 @click.option("--steps", type=click.IntRange(1), default=STAGE1_TRAIN.max_steps, show_default=True,
               help="Training steps at most; training stops sooner once the held-out demonstration loss has "
                    "stopped falling (checked every 25 steps).")
-@click.option("--minutes", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
+@click.option("--minutes", type=click.FloatRange(min=0.1), default=STAGE1_TRAIN.max_seconds / 60, show_default=True,
               help="Training minutes at most.")
-@click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
-@click.option("--lr", type=click.FloatRange(min=0.0, min_open=True), default=1e-3, show_default=True)
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=STAGE1_TRAIN.batch_size, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0.0, min_open=True), default=STAGE1_TRAIN.lr, show_default=True)
 @click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
               help="Episodes on the held-out garments after training (0: skip).")
 @click.option("--baselines", is_flag=True, help="Also evaluate the scripted expert and the untrained network.")
@@ -94,7 +95,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
              terms: tuple[str, ...], fling_states: int, fling_pairs: int, fling_oracle: str, state_dir: Path) -> None:
     """Stage 1: collect expert episodes, train on them, evaluate on the test garments and
     publish version 1. Run it again after an interruption: it goes on where it stopped."""
-    from learner.pretrain import PretrainConfig, expert_baseline
+    from learner.pretrain import expert_baseline
     from learner.pretrain import pretrain as run_pretrain
     from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
     from policy.config import get_config
@@ -148,13 +149,14 @@ def _sim_line(scores: dict) -> str:
 
 @click.command()
 @click.option("--category", type=CATEGORIES, required=True, help="The garment category to fine-tune.")
-@click.option("--min-new", type=click.IntRange(1), default=20, show_default=True,
-              help="New annotations since the current checkpoint that start a training.")
-@click.option("--steps", type=click.IntRange(1), default=60, show_default=True, help="Steps per training at most.")
-@click.option("--max-seconds", type=click.FloatRange(min=1.0), default=90.0, show_default=True,
-              help="Seconds per training at most.")
-@click.option("--batch-size", type=click.IntRange(1, 1024), default=8, show_default=True)
-@click.option("--demo-weight", type=click.FloatRange(min=0.0), default=0.1, show_default=True,
+@click.option("--min-new", type=click.IntRange(1), default=LearnerConfig.min_new, show_default=True,
+              help="New annotations since the data of the newest training that start a training.")
+@click.option("--steps", type=click.IntRange(1), default=STAGE2_TRAIN.max_steps, show_default=True,
+              help="Hybrid steps per training at most.")
+@click.option("--max-seconds", type=click.FloatRange(min=1.0), default=STAGE2_TRAIN.max_seconds, show_default=True,
+              help="Seconds of hybrid steps per training at most (the scorer pass comes after them).")
+@click.option("--batch-size", type=click.IntRange(1, 1024), default=STAGE2_TRAIN.batch_size, show_default=True)
+@click.option("--demo-weight", type=click.FloatRange(min=0.0), default=STAGE2_TRAIN.demo_weight, show_default=True,
               help="Weight of the demonstration loss beside the feedback loss (1).")
 @click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
               help="Simulation episodes per checkpoint evaluation between trainings (0: none).")
@@ -174,7 +176,7 @@ def learner(category: str, min_new: int, steps: int, max_seconds: float, batch_s
     """Stage 2: fine-tune the current checkpoint on the hybrid loss whenever enough new
     annotations arrived (or "train now" was pressed), publish or reject it by the validation
     gate, and between trainings evaluate it in simulation and roll back a worse one."""
-    from learner.daemon import STAGE2_TRAIN, LearnerConfig, run
+    from learner.daemon import run
     from learner.sim_eval import SimEvalConfig, check_current
     from store.blobs import open_blob_store
     from store.db import open_database

@@ -52,8 +52,9 @@ log = logging.getLogger(__name__)
 
 ACTOR = "learner"
 # the fine-tuning defaults: demonstrations weigh less, so folding is kept, not relearnt, and do
-# not train the pair scorer (HybridWeights says why); at most 90 s of steps so that feedback
-# reaches the workers within ~2 minutes (bench.feedback_latency)
+# not train the pair scorer (HybridWeights says why); at most 15 s of hybrid steps, as the scorer
+# pass (learner.scorer) does the ranking's hundreds of steps, so that an answer reaches the
+# workers within ~30 s of the last one needed (bench.feedback_latency: 22 s at load 7)
 STAGE2_TRAIN = TrainConfig(max_steps=60, max_seconds=15.0, demo_weight=0.1, feedback_weight=1.0, lr=3e-4,
                            demo_terms={"reward_c": 0.0, "reward_a": 0.0})
 
