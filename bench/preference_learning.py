@@ -38,7 +38,7 @@ class BenchConfig:
     pretrain_episodes: int = 16
     pretrain_minutes: float = 10.0
     pretrain_steps: int = 300
-    fling_states: int = 24  # stage 1b's flung states (foldloop pretrain --fling-states)
+    fling_states: int = 48  # stage 1b's flung states (foldloop pretrain --fling-states)
     episodes: int = 30  # episodes with the stage-1 checkpoint whose samples are answered
     workers: int = 2  # worker processes, for stage 1's collection and for the round
     oracle: str = "keypoints"

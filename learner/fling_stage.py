@@ -62,8 +62,8 @@ class FlingStageConfig:
         seed: which pairs are drawn and how the clouds are sampled.
     """
 
-    states: int = 24
-    pairs: int = 6
+    states: int = 48
+    pairs: int = 8
     oracle: Literal["quick", "rollout"] = "quick"
     workers: int = 1
     scorer: ScorerConfig = field(default_factory=lambda: ScorerConfig(steps=400))
