@@ -124,9 +124,11 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
                f"(untrained {result.untrained_scores['demo_loss']:.4g})")
     if result.fling is not None:
         fling = result.fling
-        click.echo(f"fling stage: {fling['flings']} flings from {fling['states']} states; held-out pair ranking "
-                   f"accuracy {fling['ranking_accuracy_before']:.3f} -> {fling['ranking_accuracy_after']:.3f} "
-                   f"({fling['held_out_comparisons']} comparisons of {fling['held_out_states']} states)")
+        ranking = (f"held-out pair ranking accuracy {fling['ranking_accuracy_before']:.3f} -> "
+                   f"{fling['ranking_accuracy_after']:.3f} ({fling['held_out_comparisons']} comparisons of "
+                   f"{fling['held_out_states']} states)" if fling["held_out_comparisons"] else
+                   "no held-out state to measure the ranking on (collect more episodes)")
+        click.echo(f"fling stage: {fling['flings']} flings from {fling['states']} states; {ranking}")
     if result.sim is not None:
         click.echo("held-out garments: " + _sim_line(result.sim))
         if baselines:

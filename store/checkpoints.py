@@ -8,6 +8,7 @@ that pointer, in the same transaction as the status change and its audit event.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 from sqlalchemy import func, select
@@ -22,6 +23,19 @@ from store.errors import Conflict, NotFound
 from store.models import Checkpoint, CurrentCheckpoint, utcnow
 
 log = logging.getLogger(__name__)
+
+
+def finite_json(value: Any) -> Any:
+    """``value`` with every NaN or infinite float as None (JSON null): a score that could not
+    be taken (no held-out data) or came out broken. PostgreSQL's JSON refuses NaN, SQLite's
+    stored it as a literal no other JSON reader takes; the learner decides on NaN before storing."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: finite_json(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(item) for item in value]
+    return value
 
 
 def add_checkpoint(
@@ -48,8 +62,8 @@ def add_checkpoint(
                     blob_hash=digest,
                     blob_size=len(data),
                     config_name=config_name,
-                    training_summary=training_summary or {},
-                    validation_metrics=validation_metrics or {},
+                    training_summary=finite_json(training_summary or {}),
+                    validation_metrics=finite_json(validation_metrics or {}),
                 )
                 session.add(checkpoint)
                 session.flush()
@@ -166,7 +180,7 @@ def record_metrics(db: Database, version: int, name: str, scores: dict[str, Any]
     evaluation after it was published), with an audit event carrying ``summary``."""
     with db.transaction() as session:
         checkpoint = _get(session, version)
-        checkpoint.validation_metrics = {**(checkpoint.validation_metrics or {}), name: scores}
+        checkpoint.validation_metrics = {**(checkpoint.validation_metrics or {}), name: finite_json(scores)}
         audit.record(session, actor, f"checkpoint.{name}_eval", "checkpoint", version, **summary)
         return checkpoint
 

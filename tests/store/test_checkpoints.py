@@ -8,6 +8,7 @@ from sqlalchemy import select
 from store.checkpoints import (
     add_checkpoint,
     current_checkpoint,
+    get_checkpoint,
     load_checkpoint_bytes,
     publish_checkpoint,
     record_metrics,
@@ -95,3 +96,17 @@ def test_recorded_metrics_join_the_ones_already_there(any_db, blobs):
     with any_db.session() as session:
         row = session.scalar(select(Checkpoint).where(Checkpoint.version == version))
     assert row.validation_metrics == {"coverage": 0.8, "sim": {"success_rate": 0.5}}
+
+
+def test_scores_that_could_not_be_taken_are_stored_as_null(any_db, blobs):
+    """PostgreSQL's JSON refuses NaN: a pretrain whose fling stage had no held-out state to
+    measure on failed to publish there (its summary held ranking accuracy NaN)."""
+    nan, inf = float("nan"), float("inf")
+    checkpoint = add_checkpoint(any_db, blobs, b"weights", category=GarmentCategory.long_sleeve, config_name="tiny",
+                                training_summary={"fling_stage": {"ranking_accuracy_before": nan, "losses": [1.0, inf]}},
+                                validation_metrics={"scores": {"demo_loss": nan, "action_accuracy": 0.5}})
+    record_metrics(any_db, checkpoint.version, "sim", {"success_rate": nan}, actor="test")
+    stored = get_checkpoint(any_db, checkpoint.version)
+    assert stored.training_summary == {"fling_stage": {"ranking_accuracy_before": None, "losses": [1.0, None]}}
+    assert stored.validation_metrics == {"scores": {"demo_loss": None, "action_accuracy": 0.5},
+                                         "sim": {"success_rate": None}}
