@@ -68,7 +68,7 @@ def _devices(value: str) -> int | str:
               help="In-process simulator workers collecting them.")
 @click.option("--steps", type=click.IntRange(1), default=STAGE1_TRAIN.max_steps, show_default=True,
               help="Training steps at most; training stops sooner once the held-out demonstration loss has "
-                   "stopped falling (checked every 25 steps).")
+                   "stopped falling (checked every 50 steps).")
 @click.option("--minutes", type=click.FloatRange(min=0.1), default=STAGE1_TRAIN.max_seconds / 60, show_default=True,
               help="Training minutes at most.")
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=STAGE1_TRAIN.batch_size, show_default=True)

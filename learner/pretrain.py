@@ -43,9 +43,12 @@ from store.rounds import RoundSpec, change_round, start_round
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# until the held-out demonstration loss has not improved for 4 checks 25 steps apart, or 3,000 steps
+# until the held-out demonstration loss has not improved for 6 checks 50 steps apart, or 3,000
+# steps. The loss is noisy at this learning rate: on 150 episodes it went 3.72, 8.17, 6.08, 3.98,
+# 4.04 at steps 100-200, and 4 checks 25 steps apart stopped it at step 200 with 626 demonstrations
+# seen not even three times (success 0 of 12, where 30 episodes trained to step 275 made 1 of 12)
 STAGE1_TRAIN = TrainConfig(max_steps=3000, max_seconds=1800.0, lr=1e-3, demo_weight=1.0, feedback_weight=0.0,
-                           eval_every=25, patience=4)
+                           eval_every=50, patience=6)
 FINISHED = (EpisodeStatus.succeeded, EpisodeStatus.failed)
 
 
