@@ -157,3 +157,23 @@ def test_a_rejected_candidate_is_not_retrained_from_the_same_data(store, annotat
     assert due(db, cfg) is None  # the same 6 annotations again would make the same candidate
     make_feedback(db, blobs, annotators[1], samples=4, seed=7)
     assert "4 new annotations since v2's data" in due(db, cfg)
+
+
+def test_the_newest_trainings_data_counts_whatever_became_of_it(any_db, blobs, tmp_path):
+    """``due``'s reads (the checkpoints' watermarks, the annotations past them) on both databases."""
+    from factories import make_accounts
+
+    from learner.daemon import latest_annotation, tried_watermark
+    from store.checkpoints import add_checkpoint, reject_checkpoint
+
+    annotator = make_accounts(any_db, annotators=1).annotators[0].id
+    make_feedback(any_db, blobs, annotator, samples=3)
+    publish_untrained(any_db, blobs)
+    assert tried_watermark(any_db, CATEGORY) == (0, 1)
+    assert "3 new annotations since v1" in due(any_db, config(tmp_path, min_new=3))
+    newest = latest_annotation(any_db, CATEGORY)
+    rejected = add_checkpoint(any_db, blobs, b"weights", category=CATEGORY, config_name="tiny", parent_version=1,
+                              training_summary={"annotation_watermark": newest})
+    reject_checkpoint(any_db, rejected.version, actor="test", reason="worse")
+    assert tried_watermark(any_db, CATEGORY) == (newest, rejected.version)
+    assert due(any_db, config(tmp_path, min_new=1)) is None
