@@ -17,7 +17,7 @@ import learner.daemon as daemon
 from learner.train import train
 from store.blobs import LocalBlobStore
 from store.db import Database
-from tests.learner.store_data import CATEGORY, KILL_TRAIN
+from tests.learner.store_data import CATEGORY, KILL_TRAIN, LENIENT
 
 
 def _die(*_args, **_kwargs) -> None:
@@ -31,7 +31,8 @@ def main() -> None:
         daemon.train = lambda *a, **k: train(*a, **k, on_step=lambda step, _: step == 3 and _die())
     else:
         daemon.publish_checkpoint = _die
-    config = daemon.LearnerConfig(CATEGORY, min_new=1, train=KILL_TRAIN, state_dir=Path(state_dir))
+    config = daemon.LearnerConfig(CATEGORY, min_new=1, train=KILL_TRAIN, tolerance=LENIENT,
+                                  state_dir=Path(state_dir))
     daemon.train_once(Database(url), LocalBlobStore(Path(blob_dir)), config)
     raise SystemExit("the harness was not killed")
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from factories import prediction, tshirt_cloud
 
+from learner.evaluation import GateTolerance
 from learner.train import TrainConfig
 from policy.checkpoint import checkpoint_bytes
 from policy.config import TINY
@@ -172,6 +173,8 @@ def publish_untrained(db: Database, blobs: BlobStore, seed: int = 0) -> int:
 # short stage-2 training for the daemon's tests: state saved every 2 steps
 KILL_TRAIN = TrainConfig(
     max_steps=5, batch_size=2, save_every=2, lr=3e-4, demo_weight=0.1, accelerator="cpu")
+# a gate that passes any finite candidate: tests that measure or kill an update are not about the gate
+LENIENT = GateTolerance(accuracy=1.0, demo_loss_fraction=100.0)
 
 
 def register_sim_garments(db: Database, per_split: int = 1) -> list[Garment]:

@@ -18,6 +18,7 @@ from store.models import AuditEvent, Checkpoint
 from tests.learner.store_data import (
     CATEGORY,
     KILL_TRAIN,
+    LENIENT,
     make_demonstrations,
     make_feedback,
     publish_untrained,
@@ -25,7 +26,6 @@ from tests.learner.store_data import (
 )
 
 HARNESS = Path(__file__).with_name("kill_harness.py")
-LENIENT = GateTolerance(accuracy=1.0, demo_loss_fraction=100.0)
 
 
 @pytest.fixture

@@ -12,17 +12,16 @@ import dataclasses
 import pytest
 
 from learner.daemon import STAGE2_TRAIN, LearnerConfig, train_once
-from learner.evaluation import GateTolerance
 from store.checkpoints import get_checkpoint
 from tests.learner.store_data import (
     CATEGORY,
+    LENIENT,
     make_demonstrations,
     make_fold_feedback,
     make_ranked_feedback,
     publish_untrained,
 )
 
-LENIENT = GateTolerance(accuracy=1.0, demo_loss_fraction=100.0)  # the update is measured, not gated
 # the production update bound by its step count, not by seconds a loaded machine makes fewer steps of
 BY_STEPS = dataclasses.replace(STAGE2_TRAIN, max_seconds=600.0)
 
