@@ -134,9 +134,10 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
 
 
 def worker_command(backend: str) -> str:
-    """The command that starts a worker for a backend (a real rig runs its own worker)."""
-    return f"foldloop worker --backend {backend}" if backend in (Backend.sim.value, Backend.replay.value) \
-        else f"a worker on the {backend} rig"
+    """The command that starts a worker for a backend (a lab's rig names its factory)."""
+    if backend == Backend.rig.value:
+        return "foldloop worker --backend rig --rig MODULE:FACTORY"
+    return f"foldloop worker --backend {backend}"
 
 
 def unserved_rounds(rounds: list[dict[str, Any]], workers: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -60,7 +60,7 @@ class ComparisonLabel(str, enum.Enum):
 class Backend(str, enum.Enum):
     sim = "sim"
     replay = "replay"
-    real = "real"
+    rig = "rig"  # a lab's own robot, driven through `foldloop worker --backend rig --rig MODULE:FACTORY`
 
 
 class RoundPolicy(str, enum.Enum):

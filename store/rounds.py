@@ -148,7 +148,11 @@ def _policy_problems(session: Session, spec: RoundSpec) -> list[str]:
     must be published and of the round's category."""
     if spec.policy is RoundPolicy.expert:
         problems = []
-        if spec.backend is not Backend.sim:
+        if spec.backend is Backend.rig:
+            problems.append("the scripted expert runs only in the simulator (backend sim), not on rig: it reads "
+                            "the simulator's ground truth, which a lab's rig has none of (start the rig round "
+                            "with the checkpoint policy)")
+        elif spec.backend is not Backend.sim:
             problems.append(f"the scripted expert runs only in the simulator (backend sim), not on {spec.backend.value}")
         if spec.pinned_checkpoint_version is not None:
             problems.append("an expert round uses no checkpoint; leave the checkpoint at latest")

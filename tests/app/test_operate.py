@@ -78,7 +78,7 @@ BAD_ROUND_FORMS = [
     ({"category": "short_sleeve"}, b"is long_sleeve, not short_sleeve"),
     ({"backend": "hologram"}, b"unknown backend 'hologram'"),
     ({"policy": "oracle"}, b"unknown policy 'oracle'"),
-    ({"policy": "expert", "backend": "real"}, b"scripted expert runs only in the simulator (backend sim), not on real"),
+    ({"policy": "expert", "backend": "rig"}, b"scripted expert runs only in the simulator (backend sim), not on rig"),
 ]
 
 

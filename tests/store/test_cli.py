@@ -105,7 +105,7 @@ def test_a_round_started_from_the_cli_shows_in_status(run):
         (["--checkpoint", "99"], "checkpoint v99 is not a published checkpoint"),
         ([], 'no checkpoint of long_sleeve is published yet, so "latest" has nothing to run'),
         (["--episodes", "0"], "episodes must be between 1 and"),
-        (["--policy", "expert", "--backend", "real"], "scripted expert runs only in the simulator"),
+        (["--policy", "expert", "--backend", "rig"], "ground truth, which a lab's rig has none of"),
     ],
 )
 def test_the_cli_is_held_to_the_stores_round_rules(run, args, message):

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from factories import make_garment
-from sqlalchemy import select
+from sqlalchemy import select, text
+from sqlalchemy.exc import IntegrityError
 
 from store.enums import Backend, GarmentCategory, InitRecipe
 from store.migrate import alembic_config, current_revision, upgrade
-from store.models import Base, Episode
+from store.models import Base, CollectionRound, Episode, WorkerHeartbeat
 from store.rounds import RoundSpec, start_round
 
 
@@ -41,3 +43,22 @@ def test_episodes_written_under_the_old_recipe_name_are_renamed(any_db):
 def _recipe_kinds(db) -> set[str]:
     with db.engine.connect() as connection:
         return {recipe["kind"] for recipe in connection.scalars(select(Episode.init_recipe))}
+
+
+def test_rounds_and_heartbeats_of_the_real_backend_become_rig(any_db):
+    """A store from before 0010 says ``real``; after it, ``rig``, and ``real`` is refused."""
+    garment = make_garment(any_db)
+    spec = RoundSpec(name="r", category=GarmentCategory.long_sleeve, garment_ids=[garment.id],
+                     target_episodes=1, backend=Backend.sim, seed=1)
+    round_id = start_round(any_db, spec, actor="test").id
+    command.downgrade(alembic_config(any_db.url), "0009")
+    with any_db.engine.begin() as connection:
+        connection.execute(text("UPDATE collection_rounds SET backend = 'real'"))
+        connection.execute(text("INSERT INTO worker_heartbeats (worker_id, hostname, backend, state, message, "
+                                "last_seen) VALUES ('w', 'h', 'real', 'idle', '', CURRENT_TIMESTAMP)"))
+    upgrade(any_db.url)
+    with any_db.session() as session:
+        assert session.get(CollectionRound, round_id).backend is Backend.rig
+        assert session.get(WorkerHeartbeat, "w").backend is Backend.rig
+    with pytest.raises(IntegrityError), any_db.engine.begin() as connection:
+        connection.execute(text("UPDATE collection_rounds SET backend = 'real'"))

@@ -139,7 +139,7 @@ def test_a_round_pins_a_published_checkpoint_of_its_category(db, blobs):
         ({"pinned_checkpoint_version": 99}, "checkpoint v99 is not a published checkpoint"),
         ({"pinned_checkpoint_version": "candidate"}, r"checkpoint v\d+ is not a published checkpoint"),
         ({"pinned_checkpoint_version": "short_sleeve"}, r"checkpoint v\d+ is for short_sleeve, not long_sleeve"),
-        ({"policy": RoundPolicy.expert, "backend": Backend.real}, "scripted expert runs only in the simulator"),
+        ({"policy": RoundPolicy.expert, "backend": Backend.rig}, "not on rig: it reads the simulator's ground truth"),
         ({"policy": RoundPolicy.expert, "backend": Backend.replay}, "not on replay"),
         ({"policy": RoundPolicy.expert, "pinned_checkpoint_version": 1}, "an expert round uses no checkpoint"),
     ],
@@ -163,7 +163,7 @@ def test_bad_rounds_are_refused(db, blobs, changes, message):
 def test_a_refusal_names_every_problem_at_once(db):
     garment = make_garment(db)
     spec = RoundSpec(category=GarmentCategory.long_sleeve, garment_ids=[garment.id, 999], target_episodes=0,
-                     exploration_rate=-1.0, policy=RoundPolicy.expert, backend=Backend.real)
+                     exploration_rate=-1.0, policy=RoundPolicy.expert, backend=Backend.rig)
     with pytest.raises(InvalidInput) as refused:
         start_round(db, spec, actor="t")
     assert str(refused.value).count("; ") == 3  # episodes, exploration, garment 999, the expert's backend
