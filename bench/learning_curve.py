@@ -50,6 +50,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from learner.evaluation import bootstrap
+
 log = logging.getLogger("bench.learning_curve")
 
 ARMS = ("rollout", "quick", "keypoints", "ablation", "expert")
@@ -245,13 +247,6 @@ def evaluation(config: CurveConfig):  # -> SimEvalConfig
     from learner.sim_eval import SimEvalConfig
 
     return SimEvalConfig(episodes=config.eval_episodes, seed=10_000 + config.seed, sim_spacing=config.sim_spacing)
-
-
-def bootstrap(values: list[float], rng: np.random.Generator, draws: int = 2000) -> tuple[float, float, float]:
-    """Mean and the 95 % percentile-bootstrap interval over evaluation episodes."""
-    data = np.asarray(values, dtype=float)
-    means = rng.choice(data, (draws, len(data))).mean(axis=1)
-    return float(data.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def point(scores: dict[str, Any], feedback: int, version: int | None, seconds: float, seed: int) -> dict[str, Any]:

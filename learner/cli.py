@@ -17,6 +17,7 @@ from learner.fling_stage import FlingStageConfig
 from learner.daemon import STAGE2_TRAIN, LearnerConfig
 from learner.pretrain import STAGE1_TRAIN, PretrainConfig
 from learner.scorer import ScorerConfig
+from learner.sim_eval import SimEvalConfig
 from store.enums import GarmentCategory
 
 CATEGORIES = click.Choice([c.value for c in GarmentCategory])
@@ -73,7 +74,7 @@ def _devices(value: str) -> int | str:
               help="Training minutes at most.")
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=STAGE1_TRAIN.batch_size, show_default=True)
 @click.option("--lr", type=click.FloatRange(min=0.0, min_open=True), default=STAGE1_TRAIN.lr, show_default=True)
-@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
+@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=SimEvalConfig.episodes, show_default=True,
               help="Episodes on the held-out garments after training (0: skip).")
 @click.option("--baselines", is_flag=True, help="Also evaluate the scripted expert and the untrained network.")
 @click.option("--sim-spacing", type=click.FloatRange(0.01, 0.1), default=0.04, show_default=True,
@@ -86,7 +87,7 @@ def _devices(value: str) -> int | str:
 @click.option("--fling-pairs", type=click.IntRange(2, 28), default=FlingStageConfig.pairs, show_default=True,
               help="Pairs flung from each of those states.")
 @click.option("--fling-oracle", type=click.Choice(["quick", "rollout"]), default=FlingStageConfig.oracle,
-              show_default=True, help="quick: the solver at half its substeps (72 %% of the cost); rollout: the "
+              show_default=True, help="quick: the solver at half its substeps (72 % of the cost); rollout: the "
                                       "worker's own.")
 @click.option("--state-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("var/learner"),
               show_default=True, help="Where the resumable training state lives.")
@@ -97,7 +98,7 @@ def pretrain(category: str, config_name: str, episodes: int, workers: int, steps
     publish version 1. Run it again after an interruption: it goes on where it stopped."""
     from learner.pretrain import expert_baseline
     from learner.pretrain import pretrain as run_pretrain
-    from learner.sim_eval import SimEvalConfig, evaluate, held_out_garments, model_decider
+    from learner.sim_eval import evaluate, held_out_garments, model_decider
     from policy.config import get_config
     from policy.ufonet import UFONet
     from store.blobs import open_blob_store
@@ -160,8 +161,9 @@ def _sim_line(scores: dict) -> str:
 @click.option("--batch-size", type=click.IntRange(1, 1024), default=STAGE2_TRAIN.batch_size, show_default=True)
 @click.option("--demo-weight", type=click.FloatRange(min=0.0), default=STAGE2_TRAIN.demo_weight, show_default=True,
               help="Weight of the demonstration loss beside the feedback loss (1).")
-@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=4, show_default=True,
-              help="Simulation episodes per checkpoint evaluation between trainings (0: none).")
+@click.option("--eval-episodes", type=click.IntRange(0, 1000), default=SimEvalConfig.episodes, show_default=True,
+              help="Simulation episodes per checkpoint evaluation between trainings, the same for a checkpoint "
+                   "and its parent; it is rolled back when worse beyond their paired difference's noise (0: none).")
 @click.option("--poll", "poll_seconds", type=click.FloatRange(min=0.1), default=10.0, show_default=True)
 @click.option("--devices", default="1", show_default=True, help="'auto' or how many devices to train on.")
 @click.option("--loader-workers", type=click.IntRange(0, 64), default=0, show_default=True,
@@ -179,7 +181,7 @@ def learner(category: str, min_new: int, steps: int, max_seconds: float, batch_s
     annotations arrived (or "train now" was pressed), publish or reject it by the validation
     gate, and between trainings evaluate it in simulation and roll back a worse one."""
     from learner.daemon import run
-    from learner.sim_eval import SimEvalConfig, check_current
+    from learner.sim_eval import check_current
     from store.blobs import open_blob_store
     from store.db import open_database
 

@@ -14,6 +14,7 @@ from collections import defaultdict
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from learner.datasets import HAS_POINTS, DemonstrationDataset, FeedbackDataset, make_loader
@@ -125,6 +126,23 @@ def regression(name: str, new: float, old: float, *, higher_is_better: bool, all
     if worse_by <= allowed:  # False for NaN
         return None
     return f"{name} {new:.4g} vs {against} {old:.4g} (worse by {worse_by:.4g}, tolerance {allowed:.4g})"
+
+
+def bootstrap(values: list[float], rng: np.random.Generator, draws: int = 2000) -> tuple[float, float, float]:
+    """Mean and its 95 % percentile-bootstrap interval: over evaluation episodes, or over the
+    per-episode differences of two checkpoints run on the same episodes (a paired comparison)."""
+    data = np.asarray(values, dtype=float)
+    means = rng.choice(data, (draws, len(data))).mean(axis=1)
+    return float(data.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def noise(differences: list[float], seed: int = 0) -> float:
+    """Half the width of the paired 95 % interval of ``differences``: a change smaller than this is
+    what the same two checkpoints could show on other episodes, so it is no reason to act."""
+    if len(differences) < 2:
+        return 0.0
+    _, low, high = bootstrap(differences, np.random.default_rng(seed))
+    return (high - low) / 2
 
 
 def gate(candidate: dict[str, float], current: dict[str, float], tolerance: GateTolerance) -> list[str]:

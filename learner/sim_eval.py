@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from learner.evaluation import regression
+from learner.evaluation import noise, regression
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
 from policy.policy import Policy
 from policy.ufonet import UFONet
@@ -53,8 +53,9 @@ from store.models import Garment
 log = logging.getLogger(__name__)
 
 ACTOR = "learner"
-# the scores a checkpoint is compared with its parent on (SimEvalConfig.tolerance: how much lower it may be)
-SIM_SCORES = ("coverage_after_unfolding", "iou_after_unfolding", "success_rate")
+# the scores a checkpoint is compared with its parent on (SimEvalConfig.tolerance: how much lower it
+# may be), each the mean of a per-episode value
+SIM_SCORES = {"coverage_after_unfolding": "coverage", "iou_after_unfolding": "iou", "success_rate": "success"}
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class SimEvalConfig:
             ``SIM_SCORES`` before it is rolled back.
     """
 
-    episodes: int = 4
+    episodes: int = 12
     seed: int = 10_000
     max_steps: int = 10
     sim_spacing: float | None = 0.04
@@ -185,10 +186,26 @@ def _sim_scores(db: Database, blobs: BlobStore, version: int, config: SimEvalCon
 
 def worse_by(child: dict[str, Any], parent: dict[str, Any], tolerance: float) -> list[str]:
     """The scores on which ``child`` is lower than ``parent`` by more than ``tolerance`` (or NaN),
-    by the gate's own rule (``learner.evaluation.regression``)."""
-    reasons = (regression(name, child[name], parent[name], higher_is_better=True, allowed=tolerance,
-                          against="parent") for name in SIM_SCORES)
-    return [reason for reason in reasons if reason is not None]
+    by the gate's own rule (``learner.evaluation.regression``). Both ran the same episodes, so the
+    tolerance is at least the paired difference's own noise: on 12 episodes a success rate moves
+    by 1/12 when one fold lands differently, and that is no reason to roll back."""
+    reasons = []
+    for name, per_episode in SIM_SCORES.items():
+        allowed = max(tolerance, noise(_differences(child, parent, per_episode)))
+        reason = regression(name, child[name], parent[name], higher_is_better=True, allowed=allowed,
+                            against="parent")
+        if reason is not None:
+            reasons.append(reason)
+    return reasons
+
+
+def _differences(child: dict[str, Any], parent: dict[str, Any], per_episode: str) -> list[float]:
+    """Episode-by-episode child - parent of one score (empty when the two did not run the same episodes)."""
+    mine = (child.get("per_episode") or {}).get(per_episode)
+    theirs = (parent.get("per_episode") or {}).get(per_episode)
+    if mine is None or theirs is None or len(mine) != len(theirs) or child.get("seed") != parent.get("seed"):
+        return []
+    return [float(a) - float(b) for a, b in zip(mine, theirs)]
 
 
 def check_current(db: Database, blobs: BlobStore, category: GarmentCategory, config: SimEvalConfig) -> int | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 
@@ -91,6 +92,24 @@ def test_worse_by_names_each_score_beyond_the_tolerance():
     broken = {**parent, "success_rate": float("nan")}  # a NaN score never passes, either side
     assert [r.split()[0] for r in worse_by(broken, parent, 0.05)] == ["success_rate"]
     assert [r.split()[0] for r in worse_by(parent, broken, 0.05)] == ["success_rate"]
+
+
+def _scores(success: list[bool], seed: int = 10_000) -> dict:
+    coverage = [0.8] * len(success)
+    return {"coverage_after_unfolding": 0.8, "iou_after_unfolding": 0.5, "success_rate": float(np.mean(success)),
+            "seed": seed, "per_episode": {"coverage": coverage, "iou": [0.5] * len(success), "success": success}}
+
+
+def test_a_drop_within_the_paired_noise_of_the_same_episodes_is_no_rollback():
+    parent = _scores([True] * 6 + [False] * 6)
+    # one fold in 12 that landed otherwise: 1/12 lower, within the paired interval of its episodes
+    one_off = _scores([True] * 5 + [False] * 7)
+    assert worse_by(one_off, parent, 0.05) == []
+    # five of the parent's six folds lost: beyond any noise of 12 paired episodes
+    worse = _scores([True] + [False] * 11)
+    assert [r.split()[0] for r in worse_by(worse, parent, 0.05)] == ["success_rate"]
+    # not the same episodes: no pairing, the tolerance alone decides
+    assert [r.split()[0] for r in worse_by(_scores([True] * 5 + [False] * 7, seed=1), parent, 0.05)] == ["success_rate"]
 
 
 def test_an_interrupted_pretrain_goes_on_with_its_round(db, tmp_path):
