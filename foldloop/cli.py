@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "status": "store.cli:status",
     "sim": "robot_worker.sim.cli:sim",
     "worker": "robot_worker.cli:worker",
+    "rig": "robot_worker.cli:rig",
     "garments": "store.cli:garments",
     "rounds": "store.cli:rounds_group",
     "web": "app.cli:web",

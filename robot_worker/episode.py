@@ -77,6 +77,7 @@ class EpisodeResult:
     final_iou: float | None
     steps: int  # executed actions
     reason: str
+    rig_stopped: bool = False  # the rig raised RigStopped (a replay ran out, an emergency stop)
 
 
 @dataclass
@@ -112,7 +113,8 @@ def run_episode(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.rando
     try:
         return _steps(rig, decider, config, rng, record, stop, state)
     except RigStopped as error:
-        return _result(EpisodeStatus.failed, False, None, state.executed, f"the rig stopped: {error}")
+        return replace(_result(EpisodeStatus.failed, False, None, state.executed, f"the rig stopped: {error}"),
+                       rig_stopped=True)
 
 
 def _steps(rig: Rig, decider: Decider, config: EpisodeConfig, rng: np.random.Generator,

@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from robot_worker.rig import Frame, RigStopped
-from robot_worker.segment import Segmenter, back_project_image, segment_garment
+from robot_worker.rig import Frame, RigStopped, frame_from_image
+from robot_worker.segment import Segmenter, segment_garment
 from store.enums import InitRecipe
 from store.errors import InvalidInput
 
@@ -139,17 +139,6 @@ def _npz_frame(path: Path, segmenter: Segmenter = segment_garment) -> Recorded:
         intrinsics, extrinsics = data["intrinsics"].astype(float), data["extrinsics"].astype(float)
         mask = data["mask"].astype(bool) if "mask" in data.files else segmenter(rgb, depth, intrinsics, extrinsics)
     return Recorded(frame_from_image(rgb, depth, mask, intrinsics, extrinsics))
-
-
-def frame_from_image(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray,
-                     extrinsics: np.ndarray) -> Frame:
-    """A real camera's ``Frame``: the mask's pixels back-projected (row-major), no ground truth."""
-    if not (rgb.shape[:2] == depth.shape == mask.shape):
-        raise InvalidInput(f"rgb {rgb.shape}, depth {depth.shape} and mask {mask.shape} must share (H, W)")
-    mask = mask & np.isfinite(depth) & (depth > 0)
-    points = back_project_image(depth, intrinsics, extrinsics)[mask]
-    return Frame(rgb=rgb, depth=depth, mask=mask, points_xyz=points.astype(np.float32), points_rgb=rgb[mask],
-                 points_nocs=None, points_vertex=None, intrinsics=intrinsics, extrinsics=extrinsics)
 
 
 def _mcap_recordings(path: Path) -> list[list[Recorded]]:

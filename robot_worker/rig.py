@@ -5,14 +5,16 @@ everything the rig's camera gave, from which that observation and the logged sam
 
 A rig is anything with the methods of ``Rig`` (a structural protocol, the shape of LeRobot's
 ``robots/robot.py``): ``robot_worker.sim.rig.SimRig`` is one, ``robot_worker.replay.ReplayRig``
-another, and ``tests/mocks/mock_rig.py`` a third that the episode loop is tested against.
+another, ``tests/mocks/mock_rig.py`` a third that the episode loop is tested against, and
+``examples/lab_rig.py`` a lab's, in one file.
 
 What a lab implements for its own dual-arm rig (a class with these methods, nothing to inherit):
 
 - ``observe()``: grab an RGB-D frame from the calibrated overhead camera, segment the garment
-  (``robot_worker.segment.segment_garment``: the table plane removed by open3d RANSAC plus
+  (``robot_worker.calibration.Calibration.segment``: the calibrated table plane removed plus
   depth and colour thresholds; pass your own ``Segmenter`` for a learned one), back-project the
-  mask to world-frame points and return a ``Frame`` with ``points_nocs``/``points_vertex`` None.
+  mask to world-frame points (``frame_from_image``) and return a ``Frame`` with
+  ``points_nocs``/``points_vertex`` None.
 - ``fling(left, right)``, ``pick_and_place(...)``, ``drag(...)``: run the primitive with the left
   arm (the one at smaller world x) on the first point of each pair; return an ``Outcome``-like
   object whose ``ok`` is False, with a ``reason``, when the grasp missed or the arm refused.
@@ -22,17 +24,29 @@ What a lab implements for its own dual-arm rig (a class with these methods, noth
   the recipe and an outcome.
 - ``metrics()``: ground truth when the rig has it (the simulator), else None.
 - raise ``RigStopped`` from any of them when the episode cannot go on (an emergency stop).
+- optionally ``connect()`` and ``close()`` (or ``__enter__``/``__exit__``): the worker opens its
+  rig once, before its first claim, and closes it on every way out (``connected``).
+
+``foldloop rig check MODULE:FACTORY`` (``robot_worker.rig_check``) tells a lab whether its class
+does all this before an arm moves; ``foldloop worker --backend rig --rig MODULE:FACTORY`` runs it.
 """
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from robot_worker.segment import back_project_image
 from store.enums import ActionType, AnnotationAction, InitRecipe
+from store.errors import FoldLoopError, InvalidInput
 from store.payloads import POINT_COUNTS
+
+log = logging.getLogger(__name__)
 
 # how many world-frame points each executed action carries, in the store's order: the same
 # counts an annotation of that action carries (fling (left, right); the others (left pick,
@@ -75,8 +89,14 @@ class Action:
 
 
 class RigStopped(Exception):
-    """The rig cannot go on with this episode (a recording ran out, an emergency stop); the
-    episode fails with this message."""
+    """The rig cannot go on with this episode. A replay's recording ran out: the episode fails
+    with this message. A lab's rig (an emergency stop): the episode is handed back and the
+    worker stops, since the rig needs a person before it moves again."""
+
+
+class RigFailed(FoldLoopError):
+    """A lab's rig could not be opened or closed (``connect()`` raised: a camera unplugged, an
+    arm's controller not reachable); said in one line, not as a traceback."""
 
 
 class Outcome(Protocol):
@@ -95,6 +115,10 @@ class GroundTruth(Protocol):
     fold2: bool
 
     def as_dict(self) -> dict[str, Any]: ...
+
+
+# the methods of ``Rig`` every rig has; ``connect`` and ``close`` are optional
+RIG_METHODS = ("reset", "observe", "reachable", "fling", "pick_and_place", "drag", "metrics")
 
 
 @runtime_checkable
@@ -118,6 +142,64 @@ class Rig(Protocol):
     def metrics(self) -> GroundTruth | None: ...
 
 
+def missing_methods(rig: object) -> list[str]:
+    """The methods of ``Rig`` that ``rig`` lacks (or has as something not callable)."""
+    return [name for name in RIG_METHODS if not callable(getattr(rig, name, None))]
+
+
+@contextmanager
+def connected(rig: Rig) -> Iterator[Rig]:
+    """``rig`` opened for the ``with`` block and closed on every way out of it (an exception,
+    Ctrl-C, a RigStopped): ``__enter__``/``__exit__`` when the rig is a context manager, else its
+    ``connect()``/``close()`` where it has them, else nothing (the simulator). A connect that
+    raises is a RigFailed; a close that raises is logged, so it never hides why the block ended."""
+    if hasattr(rig, "__enter__") and hasattr(rig, "__exit__"):
+        _call(rig.__enter__, "entering the rig")
+        try:
+            yield rig
+        except BaseException as error:
+            if not rig.__exit__(type(error), error, error.__traceback__):
+                raise
+        else:
+            _close(lambda: rig.__exit__(None, None, None))
+        return
+    connect, close = getattr(rig, "connect", None), getattr(rig, "close", None)
+    if callable(connect):
+        _call(connect, "connect()")
+    try:
+        yield rig
+    finally:
+        if callable(close):
+            _close(close)
+
+
+def _call(method: Any, what: str) -> None:
+    try:
+        method()
+    except Exception as error:  # noqa: BLE001 - a lab's hardware code: any error means "not connected"
+        raise RigFailed(f"the rig could not be opened: {what} raised {type(error).__name__}: {error}") from None
+
+
+def _close(close: Any) -> None:
+    try:
+        close()
+        log.info("rig closed")
+    except Exception as error:  # noqa: BLE001 - nothing is left to do but say so
+        log.error("the rig did not close cleanly: %s: %s", type(error).__name__, error)
+
+
+def frame_from_image(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsics: np.ndarray,
+                     extrinsics: np.ndarray) -> Frame:
+    """A real camera's ``Frame``: the mask's pixels (where the depth is valid) back-projected in
+    row-major order with the camera's intrinsics and camera-to-world extrinsics; no ground truth."""
+    if not (rgb.shape[:2] == depth.shape == mask.shape):
+        raise InvalidInput(f"rgb {rgb.shape}, depth {depth.shape} and mask {mask.shape} must share (H, W)")
+    mask = mask & np.isfinite(depth) & (depth > 0)
+    points = back_project_image(depth, intrinsics, extrinsics)[mask]
+    return Frame(rgb=rgb, depth=depth, mask=mask, points_xyz=points.astype(np.float32), points_rgb=rgb[mask],
+                 points_nocs=None, points_vertex=None, intrinsics=intrinsics, extrinsics=extrinsics)
+
+
 def execute(rig: Rig, action: Action) -> Outcome | None:
     """Run ``action`` on ``rig`` (``done`` runs nothing and returns None)."""
     p = action.points  # [left pick, right pick, left place, right place] or [left, right]
@@ -130,13 +212,14 @@ def execute(rig: Rig, action: Action) -> Outcome | None:
     return rig.pick_and_place(p[0], p[2], p[1], p[3])
 
 
-def camera_fields(frame: Frame) -> dict[str, Any]:
+def camera_fields(frame: Frame, calibration: dict[str, Any] | None = None) -> dict[str, Any]:
     """The sample's ``camera`` field: intrinsics (3x3), camera-to-world extrinsics (4x4) and the
-    image size, as the app and the MCAP export read it. Written only here."""
+    image size, as the app and the MCAP export read it, and on a calibrated rig the calibration's
+    table plane and file (``Calibration.sample_fields``). Written only here."""
     height, width = frame.depth.shape
     return {"intrinsics": np.asarray(frame.intrinsics, dtype=float).tolist(),
             "extrinsics": np.asarray(frame.extrinsics, dtype=float).tolist(),
-            "width": int(width), "height": int(height)}
+            "width": int(width), "height": int(height), **(calibration or {})}
 
 
 def frame_arrays(frame: Frame) -> dict[str, np.ndarray]:

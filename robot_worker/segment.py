@@ -50,32 +50,43 @@ def back_project_image(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np
 
 
 def segment_garment(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
-                    config: SegmentConfig = SegmentConfig()) -> np.ndarray:
-    """(H, W) bool mask of the garment in a frame of a garment on a table (see the module)."""
-    import open3d as o3d
-
+                    config: SegmentConfig = SegmentConfig(), table_plane: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool mask of the garment in a frame of a garment on a table (see the module).
+    ``table_plane`` (4,) ``(a, b, c, d)``, unit normal up, is a calibrated table
+    (``robot_worker.calibration``): used as it is instead of fitting one to the depth."""
     if rgb.shape != depth.shape + (3,):
         raise ValueError(f"rgb {rgb.shape} must be depth's {depth.shape} x 3")
     world = back_project_image(depth, intrinsics, extrinsics)  # (H, W, 3)
     valid = np.isfinite(world).all(axis=-1)
-    points = world[valid]
-    if len(points) < 3:
+    if valid.sum() < 3:
         return np.zeros(depth.shape, bool)
-    rng = np.random.default_rng(0)
-    sample = points[rng.choice(len(points), min(len(points), config.plane_sample), replace=False)]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
-    plane, inliers = cloud.segment_plane(config.plane_threshold, ransac_n=3, num_iterations=200)
-    normal, offset = np.asarray(plane[:3]), float(plane[3])
-    scale = float(np.linalg.norm(normal))
-    height = (world @ normal + offset) / scale  # (H, W) signed distance to the table plane
-    if np.nanmedian(height[valid]) < 0:  # orient the normal upwards: most of the frame is table
-        height = -height
+    plane = fit_table_plane(world[valid], config) if table_plane is None else np.asarray(table_plane, dtype=float)
+    height = world @ plane[:3] + plane[3]  # (H, W) signed distance to the table plane
     on_table = valid & (np.abs(height) < config.plane_threshold)
     table_colour = np.median(rgb[on_table].astype(np.float32), axis=0) if on_table.any() else np.zeros(3)
     colour_gap = np.linalg.norm(rgb.astype(np.float32) - table_colour, axis=-1)
     candidate = (valid & (height > config.min_height) & (height < config.max_height)
                  & (colour_gap > config.colour_threshold))
     return _largest_blob(world, candidate, config.cluster_eps)
+
+
+def fit_table_plane(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+    """(4,) ``(a, b, c, d)`` of the dominant plane of world-frame points (M, 3) (open3d RANSAC on
+    ``config.plane_sample`` of them), unit normal pointing up."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(0)
+    sample = points[rng.choice(len(points), min(len(points), config.plane_sample), replace=False)]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
+    plane, _inliers = cloud.segment_plane(config.plane_threshold, ransac_n=3, num_iterations=200)
+    plane = np.asarray(plane, dtype=float) / float(np.linalg.norm(plane[:3]))
+    # orient the normal upwards: what is off the table (the garment) lies above it; with nothing
+    # off it (a bare, noiseless table) the world's +z decides
+    height = sample @ plane[:3] + plane[3]
+    above, below = int((height > config.plane_threshold).sum()), int((height < -config.plane_threshold).sum())
+    if below > above or (below == above and plane[2] < 0):
+        plane = -plane
+    return plane
 
 
 def _largest_blob(world: np.ndarray, candidate: np.ndarray, eps: float) -> np.ndarray:

@@ -6,6 +6,13 @@ the next pending episode of a running round of its backend, loads the round's ch
 category's current one or the pinned version, reused while the version is unchanged) and runs
 the episode. SIGTERM or Ctrl-C lets the step in flight finish and be logged; the episode is
 then given back (a fresh copy is queued) and the process exits 0.
+
+A simulator or replay rig is built for each episode (it is the episode's garment and seed, or
+its recording). A lab's rig (backend ``rig``) is the robot itself: it is built from its factory
+(``robot_worker.rig_factory``) and connected once, before the first claim, used for every
+episode and closed on every way out: a signal, a ``RigStopped`` (an emergency stop: the episode
+is handed back and the worker stops, exit 1), or a crash (the episode is handed back, then the
+error surfaces).
 """
 
 from __future__ import annotations
@@ -16,7 +23,8 @@ import os
 import signal
 import socket
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +34,9 @@ from sqlalchemy import select
 from policy.policy import Policy
 from robot_worker.decide import Decider, ExpertDecider, ModelDecider
 from robot_worker.episode import EpisodeConfig, EpisodeResult, Step, run_episode
-from robot_worker.rig import Rig, camera_fields, frame_arrays
+from robot_worker.calibration import Calibration, load_calibration
+from robot_worker.rig import Rig, RigStopped, camera_fields, connected, frame_arrays
+from robot_worker.rig_factory import RigSettings, build_rig
 from store import workers
 from store.blobs import BlobStore
 from store.checkpoints import current_checkpoint, load_checkpoint_bytes
@@ -43,7 +53,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class WorkerConfig:
     """Args:
-        backend: the rounds this worker runs (``sim`` or ``replay``).
+        backend: the rounds this worker runs (``sim``, ``replay`` or ``rig``).
         worker_id: its name in the store; defaults to ``<host>-<pid>``.
         round_id: only this round (else every running round of the backend, oldest first).
         once: exit when nothing is left to claim, instead of polling.
@@ -55,6 +65,10 @@ class WorkerConfig:
         image_scale: the simulated camera's resolution relative to 640 x 480.
         replay_source: an MCAP export or a folder of frames (``replay`` backend).
         torch_threads: threads for predict (one measured fastest on a shared 2-core machine).
+        rig: the lab's rig factory (``rig`` backend): MODULE:FACTORY, FILE.py:FACTORY or an
+            entry point name of ``foldloop.rigs`` (``robot_worker.rig_factory``).
+        calibration: the rig's calibration file (YAML or JSON, ``robot_worker.calibration``):
+            handed to the factory and recorded with every sample.
     """
 
     backend: Backend = Backend.sim
@@ -69,13 +83,16 @@ class WorkerConfig:
     image_scale: float = 1.0
     replay_source: Path | None = None
     torch_threads: int = 1
+    rig: str = ""
+    calibration: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.worker_id:
             object.__setattr__(self, "worker_id", f"{socket.gethostname()}-{os.getpid()}")
-        if self.backend not in (Backend.sim, Backend.replay):
-            raise ValueError(f"this worker runs the sim and replay backends, not {self.backend.value}; "
-                             "a real rig implements robot_worker.rig.Rig")
+        if self.backend is Backend.rig and not self.rig.strip():
+            raise ValueError("the rig backend needs the lab's rig factory: --rig MODULE:FACTORY (or FOLDLOOP_RIG)")
+        if self.backend is not Backend.rig and self.rig:
+            raise ValueError(f"--rig names a lab's rig; it is for --backend rig, not {self.backend.value}")
         if self.backend is Backend.replay and self.replay_source is None:
             raise ValueError("the replay backend needs a recording (an MCAP export or a folder of frames)")
         if min(self.poll_seconds, self.heartbeat_seconds, self.silent_seconds) <= 0:
@@ -89,6 +106,11 @@ class WorkerConfig:
 
 class Refused(FoldLoopError):
     """This worker cannot run a round (no usable checkpoint, expert off the simulator)."""
+
+
+class RigHalted(FoldLoopError):
+    """The lab's rig raised RigStopped (an emergency stop): the episode was handed back and the
+    worker stopped, since the rig needs a person before it moves again."""
 
 
 class CheckpointCache:
@@ -145,12 +167,14 @@ class Worker:
     """``run()`` until there is nothing to do (``once``) or a signal says stop.
 
     ``make_rig`` builds the rig for a claimed episode; by default the simulator or the replay
-    rig of ``config.backend``. A lab passes its own to drive its arms (see ``robot_worker.rig``)."""
+    rig of ``config.backend``, or on the ``rig`` backend the lab's rig, built from
+    ``config.rig`` once for the worker's life (see the module)."""
 
     def __init__(self, db: Database, blobs: BlobStore, config: WorkerConfig,
                  make_rig: Callable[[Claimed], Rig] | None = None) -> None:
         self.db, self.blobs, self.config = db, blobs, config
         self.make_rig = make_rig or self._rig
+        self.rig_given = make_rig is not None  # a test's or a script's rigs, per episode, on any backend
         self.checkpoints = CheckpointCache(db, blobs)
         self.stopping = threading.Event()
         # (state, episode id, step) as one tuple: the heartbeat thread reads it whole, never half-updated
@@ -158,6 +182,9 @@ class Worker:
         self.version: int | None = None
         self.refusals: dict[int, str] = {}
         self.results: list[EpisodeResult] = []
+        self.calibration: Calibration | None = None
+        self.lab_rig: Rig | None = None  # the rig backend's one rig, connected while run() runs
+        self.halted = ""  # why the lab's rig stopped the worker
 
     # ---- process -------------------------------------------------------------------------
     def run(self, handle_signals: bool = False) -> None:
@@ -168,6 +195,29 @@ class Worker:
             from robot_worker.replay import load_recordings
 
             load_recordings(Path(self.config.replay_source))  # a bad recording fails here, before any claim
+        if self.config.calibration is not None:
+            self.calibration = load_calibration(self.config.calibration)
+        with self._lab_rig():  # a bad factory or a rig that does not connect fails here, before any claim
+            self._loop(handle_signals)
+        if self.halted:
+            raise RigHalted(self.halted)
+
+    @contextmanager
+    def _lab_rig(self) -> Iterator[None]:
+        """The rig backend's rig, built and connected for the ``with`` block (nothing otherwise)."""
+        if self.config.backend is not Backend.rig or self.rig_given:
+            yield
+            return
+        rig = build_rig(self.config.rig, RigSettings(self.config.worker_id, self.calibration))
+        with connected(rig):
+            log.info("worker %s connected rig %s (%s)", self.config.worker_id, self.config.rig, type(rig).__name__)
+            self.lab_rig = rig
+            try:
+                yield
+            finally:
+                self.lab_rig = None
+
+    def _loop(self, handle_signals: bool) -> None:
         if handle_signals:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(signum, self._on_signal)
@@ -242,6 +292,9 @@ class Worker:
 
     def _decider_for(self, collection_round: CollectionRound) -> Callable[[Rig], Decider]:
         if collection_round.policy is RoundPolicy.expert:
+            if self.config.backend is Backend.rig:
+                raise Refused("the scripted expert runs only in the simulator: it reads the simulator's ground "
+                              "truth, which a lab's rig has none of; run the rig round with the checkpoint policy")
             if self.config.backend is not Backend.sim:
                 raise Refused("the scripted expert runs only in the simulator")
             return ExpertDecider
@@ -259,14 +312,44 @@ class Worker:
 
     # ---- one episode -----------------------------------------------------------------------
     def _run(self, claimed: Claimed) -> None:
+        """Run one claimed episode; a crash (any error this worker does not expect, a lab rig's
+        included) hands the episode back before it surfaces, so it is not left running until the
+        worker is found silent."""
         self._set("running", claimed.episode_id, 0)
         try:
+            self._run_episode(claimed)
+        except BaseException as error:
+            self._give_back(claimed, f"the worker crashed: {type(error).__name__}: {error}")
+            raise
+
+    def _run_episode(self, claimed: Claimed) -> None:
+        """On the lab's rig, or on one built (and connected) for this episode."""
+        if self.lab_rig is not None:
+            self._run_on(self.lab_rig, claimed)
+            return
+        try:
             rig = self.make_rig(claimed)
+        except (FoldLoopError, ValueError) as error:  # a garment or recording this backend cannot use
+            self._cannot_run(claimed, error)
+            return
+        with connected(rig):
+            self._run_on(rig, claimed)
+
+    def _cannot_run(self, claimed: Claimed, error: Exception) -> None:
+        log.error("episode %d cannot run: %s", claimed.episode_id, error)
+        finish_episode(self.db, claimed.episode_id, self.config.worker_id, status=EpisodeStatus.failed,
+                       success=False, final_coverage=None, final_iou=None, steps=0)
+
+    def _run_on(self, rig: Rig, claimed: Claimed) -> None:
+        try:
             rig.reset(claimed.recipe or None)
         except (FoldLoopError, ValueError) as error:  # a garment or recording this backend cannot use
-            log.error("episode %d cannot run: %s", claimed.episode_id, error)
-            finish_episode(self.db, claimed.episode_id, self.config.worker_id, status=EpisodeStatus.failed,
-                           success=False, final_coverage=None, final_iou=None, steps=0)
+            self._cannot_run(claimed, error)
+            return
+        except RigStopped as error:
+            result = EpisodeResult(EpisodeStatus.failed, False, None, None, 0, f"the rig stopped: {error}",
+                                   rig_stopped=True)
+            self._after(claimed, result, None)
             return
         decider = claimed.make_decider(rig)
         version = self.version = decider.checkpoint_version
@@ -277,11 +360,20 @@ class Worker:
 
         result = run_episode(rig, decider, self.config.episode, np.random.default_rng(claimed.seed),
                              record, lambda: self._stop_reason(claimed.episode_id))
+        self._after(claimed, result, version)
+
+    def _after(self, claimed: Claimed, result: EpisodeResult, version: int | None) -> None:
+        """Record how the episode ended: finished, or handed back (a shutdown; the lab's rig stopped)."""
         self.results.append(result)
         log.info("episode %d: %s after %d steps (%s)", claimed.episode_id, result.status.value, result.steps,
                  result.reason)
         if result.status is EpisodeStatus.aborted and result.reason == SHUTDOWN:
-            workers.give_back(self.db, claimed.episode_id, actor=f"worker:{self.config.worker_id}", reason=SHUTDOWN)
+            self._give_back(claimed, SHUTDOWN)
+        elif result.rig_stopped and self.config.backend is Backend.rig:
+            self._give_back(claimed, result.reason)
+            self.halted = f"{result.reason}; episode {claimed.episode_id} was handed back and the worker stopped"
+            log.error("worker %s: %s", self.config.worker_id, self.halted)
+            self.stopping.set()
         elif result.reason != LOST:
             try:
                 finish_episode(self.db, claimed.episode_id, self.config.worker_id, status=result.status,
@@ -291,7 +383,17 @@ class Worker:
                 log.warning("episode %d could not be finished: %s", claimed.episode_id, error)
         self._set("idle")
 
+    def _give_back(self, claimed: Claimed, reason: str) -> None:
+        """Queue a fresh copy of the episode; a failure is logged, never raised (this runs on the
+        way out of a crash, whose own error must surface)."""
+        try:
+            workers.give_back(self.db, claimed.episode_id, actor=f"worker:{self.config.worker_id}", reason=reason)
+        except Exception as error:  # noqa: BLE001 - finished meanwhile, or the store is gone
+            log.warning("episode %d could not be handed back: %s", claimed.episode_id, error)
+
     def _rig(self, claimed: Claimed) -> Rig:
+        if self.config.backend is Backend.rig:  # only reached when run() has no lab rig: never
+            raise RuntimeError("the rig backend's rig is built once in run(), not per episode")
         if self.config.backend is Backend.replay:
             from robot_worker.replay import ReplayRig
 
@@ -329,7 +431,7 @@ class Worker:
         if step.sim_state is not None:
             arrays["sim_state"] = step.sim_state
         fields = SampleFields(
-            camera=camera_fields(step.frame),
+            camera=camera_fields(step.frame, None if self.calibration is None else self.calibration.sample_fields()),
             prediction=None if decision.prediction is None else decision.prediction.to_dict(),
             checkpoint_version=version,
             action_type=decision.action.action_type,
