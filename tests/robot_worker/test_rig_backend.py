@@ -7,6 +7,12 @@ closed on every way out (an emergency stop hands the episode back and stops the 
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,6 +36,7 @@ from store.models import CollectionRound, Episode, Sample, WorkerHeartbeat
 RIG = WorkerConfig(backend=Backend.rig, rig="mocks.lab_rigs:coarse", worker_id="lab-1", once=True,
                    poll_seconds=0.1, heartbeat_seconds=0.2, episode=EpisodeConfig(max_steps=2, max_unfold_steps=1))
 GROUND_TRUTH = {"nocs", "vertex", "sim_state"}
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _episodes(db, round_id):
@@ -188,3 +195,26 @@ class _NoController(lab_rigs.CountingLabRig):
 def _unplugged_connect(settings):
     rig = lab_rigs.coarse(settings)
     return _NoController(rig.camera, rig.arms, rig.calibration)
+
+
+@pytest.mark.slow
+def test_ctrl_c_finishes_the_step_hands_the_episode_back_and_closes_the_rig(db, blobs, tmp_path):
+    """``foldloop worker --backend rig`` as a process, interrupted (SIGINT) once it logged a step."""
+    publish_tiny(db, blobs)
+    collection_round = start(db, make_garment(db), episodes=1, backend=Backend.rig)
+    env = {**os.environ, "FOLDLOOP_DATABASE_URL": db.url, "FOLDLOOP_BLOB_DIR": str(tmp_path / "blobs"),
+           "FOLDLOOP_RIG": "mocks.lab_rigs:coarse", "PYTHONPATH": f"{ROOT}{os.pathsep}{ROOT / 'tests'}"}
+    command = [str(Path(sys.executable).parent / "foldloop"), "worker", "--backend", "rig", "--worker-id", "lab-2",
+               "--calibration", str(calibration_file(tmp_path)), "--max-steps", "8", "--heartbeat", "0.5"]
+    worker = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    (episode,) = _episodes(db, collection_round.id)
+    deadline = time.monotonic() + 120
+    while not _samples(db, episode.id):
+        assert worker.poll() is None and time.monotonic() < deadline, worker.stdout.read()
+        time.sleep(0.05)
+    worker.send_signal(signal.SIGINT)
+    log = worker.communicate(timeout=120)[0]
+    assert worker.returncode == 0 and "got SIGINT: finishing the step in flight" in log, log
+    assert "Traceback" not in log and log.index("given back") < log.index("rig closed")
+    old, fresh = _episodes(db, collection_round.id)
+    assert old.status is EpisodeStatus.abandoned and fresh.status is EpisodeStatus.pending
