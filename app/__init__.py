@@ -86,7 +86,23 @@ def create_app(test_config: dict[str, Any] | None = None) -> Flask:
         return {"nav_links": lambda: [link for link in NAV if link[0] in app.view_functions]}
 
     app.add_template_filter(when)
+    app.add_template_filter(figure)
     return app
+
+
+def figure(value: Any) -> str:
+    """A stored value as a person reads it on a page: floats to 4 significant digits (an audit
+    event's 0.6183452796936035 reads 0.6183), inside lists and mappings too; the rest as it is.
+    JSON replies keep the full values for scripts."""
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{key}: {figure(item)}" for key, item in value.items()) + "}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(figure(item) for item in value) + "]"
+    return str(value)
 
 
 def when(iso_time: str) -> str:

@@ -75,7 +75,11 @@ def exam_snapshot(db: Database, thresholds: Thresholds) -> dict[str, Any]:
             "overlap": {"samples": overlap[0], "answers_done": int(overlap[1]), "answers_needed": int(overlap[2])},
             "recent": [
                 {"id": a.id, "sample_id": a.sample_id, "by": a.user.username, "action": a.action.value,
-                 "comparisons": len(a.comparisons), "created_at": a.created_at.isoformat(timespec="seconds"),
+                 # the pairs the annotator judged, apart from the comparisons the server derives from a
+                 # best-vs-all answer (one per predicted pair): 16 judged, not 33
+                 "comparisons": sum(1 for c in a.comparisons if c.get("source", "ranking") == "ranking"),
+                 "best_vs_all": sum(1 for c in a.comparisons if c.get("source") == "best_vs_all"),
+                 "created_at": a.created_at.isoformat(timespec="seconds"),
                  "sample_is_gold": a.sample_id in gold_ids}
                 for a in recent
             ],

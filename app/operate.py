@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
-from flask import Blueprint, flash, jsonify, render_template, url_for
+from flask import Blueprint, flash, jsonify, render_template, request, url_for
 from sqlalchemy import func, select
 
 from app import database
@@ -32,7 +32,9 @@ bp = Blueprint("operate", __name__, url_prefix="/operate")
 
 # a worker silent for longer than this is shown as stale
 HEARTBEAT_STALE_SECONDS = 60
+WORKER_STOPPED = "stopped"  # the state a worker's last heartbeat gives when it stops cleanly (robot_worker.worker)
 ROUNDS_SHOWN = 50
+EPISODES_PER_PAGE = 20  # episodes on one page of a round
 LIVE = frozenset(s.value for s in (RoundStatus.pending, RoundStatus.running, RoundStatus.paused))
 # the form's words for each policy
 POLICY_LABELS = {
@@ -127,7 +129,9 @@ def _heartbeats(session: Any, now: dt.datetime) -> list[dict[str, Any]]:
             "checkpoint_version": row.checkpoint_version,
             "message": row.message,
             "age_seconds": round((now - row.last_seen).total_seconds(), 1),
-            "stale": (now - row.last_seen).total_seconds() > HEARTBEAT_STALE_SECONDS,
+            # a worker that said it stopped (its last beat, on a clean exit) is not silent, it is gone
+            "stopped": row.state == WORKER_STOPPED,
+            "stale": row.state != WORKER_STOPPED and (now - row.last_seen).total_seconds() > HEARTBEAT_STALE_SECONDS,
         }
         for row in rows
     ]
@@ -143,7 +147,7 @@ def worker_command(backend: str) -> str:
 def unserved_rounds(rounds: list[dict[str, Any]], workers: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Running rounds that no live worker can run, each with the command that starts one:
     after starting a round nothing visibly happens until a worker of its backend is alive."""
-    alive = {worker["backend"] for worker in workers if not worker["stale"]}
+    alive = {worker["backend"] for worker in workers if not worker["stale"] and not worker["stopped"]}
     return [{"round_id": r["id"], "backend": r["backend"], "command": worker_command(r["backend"])}
             for r in rounds if r["status"] == RoundStatus.running.value and not alive & {r["backend"], None}]
 
@@ -179,7 +183,8 @@ def console_snapshot(db: Database) -> dict[str, Any]:
 def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int = 200):
     snapshot = console_snapshot(database())
     return (
-        render_template("operate/index.html", live=LIVE, flag_after=skips.FLAG_AFTER, form=form, chosen=set(garment_ids),
+        render_template("operate/index.html", live=LIVE, flag_after=skips.FLAG_AFTER, stale_after=HEARTBEAT_STALE_SECONDS,
+                        form=form, chosen=set(garment_ids),
                         categories=list(GarmentCategory), backends=list(Backend), policies=POLICY_LABELS,
                         **snapshot),
         status,
@@ -233,19 +238,25 @@ def _add_skips(db: Database, steps: list[dict[str, Any]]) -> None:
         step["flagged"] = step["sample_id"] in flagged
 
 
-def round_detail(db: Database, round_id: int) -> dict[str, Any]:
-    """A round with its episodes and, per episode, each step's action and coverage."""
+def round_detail(db: Database, round_id: int, page: int = 1) -> dict[str, Any]:
+    """A round with one page of its episodes (EPISODES_PER_PAGE, in the round's order) and,
+    per episode, each step's action and coverage: a round of a hundred episodes is not one
+    table of a hundred rows. NotFound for a page past the last."""
     with db.session() as session:
         collection_round = session.get(CollectionRound, round_id)
         if collection_round is None:
             raise NotFound(f"no round {round_id}")
-        episodes = list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
+        total = session.scalar(select(func.count(Episode.id)).where(Episode.round_id == round_id))
+        pages = max(1, -(-total // EPISODES_PER_PAGE))
+        if not 1 <= page <= pages:
+            raise NotFound(f"round {round_id} has {pages} page{'s' if pages != 1 else ''} of episodes, not page {page}")
+        episodes = list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)
+                                        .offset((page - 1) * EPISODES_PER_PAGE).limit(EPISODES_PER_PAGE)))
         steps: dict[int, list[dict[str, Any]]] = {episode.id: [] for episode in episodes}
         rows = session.execute(
             select(Sample.id, Sample.episode_id, Sample.step, Sample.action_type, Sample.exploratory,
                    Sample.fallback, Sample.metrics_before, Sample.metrics_after)
-            .join(Episode, Episode.id == Sample.episode_id)
-            .where(Episode.round_id == round_id)
+            .where(Sample.episode_id.in_(list(steps)))
             .order_by(Sample.episode_id, Sample.step)
         )
         for sample_id, episode_id, step, action, exploratory, fallback, before, after in rows:
@@ -254,12 +265,18 @@ def round_detail(db: Database, round_id: int) -> dict[str, Any]:
                 "exploratory": exploratory, "fallback": fallback,
                 "coverage_before": (before or {}).get("coverage"), "coverage_after": (after or {}).get("coverage"),
             })
+        logged = session.scalar(select(Sample.id).join(Episode, Episode.id == Sample.episode_id)
+                                .where(Episode.round_id == round_id).limit(1)) is not None
         counts = _episode_counts(session, [round_id])[round_id]
         _add_skips(db, [step for episode_steps in steps.values() for step in episode_steps])
         shown = round_dict(collection_round, counts)
+        first = (page - 1) * EPISODES_PER_PAGE
         return {
             "round": shown,
             "unserved": unserved_rounds([shown], _heartbeats(session, utcnow())),
+            "logged_steps": logged,
+            "pages": {"page": page, "pages": pages, "total": total, "first": first + 1 if total else 0,
+                      "last": first + len(episodes)},
             "episodes": [
                 {
                     "id": e.id, "index": e.index, "garment": e.garment.name, "status": e.status.value,
@@ -275,7 +292,10 @@ def round_detail(db: Database, round_id: int) -> dict[str, Any]:
 @bp.get("/rounds/<int:round_id>")
 @role_required("operator", "admin")
 def round_page(round_id: int):
-    detail = round_detail(database(), round_id)
+    page = request.args.get("page", "1")
+    if not page.isdigit():
+        raise InvalidInput(f"page must be a whole number from 1, got {page!r}")
+    detail = round_detail(database(), round_id, int(page))
     if wants_json():
         return jsonify(detail)
     return render_template("operate/round.html", live=LIVE, flag_after=skips.FLAG_AFTER,

@@ -16,7 +16,9 @@ import threading
 from collections.abc import Mapping, Sequence
 
 import matplotlib
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.text import Annotation
 from matplotlib.ticker import MaxNLocator
 
 _LOCK = threading.Lock()
@@ -25,6 +27,8 @@ _STYLE = {"svg.fonttype": "none", "svg.hashsalt": "foldloop", "font.size": 9, "a
 SIZE = (7.0, 3.0)  # inches
 COLOURS = ("#2f6fde", "#2e8540", "#c77c02", "#8e44ad")
 MIN_SLOTS = 6  # so one or two bars are not drawn as wide as the whole plot
+# the lines' point labels: above the x axis, and a row higher each for labels that would touch
+LABEL_GAP_PT, LABEL_ROW_PT, LABEL_PAD_PX = 3.0, 9.0, 2.0
 
 
 def _svg(figure: Figure) -> str:
@@ -139,14 +143,36 @@ def lines(
             axes.set_yscale("log")
         if ylim:
             axes.set_ylim(*ylim)
-        for x, label in zip(xs, point_labels or ()):
-            axes.annotate(label, (x, 0), xycoords=("data", "axes fraction"), xytext=(0, 3),
-                          textcoords="offset points", ha="center", fontsize=7, color="#667085")
+        texts = [axes.annotate(label, (x, 0), xycoords=("data", "axes fraction"), xytext=(0, LABEL_GAP_PT),
+                               textcoords="offset points", ha="center", fontsize=7, color="#667085")
+                 for x, label in zip(xs, point_labels or ())]
         axes.xaxis.set_major_locator(MaxNLocator(integer=True))  # counts: no -0.04 annotations
         if len(set(xs)) == 1:
             axes.set_xlim(max(xs[0] - 1, -0.5), xs[0] + 1)
         axes.set_xlabel(xlabel)
         axes.set_ylabel(ylabel)
         axes.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        _stack_apart(texts)
 
     return _draw(draw, title)
+
+
+def _stack_apart(texts: Sequence[Annotation]) -> None:
+    """Lift labels that would print over each other (checkpoints trained on nearly the same
+    number of annotations sit at nearly the same x) into rows: each label, left to right, takes
+    the lowest row where it clears every label already in that row. Extents are measured as
+    drawn, at the figure's final limits (the caller has set them)."""
+    if not texts:
+        return
+    figure = texts[0].figure
+    renderer = FigureCanvasAgg(figure).get_renderer()
+    figure.draw(renderer)  # settles the autoscaled limits the labels' positions depend on
+    rows: list[list[tuple[float, float]]] = []  # per row, the (left, right) pixels taken
+    for text in sorted(texts, key=lambda t: t.get_window_extent(renderer).x0):
+        extent = text.get_window_extent(renderer)
+        span = (extent.x0 - LABEL_PAD_PX, extent.x1 + LABEL_PAD_PX)
+        row = next((r for r, taken in enumerate(rows) if all(span[1] <= a or span[0] >= b for a, b in taken)), len(rows))
+        if row == len(rows):
+            rows.append([])
+        rows[row].append(span)
+        text.xyann = (0, LABEL_GAP_PT + row * LABEL_ROW_PT)
