@@ -97,8 +97,9 @@ class LocalBlobStore(BlobStore):
     folder, is fsynced, then renamed, so a crash never leaves half a blob under a real name."""
 
     def __init__(self, root: Path) -> None:
+        # the folder is made by the first write, not here: a process that only opens the store
+        # (a test's app, ``foldloop status``) leaves no empty var/blobs behind
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, digest: str) -> Path:
         return self.root / digest[:2] / digest

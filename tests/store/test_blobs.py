@@ -105,3 +105,16 @@ def test_corruption_is_detected(tmp_path):
     store.path(digest).write_bytes(b"tampered")
     with pytest.raises(ValueError, match="corrupt"):
         store.get_bytes(digest)
+
+
+def test_a_local_store_makes_its_folder_at_the_first_write_not_when_opened(tmp_path):
+    """Opening the store (every test's app, ``foldloop status``) leaves no empty var/blobs behind."""
+    root = tmp_path / "var" / "blobs"
+    store = LocalBlobStore(root)
+    assert not root.exists()
+    assert not store.exists(sha256_hex(b"x"))
+    with pytest.raises(NotFound):
+        store.get_bytes(sha256_hex(b"x"))
+    assert not root.exists()
+    digest = store.put_bytes(b"x")
+    assert store.get_bytes(digest) == b"x" and root.is_dir()
