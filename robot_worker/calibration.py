@@ -130,7 +130,7 @@ class Calibration(BaseModel):
         """(4,) ``(a, b, c, d)`` with ``a x + b y + c z + d = 0``, unit normal pointing up."""
         normal = np.array(self.table.normal, dtype=float)
         length = float(np.linalg.norm(normal))
-        return np.append(normal / length, -self.table.offset / length)
+        return np.append(normal / length, 0.0 - self.table.offset / length)  # 0.0 - : no -0.0 in the samples
 
     def height_above_table(self, points: np.ndarray) -> np.ndarray:
         """(N,) signed distance (m) of world-frame points (N, 3) above the table plane."""

@@ -65,7 +65,7 @@ def worker(backend: str, rig_spec: str, calibration: Path | None, round_id: int 
             rig=rig_spec, calibration=calibration,
         )
     except ValueError as error:
-        raise click.UsageError(str(error)) from None
+        raise click.ClickException(str(error)) from None
     Worker(open_database(), open_blob_store(), config).run(handle_signals=True)
 
 

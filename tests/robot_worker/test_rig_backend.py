@@ -172,7 +172,8 @@ def test_the_worker_cli_refuses_a_rig_it_cannot_run_in_one_line(db, monkeypatch,
     monkeypatch.delenv("FOLDLOOP_RIG", raising=False)
     result = CliRunner().invoke(main, ["worker", "--once", *args])
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
-    assert message in result.output.strip().splitlines()[-1]
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith("Error: ") and message in line
 
 
 def test_the_worker_finds_its_rig_in_the_environment(db, monkeypatch, tmp_path):
