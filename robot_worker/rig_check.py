@@ -21,7 +21,7 @@ import numpy as np
 
 from robot_worker.calibration import Calibration, Workspace, extrinsics_problem, intrinsics_problem
 from robot_worker.episode import EpisodeConfig
-from robot_worker.rig import Frame, Rig, RigStopped, connected
+from robot_worker.rig import Frame, Rig, connected
 from robot_worker.rig_factory import RigSettings, build_rig
 from robot_worker.segment import back_project_image, fit_table_plane
 from store.errors import FoldLoopError
@@ -79,9 +79,7 @@ def _call(what: str, method: Callable[..., Any], *args: Any) -> Any:
     """``method(*args)``, with anything it raises turned into the one line of a CheckFailed."""
     try:
         return method(*args)
-    except RigStopped as error:
-        raise CheckFailed(f"{what} raised RigStopped: {error}") from None
-    except Exception as error:  # noqa: BLE001 - the lab's code: say what it raised, in one line
+    except Exception as error:  # noqa: BLE001 - the lab's code (a RigStopped too): say what it raised, in one line
         raise CheckFailed(f"{what} raised {type(error).__name__}: {error}") from None
 
 

@@ -19,7 +19,7 @@ import pytest
 from click.testing import CliRunner
 from mocks import lab_rigs
 from mocks.lab_rigs import calibration_file
-from mocks.mock_rig import publish_tiny, start
+from mocks.mock_rig import MockRig, publish_tiny, start
 from sqlalchemy import select
 
 from factories import make_accounts, make_garment
@@ -27,7 +27,7 @@ from foldloop.cli import main
 from learner.datasets import FeedbackDataset, SplitRule, feedback_records
 from policy import TINY
 from robot_worker.episode import EpisodeConfig
-from robot_worker.rig import RigStopped
+from robot_worker.rig import RigStopped, connected
 from robot_worker.worker import Refused, RigHalted, Worker, WorkerConfig
 from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
 from store.leasing import lease_next_sample, submit_annotation
@@ -219,3 +219,28 @@ def test_ctrl_c_finishes_the_step_hands_the_episode_back_and_closes_the_rig(db, 
     assert "Traceback" not in log and log.index("given back") < log.index("rig closed")
     old, fresh = _episodes(db, collection_round.id)
     assert old.status is EpisodeStatus.abandoned and fresh.status is EpisodeStatus.pending
+
+
+class _ContextRig(MockRig):
+    """A rig that is its own context manager, as LeRobot's robots are."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.events: list[str] = []
+
+    def __enter__(self):
+        self.events.append("enter")
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        self.events.append(f"exit {kind.__name__ if kind else None}")
+        return False
+
+
+def test_a_context_manager_rig_is_entered_once_and_exited_on_every_way_out():
+    rig = _ContextRig()
+    with connected(rig):
+        pass
+    with pytest.raises(RigStopped), connected(rig):
+        raise RigStopped("emergency stop")
+    assert rig.events == ["enter", "exit None", "enter", "exit RigStopped"]
