@@ -30,9 +30,10 @@ from flask import Blueprint, current_app, jsonify, request
 from flask_login import current_user
 from sqlalchemy.orm import joinedload
 
-from app import database, store_of
+from app import database
 from app.annotate import nocs_words
 from app.auth import role_required
+from app.sample_cache import cached_arrays, sample_payloads
 from store import leasing, questions, skips
 from policy.types import POINT_ACTIONS, Prediction
 from store.enums import ActionType, AnnotationAction
@@ -40,7 +41,7 @@ from store.errors import InvalidInput, NotFound
 from store.leasing import (annotation_by_key, annotator_progress, lease_next_sample, release_lease, renew_lease,
                            submit_annotation)
 from store.models import Episode, Lease, Sample, utcnow
-from store.payloads import POINT_COUNTS, parse_annotation
+from store.payloads import POINT_COUNTS, POINT_NAMES, parse_annotation
 from store.samples import load_arrays
 
 bp = Blueprint("api", __name__, url_prefix="/api")
@@ -216,8 +217,22 @@ def suggested_points(sample: Sample, cloud: np.ndarray | None) -> tuple[dict[str
         if problem is None:
             offered[action] = points
         else:
-            withheld[action] = problem
+            withheld[action] = _withheld_words(action, points, cloud) or problem
     return offered, withheld
+
+
+def _withheld_words(action: str, points: list[list[float]], cloud: np.ndarray | None) -> str | None:
+    """Why the model's points for ``action`` are not offered, as a person reads it: the first
+    point off the garment by its name and distance, without the coordinates a script's refusal
+    carries; None when no point is off the garment (another rule refused them)."""
+    if cloud is None:
+        return None
+    answer_action = AnnotationAction(action)
+    problems = questions.point_problems(points, cloud, questions.table_targets(answer_action))
+    for name, problem in zip(POINT_NAMES[answer_action], problems):
+        if problem is not None:
+            return f"its {name.replace('_', ' ')} is {problem}"
+    return None
 
 
 def wanted_arrays(known: Iterable[str], default: str) -> list[str]:
@@ -234,34 +249,46 @@ def wanted_arrays(known: Iterable[str], default: str) -> list[str]:
 @role_required(*ANNOTATORS)
 def sample():
     """The leased sample: its cloud, the executed action, the model's prediction, the
-    comparisons to judge (same for every call with this lease) and the suggested points."""
+    comparisons to judge (same for every call with this lease) and the suggested points. All
+    but the lease's own fields is built once per sample and process (``app.sample_cache``)."""
     wanted = wanted_arrays(WIRE_ARRAYS, "xyz,rgb")
     lease, row = leased_sample(request.headers.get("X-Lease-Token", ""))
+    payload = sample_payloads(current_app).get((row.id, tuple(wanted)), lambda: _sample_payload(row, wanted))
+    return jsonify(
+        **payload,
+        lease_id=lease.id,
+        comparisons=questions.questions_for(row.prediction, lease.id),
+        lease_expires_at=lease.expires_at.isoformat(),
+    )
+
+
+def _sample_payload(row: Sample, wanted: list[str]) -> dict[str, Any]:
+    """What ``/api/sample`` says of a sample whoever leased it: everything but the lease's
+    id, expiry and the comparisons drawn for that lease."""
     # the cloud is read for the checks of the offered points even when it is not sent
     checked = ["xyz"] if "xyz" in row.blobs and "xyz" not in wanted else []
-    arrays = load_arrays(store_of(current_app)[1], row, [*wanted, *checked])
+    arrays = load_arrays(cached_arrays(current_app), row, [*wanted, *checked])
     offered, withheld = suggested_points(row, arrays.get("xyz"))
-    return jsonify(
-        sample_id=row.id,
-        lease_id=lease.id,
-        episode_id=row.episode_id,
-        step=row.step,
-        category=row.episode.garment.category.value,
-        arrays={name: _wire(arrays[name], WIRE_ARRAYS[name]) for name in wanted},
-        executed={
+    return {
+        "sample_id": row.id,
+        "episode_id": row.episode_id,  # the number the round page, the console and the logs give it
+        "round_id": row.episode.round_id,
+        "episode_index": row.episode.index,  # its place in the round (the round page's "#")
+        "step": row.step,
+        "category": row.episode.garment.category.value,
+        "arrays": {name: _wire(arrays[name], WIRE_ARRAYS[name]) for name in wanted},
+        "executed": {
             "action_type": row.action_type.value if row.action_type is not None else None,
             "action_points": row.action_points or [],
             "exploratory": row.exploratory,
             "fallback": row.fallback,
         },
-        prediction=row.prediction,
-        comparisons=questions.questions_for(row.prediction, lease.id),
-        comparisons_note=questions.why_no_comparisons(row.prediction),
-        candidate_words=[nocs_words(nocs) for nocs in (row.prediction or {}).get("candidates_nocs") or []],
-        suggested_points=offered,
-        withheld_points=withheld,
-        lease_expires_at=lease.expires_at.isoformat(),
-    )
+        "prediction": row.prediction,
+        "comparisons_note": questions.why_no_comparisons(row.prediction),
+        "candidate_words": [nocs_words(nocs) for nocs in (row.prediction or {}).get("candidates_nocs") or []],
+        "suggested_points": offered,
+        "withheld_points": withheld,
+    }
 
 
 @bp.post("/check")
@@ -273,7 +300,7 @@ def check():
     body = _body()
     _, row = leased_sample(_text(body, "token"))
     action, points = _text(body, "action"), body.get("points")
-    cloud = load_arrays(store_of(current_app)[1], row, ["xyz"])["xyz"] if "xyz" in row.blobs else None
+    cloud = load_arrays(cached_arrays(current_app), row, ["xyz"])["xyz"] if "xyz" in row.blobs else None
     problem = refusal(row, action, points, cloud)
     unasked = None
     if problem is None and action == AnnotationAction.fling.value:
@@ -288,9 +315,9 @@ def submit():
     the first answer and writes nothing."""
     body = _body()
     token, key = _text(body, "token"), _text(body, "idempotency_key")
-    db, blobs = store_of(current_app)
+    db = database()
     earlier = annotation_by_key(db, current_user.id, key)
-    annotation = submit_annotation(db, blobs, token, current_user.id, body.get("annotation"), key)
+    annotation = submit_annotation(db, cached_arrays(current_app), token, current_user.id, body.get("annotation"), key)
     return jsonify(
         annotation_id=annotation.id,
         sample_id=annotation.sample_id,
@@ -308,17 +335,21 @@ def _viewer():
 
 
 def _show_in_view(view_id: str, token: str) -> None:
-    """Put the lease's sample in the caller's 3D view (only theirs: the view checks its owner)."""
+    """Put the lease's sample in the caller's 3D view (only theirs: the view checks its owner).
+    A judgement's update within LEASE_CHECK_S of the last look-up of that lease looks up
+    nothing (``Viewer.shows_lease``)."""
     viewer = _viewer()
+    if viewer.shows_lease(view_id, current_user.id, token):
+        return
     viewer.check_owner(view_id, current_user.id)
     lease = live_lease(token, current_user.id)
-    if viewer.sample_of(view_id) == lease.sample_id:
-        return  # every judgement after the first: the lease is checked, the sample is not read again
-    row = _sample_of(lease)
-    arrays = load_arrays(store_of(current_app)[1], row, ["xyz", "rgb"])
-    prediction = prediction_of(row)
-    candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
-    viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
+    if viewer.sample_of(view_id) != lease.sample_id:
+        row = _sample_of(lease)
+        arrays = load_arrays(cached_arrays(current_app), row, ["xyz", "rgb"])
+        prediction = prediction_of(row)
+        candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
+        viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
+    viewer.lease_checked(view_id, current_user.id, token)
 
 
 @bp.get("/view/<view_id>")

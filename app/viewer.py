@@ -60,6 +60,7 @@ Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<
 
 from __future__ import annotations
 
+import hmac
 import itertools
 import logging
 import secrets
@@ -74,6 +75,7 @@ from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from sqlalchemy import select
 
+from app.sample_cache import Cache
 from policy.keys import PRED_INDEX, PRED_NOCS
 from store import questions
 from store.enums import LeaseStatus
@@ -99,6 +101,12 @@ VIEWS_PER_USER = 4  # older views of the same person are closed (old tabs)
 DUPLICATE_CLICK_S = 0.5
 # among points this close to the ray (beyond the nearest), the one nearest the camera wins
 RAY_SLACK_M = 0.004
+# a click for a point on the cloth snaps to the cloud point nearest its ray only when that point
+# lies this close to the ray (a few of the cloud's dots); a click farther off is not taken
+SNAP_RADIUS_M = 0.02
+# the camera: viser's vertical field of view, and the share of it the cloud's bounds fill
+VIEW_FOV_RAD = np.deg2rad(75.0)
+FRAME_FILL = 0.85
 
 COLOURS = {
     "A": (255, 140, 0),  # orange: the pair shown first
@@ -118,6 +126,7 @@ MAX_WAITING = 4
 MAX_WAITING_PER_USER = 1
 BUSY_RETRY_MS = 1000
 LEASE_CHECK_S = 1.0  # how often a waiting request checks that the view's sample is still leased
+SCENE_BYTES = 128 * 2**20  # the scenes kept (Scene): about 150 of 20k points
 CLOUD_COLOURS = 16  # colours of a cloud on the wire (one single-colour cloud each)
 NOCS_CELL_M = 0.02  # a point the model did not see takes the NOCS its neighbours in this top-view cell got
 UNKNOWN_GREY = (150, 150, 150)  # a point with no predicted NOCS near it
@@ -181,6 +190,29 @@ def nearest_point(xyz: np.ndarray, origin: np.ndarray, direction: np.ndarray) ->
     across[along <= 0] = np.inf
     near = across <= across.min() + RAY_SLACK_M
     return int(np.flatnonzero(near)[np.argmin(along[near])])
+
+
+def ray_distance(point: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> float:
+    """Metres from a world-frame point (3,) to the click ray from ``origin`` (3,) along
+    ``direction`` (3,): how far off the cloth a click landed when it snapped to that point."""
+    direction = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    offset = np.asarray(point, np.float64) - np.asarray(origin, np.float64)
+    return float(np.linalg.norm(offset - (offset @ direction) * direction))
+
+
+def framing(xyz: np.ndarray, fov: float = VIEW_FOV_RAD) -> tuple[np.ndarray, np.ndarray]:
+    """Where the camera looks from (3,) and at (3,) so the whole cloud xyz (N, 3, world frame)
+    is in view: straight down on the centre of its bounding box (not its mean point, which a
+    lopsided cloud, a sleeve flung far out, pulls away from the middle), from high enough that
+    the bounds fill FRAME_FILL of the vertical field of view ``fov`` (radians). The view is at
+    least as wide as it is tall, so fitting the longer side into the height fits both."""
+    low, high = xyz.min(axis=0).astype(np.float64), xyz.max(axis=0).astype(np.float64)
+    centre = (low + high) / 2
+    half = float(max(high[0] - low[0], high[1] - low[1])) / 2
+    height = high[2] + max(half, 0.05) / (np.tan(fov / 2) * FRAME_FILL)
+    # a hair off vertical: looking straight down along the up direction leaves the view's roll undefined
+    eye = np.array([centre[0], centre[1] - 0.02, height], np.float64)
+    return eye, np.array([centre[0], centre[1], 0.0], np.float64)
 
 
 def wire_points(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -251,6 +283,33 @@ def lifted(points: np.ndarray, eye: np.ndarray, top: float) -> np.ndarray:
 
 
 @dataclass
+class Scene:
+    """What the view draws of one sample, built once per sample and process (a sample's
+    cloud never changes): the cloud on the wire (``wire_points``), the camera's framing, and
+    the colour groups of each colouring (``colour_groups``, k-means over every point: the
+    dearest part of drawing a cloud), each made at its first use. Guarded by ``lock``."""
+
+    xyz: np.ndarray  # (N, 3) float32 world frame
+    rgb: np.ndarray  # (N, 3) uint8
+    nocs: np.ndarray | None  # (N, 3) float32 predicted NOCS of each point (NaN: unknown), if any
+    offset: np.ndarray = field(init=False)  # (3,) the wire's centre
+    points: np.ndarray = field(init=False)  # (N, 3) float16 relative to it
+    groups: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # colouring -> (palette, labels)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.offset, self.points = wire_points(self.xyz)
+
+    def colours(self, colour: str) -> tuple[np.ndarray, np.ndarray]:
+        """The palette (G, 3) and each point's entry (N,) of the cloud coloured by ``colour``
+        ("rgb", or "nocs" when the scene has NOCS)."""
+        with self.lock:
+            if colour not in self.groups:
+                self.groups[colour] = colour_groups(nocs_colours(self.nocs) if colour == "nocs" else self.rgb)
+            return self.groups[colour]
+
+
+@dataclass
 class View:
     """One annotation page's 3D view; all fields are guarded by ``lock``."""
 
@@ -263,11 +322,14 @@ class View:
     xyz: np.ndarray | None = None  # (N, 3) float32 world frame
     rgb: np.ndarray | None = None  # (N, 3) uint8
     nocs: np.ndarray | None = None  # (N, 3) float32 predicted NOCS of each point (NaN: unknown), if any
+    scene: Scene | None = None  # the sample's scene, shared with every view of the same sample
+    lease_checked: tuple[str, float] | None = None  # (lease token, monotonic time) last found live for sample_id
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # (K, 3)
     overlay: Overlay = field(default_factory=Overlay)
     points: list[Point] = field(default_factory=list)
     version: int = 0
     last_click: tuple[tuple[float, ...], float, bool] | None = None  # (ray, time, snapped)
+    click_refusal: str | None = None  # why the last click was not taken, until one is
     eye: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # (3,) camera, as last seen
     nodes: dict[str, Any] = field(default_factory=dict)  # "sample", "overlay" frames, "notice" label
     candidate_nodes: list[Any] = field(default_factory=list)
@@ -298,9 +360,10 @@ class View:
             self.nodes["notice"] = self.client.scene.add_label("/notice", why, position=(0.0, 0.0, 0.0))
             self.client.flush()
         self.candidate_nodes = []
-        self.sample_id = self.xyz = self.rgb = self.nocs = None
+        self.sample_id = self.xyz = self.rgb = self.nocs = self.scene = None
+        self.lease_checked = None
         self.candidates = np.zeros((0, 3), np.float32)
-        self.points, self.overlay, self.last_click = [], Overlay(), None
+        self.points, self.overlay, self.last_click, self.click_refusal = [], Overlay(), None, None
         self.bump()
 
     def click(self, ray: tuple[float, ...], point: Point, *, snapped: bool) -> bool:
@@ -322,22 +385,34 @@ class View:
         else:
             return False
         self.last_click = (ray, now, snapped)
+        self.click_refusal = None
         self.bump()
         return True
 
-    def target_point(self, index: int, origin: np.ndarray, direction: np.ndarray) -> Point | None:
-        """Where a click ray puts point ``index``: a place target where the ray meets the table
-        plane (z = 0), so a target on the bare table can be given; any other point on the cloud
-        point the ray hits. None when the ray never meets what it must."""
+    def target_point(self, index: int, origin: np.ndarray, direction: np.ndarray) -> Point | str:
+        """Where a click ray puts point ``index``, or why the click is not taken: a place target
+        where the ray meets the table plane (z = 0), so a target on the bare table can be given;
+        any other point on the cloud point nearest the ray, when that point lies within
+        SNAP_RADIUS_M of it (a click on the bare table is not moved onto the cloth far away)."""
         if index in self.overlay.table_targets:
             origin, direction = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
             if direction[2] >= 0 or origin[2] <= 0:
-                return None
+                return "the click does not meet the table; click on the cloth or the table"
             hit = origin + (-origin[2] / direction[2]) * direction
             return (float(hit[0]), float(hit[1]), 0.0)
         if self.xyz is None:
-            return None
-        return tuple(float(value) for value in self.xyz[nearest_point(self.xyz, origin, direction)])
+            return "no cloud is shown"
+        nearest = self.xyz[nearest_point(self.xyz, origin, direction)]
+        off = ray_distance(nearest, origin, direction)
+        if off > SNAP_RADIUS_M:
+            return (f"the click is {100 * off:.0f} cm off the cloth (a click snaps to it within "
+                    f"{100 * SNAP_RADIUS_M:.0f} cm); click on the garment")
+        return tuple(float(value) for value in nearest)
+
+    def refuse_click(self, why: str) -> None:
+        """A click that was not taken: the page says why (``state``'s ``click_refusal``)."""
+        self.click_refusal = why
+        self.bump()
 
     def state(self) -> dict[str, Any]:
         """What the page polls: the picked points and, per point, why the store would refuse
@@ -354,6 +429,7 @@ class View:
             "points": [list(point) for point in self.points],
             "problems": problems,
             "colour": "nocs" if nocs else "rgb",
+            "click_refusal": self.click_refusal,
             "colour_note": NO_NOCS if self.overlay.colour == "nocs" and not nocs and self.sample_id is not None else None,
         }
 
@@ -407,6 +483,7 @@ class Viewer:
         self._waits_lock = threading.Lock()
         self._views: dict[str, View] = {}
         self._lock = threading.Lock()
+        self._scenes: Cache[Scene] = Cache(SCENE_BYTES, size=lambda scene: scene.xyz.nbytes * 3)
         server.on_client_connect(self._connected)
         server.on_client_disconnect(self._disconnected)
 
@@ -520,7 +597,8 @@ class Viewer:
                     view.client.scene.reset()
                     view.client.scene.add_label("/closed", "logged out", position=(0.0, 0.0, 0.0))
                 view.client, view.nodes, view.candidate_nodes = None, {}, []
-                view.xyz = view.rgb = view.sample_id = None
+                view.xyz = view.rgb = view.sample_id = view.scene = None
+                view.lease_checked = None
                 view.bump()  # a page waiting on this view hears of it now
         return len(mine)
 
@@ -545,11 +623,31 @@ class Viewer:
                     view.nodes.pop(name).remove()
             view.nodes.pop("overlay", None)  # removed with their parent
             view.nodes.pop("cloud", None)
-            view.sample_id, view.xyz, view.rgb, view.candidates = sample_id, xyz, rgb, candidates
-            view.nocs = self._nocs_of(sample_id, xyz) if self._nocs_of is not None else None
-            view.points, view.overlay, view.last_click = [], Overlay(), None
+            view.scene = self._scenes.get(sample_id, lambda: Scene(
+                xyz, rgb, self._nocs_of(sample_id, xyz) if self._nocs_of is not None else None))
+            view.sample_id, view.candidates, view.lease_checked = sample_id, candidates, None
+            view.xyz, view.rgb, view.nocs = view.scene.xyz, view.scene.rgb, view.scene.nocs
+            view.points, view.overlay, view.last_click, view.click_refusal = [], Overlay(), None, None
             view.bump()
             self._draw_sample(view)
+
+    def lease_checked(self, view_id: str, user_id: int, token: str) -> None:
+        """The caller found ``token`` a live lease of this user on the view's sample, now."""
+        view = self._own(view_id, user_id)
+        with view.lock:
+            if view.sample_id is not None:
+                view.lease_checked = (token, time.monotonic())
+
+    def shows_lease(self, view_id: str, user_id: int, token: str) -> bool:
+        """Whether the view shows the sample of lease ``token`` and found it live within the
+        last LEASE_CHECK_S: then a judgement's overlay needs no look-up of the lease (one a
+        second, not one a judgement). A lease that ends is seen within LEASE_CHECK_S as
+        before: the page's long poll checks it that often and empties the view (``_check_lease``)."""
+        view = self._own(view_id, user_id)
+        with view.lock:
+            checked = view.lease_checked
+            return (view.sample_id is not None and checked is not None
+                    and hmac.compare_digest(checked[0], token) and time.monotonic() - checked[1] < LEASE_CHECK_S)
 
     def set_overlay(self, view_id: str, user_id: int, overlay: Overlay) -> dict[str, Any]:
         """Take the page's points (undo, accepting the model's points) and what to draw."""
@@ -559,6 +657,7 @@ class Viewer:
             view.overlay = overlay
             if [list(p) for p in view.points] != [list(p) for p in overlay.points]:
                 view.points = list(overlay.points)
+                view.click_refusal = None  # undone or accepted: the refused click is old news
                 view.bump()
             if recolour and view.client is not None and "sample" in view.nodes:
                 with view.client.atomic():
@@ -635,7 +734,9 @@ class Viewer:
             if view.xyz is None or view.overlay.capacity == 0:
                 return
             point = view.target_point(len(view.points), np.asarray(event.ray_origin), np.asarray(event.ray_direction))
-            if point is None:
+            if isinstance(point, str):
+                log.info("3D view %s: a click on sample %s not taken: %s", view.id, view.sample_id, point)
+                view.refuse_click(point)
                 return
             ray = (*event.ray_origin, *event.ray_direction)
             if view.click(ray, point, snapped=False):
@@ -657,10 +758,7 @@ class Viewer:
         if client is None or view.xyz is None:
             return
         root = f"/sample/{view.sample_id}"
-        centre = view.xyz.mean(axis=0)
-        extent = float(np.ptp(view.xyz[:, :2], axis=0).max())
-        # straight down from high enough that the garment fills most of viser's 75° view
-        view.eye = np.array([centre[0], centre[1] - 0.02, 0.1 + 0.6 * extent], np.float64)
+        view.eye, look_at = framing(view.xyz)
         with client.atomic():
             view.nodes["sample"] = client.scene.add_frame(root, show_axes=False)
             self._draw_cloud(view)
@@ -672,7 +770,7 @@ class Viewer:
                 view.candidate_nodes.append(marker)
             client.camera.up_direction = (0.0, 0.0, 1.0)
             client.camera.position = tuple(view.eye)
-            client.camera.look_at = (float(centre[0]), float(centre[1]), 0.0)
+            client.camera.look_at = tuple(float(value) for value in look_at)
         client.flush()
 
     def _draw_cloud(self, view: View) -> None:
@@ -681,10 +779,11 @@ class Viewer:
         client, root = view.client, f"/sample/{view.sample_id}/cloud"
         if "cloud" in view.nodes:
             view.nodes.pop("cloud").remove()
-        offset, points = wire_points(view.xyz)
-        view.nodes["cloud"] = client.scene.add_frame(root, show_axes=False, position=tuple(offset))
+        scene = view.scene
+        points = scene.points
+        view.nodes["cloud"] = client.scene.add_frame(root, show_axes=False, position=tuple(scene.offset))
         nocs = view.overlay.colour == "nocs" and view.nocs is not None
-        palette, groups = colour_groups(nocs_colours(view.nocs) if nocs else view.rgb)
+        palette, groups = scene.colours("nocs" if nocs else "rgb")
         for g, colour in enumerate(palette):
             members = points[groups == g]
             if len(members):

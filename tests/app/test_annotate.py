@@ -1,5 +1,6 @@
 """The annotation page and its 3D view's binding, without a browser."""
 
+import itertools
 import json
 import re
 import threading
@@ -12,7 +13,8 @@ from sqlalchemy import select
 
 from app import create_app
 from app.annotate import ACTION_KEYS, nocs_words
-from app.viewer import (BUSY_RETRY_MS, MARKER_RADIUS_M, Overlay, OverlayPair, View, Viewer, colour_groups,
+from app.viewer import (BUSY_RETRY_MS, MARKER_RADIUS_M, SNAP_RADIUS_M, VIEW_FOV_RAD, Overlay, OverlayPair, View, Viewer,
+                        colour_groups, framing,
                         handshake_request, lease_holder, nearest_point, nocs_colours, nocs_loader, spread_nocs,
                         wire_error, wire_points)
 from policy.keys import PRED_INDEX, PRED_NOCS
@@ -275,7 +277,44 @@ def test_a_click_for_a_place_target_lands_where_the_ray_meets_the_table():
     origin, direction = np.array([0.0, 0.0, 1.0]), np.array([0.5, 0.0, -1.0])
     assert view.target_point(0, origin, np.array([0.1, 0.0, -1.0])) == pytest.approx((0.1, 0.0, 0.01))  # a pick snaps to the cloth
     assert view.target_point(2, origin, direction) == pytest.approx((0.5, 0.0, 0.0))  # a place meets z = 0
-    assert view.target_point(2, origin, np.array([0.0, 0.0, 1.0])) is None  # a ray that never meets the table
+    assert "does not meet the table" in view.target_point(2, origin, np.array([0.0, 0.0, 1.0]))  # never meets it
+
+
+def test_a_click_off_the_cloth_snaps_only_within_the_snap_radius_and_the_page_hears_why():
+    """A click on the bare table for a point that must be on the cloth is not moved onto the
+    cloth far away: it is refused, the view's state says why, and the next good click clears it."""
+    cloud = np.array([[0.0, 0.0, 0.01], [0.1, 0.0, 0.01]], np.float32)
+    view = View(id="v", user_id=1, xyz=cloud, overlay=Overlay(capacity=4, table_targets=[2, 3]))
+    origin = np.array([0.0, 0.0, 1.0])
+    near = (0.1 + SNAP_RADIUS_M / 2, 0.0, 0.01)  # half the radius beside the cloth point: snaps to it
+    assert view.target_point(0, origin, np.array(near) - origin) == pytest.approx((0.1, 0.0, 0.01))
+    far = view.target_point(0, origin, np.array([0.45, 0.0, 0.0]) - origin)  # 35 cm beyond the cloth
+    assert isinstance(far, str) and "cm off the cloth" in far
+    version = view.version
+    view.refuse_click(far)
+    assert view.version > version and view.state()["click_refusal"] == far and view.points == []
+    assert view.click((0.0, 0.0, 1.0, 0.1, 0.0, -1.0), (0.1, 0.0, 0.01), snapped=False)
+    assert view.state()["click_refusal"] is None
+
+
+@pytest.mark.parametrize("tail", [(0.0, -1.0), (1.0, 0.0), (-0.8, 0.6)])
+def test_the_camera_frames_the_clouds_bounds_not_its_mean(tail):
+    """A lopsided cloud (most points in a shirt, a thin strip flung far out) is in view whole:
+    every corner of its bounds lies inside the vertical field of view, seen from the eye."""
+    from factories import tshirt_cloud
+
+    body, _ = tshirt_cloud(np.random.default_rng(0), 4500)
+    along = np.linspace(0.3, 1.2, 500)[:, None]
+    strip = np.column_stack([along * tail[0], along * tail[1], np.full(500, 0.005)])
+    xyz = np.concatenate([body, strip]).astype(np.float32)
+    eye, look_at = framing(xyz)
+    assert np.allclose(look_at[:2], (xyz.min(axis=0)[:2] + xyz.max(axis=0)[:2]) / 2)
+    low, high = xyz.min(axis=0), xyz.max(axis=0)
+    for corner in itertools.product(*zip(low, high)):
+        offset = np.asarray(corner) - eye
+        # the camera looks (nearly) straight down: the angle off its axis, per screen axis
+        for axis in (0, 1):
+            assert abs(offset[axis]) / -offset[2] < np.tan(VIEW_FOV_RAD / 2), corner
 
 
 @pytest.mark.parametrize(("nocs", "words"), [

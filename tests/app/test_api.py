@@ -281,8 +281,33 @@ def test_a_sample_request_measures_its_suggested_points_against_a_share_of_the_c
 
     monkeypatch.setattr(api, "load_arrays", counted)
     CountedCloud.touched = 0
+    world["app"].extensions.pop("foldloop.sample_payloads")  # built again, not taken from the first fetch
     again = fetch(world, "annotator3", grant)
     assert again["suggested_points"] == plain["suggested_points"] and not again["withheld_points"]
     points = sum(len(value) for value in again["suggested_points"].values())
     assert points >= 18
     assert CountedCloud.touched <= 0.1 * points * clouds[0].size, (CountedCloud.touched, points * clouds[0].size)
+
+
+def test_a_samples_payload_and_cloud_are_built_once_for_every_request_that_needs_them(world, monkeypatch):
+    """Issue 32: a cycle decoded the same cloud for the lease's view, the fetch, each check and
+    the submit. The lease-independent payload is built once per sample (each lease still gets
+    its own comparisons), and the cloud is decoded once for every later use."""
+    import app.api as api
+
+    built = []
+    real = api._sample_payload
+    monkeypatch.setattr(api, "_sample_payload", lambda row, wanted: built.append(row.id) or real(row, wanted))
+    grant = lease(world, "annotator2")
+    first = fetch(world, "annotator2", grant)
+    again = fetch(world, "annotator2", grant)
+    assert built == [grant["sample_id"]] and again == first
+    decoded = []
+    blobs = world["app"].extensions["foldloop.store"][1]
+    real_get = blobs.get_array
+    monkeypatch.setattr(blobs, "get_array", lambda digest: decoded.append(digest) or real_get(digest))
+    check = world["app"].test_client().post("/api/check", headers=headers(world, "annotator2"), json={
+        "token": grant["token"], "action": "fling", "points": first["suggested_points"]["fling"]})
+    assert check.status_code == 200 and check.get_json()["refusal"] is None
+    assert submit(world, "annotator2", grant, fling_answer(first), key="built-once").status_code == 200
+    assert decoded == [], "the cloud was decoded again"

@@ -56,7 +56,8 @@ def test_fling_sample_with_the_keyboard(browser, site):
     pressed = []
     page.wait_for_selector("#annotate[data-step=compare0]")
     # each pair is named by what it grasps, not only by candidate numbers
-    assert re.search(r"A: [a-z ]+ \+ [a-z ]+ \(candidates \d → \d\)", page.inner_text("#step-body"))
+    assert re.search(r"A: [a-z ]+ \+ [a-z ]+ \(the model's guess of where they lie; candidates \d → \d\)",
+                     page.inner_text("#step-body"))
     for i in range(16):  # the page handles keys in order, so no need to wait between them
         key = COMPARISON_KEYS[i % 4]
         pressed.append(key)

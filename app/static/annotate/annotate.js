@@ -26,7 +26,7 @@
   function fresh(lease, sample) {
     return {
       lease, sample, step: "action", action: null, reason: "", points: [], problems: [], answers: [], skipFrom: null,
-      refusal: null, bestUnasked: null, pairsShown: "both",
+      refusal: null, clickRefusal: null, bestUnasked: null, pairsShown: "both",
       bestVsAll: null, key: crypto.randomUUID(), started: performance.now(),
     };
   }
@@ -107,14 +107,30 @@
     return { ...empty, points: s.points, labels: POINT_LABELS[s.action] || [] };
   }
 
-  async function syncView() {
+  // The 3D view follows the page, never the other way round: a change is sent after the browser
+  // has painted the panel (a frame, then a task), and while one is on its way further changes
+  // wait and go as one, the latest. Under software WebGL every redraw of the view holds up the
+  // whole browser's next frame; sixteen judgements pressed in a row are one redraw, not sixteen.
+  let viewDirty = false;
+  let viewSending = false;
+  function syncView() {
     if (!cfg.view || !s) return;
+    viewDirty = true;
+    if (!viewSending) requestAnimationFrame(() => setTimeout(flushView, 0));
+  }
+
+  async function flushView() {
+    if (viewSending || !viewDirty || !s) return;
+    viewSending = true;
+    viewDirty = false;
     try {
       const state = await post(cfg.urls.view, { token: s.lease.token, overlay: overlay() });
-      viewVersion = state.version;
-      if (s && s.step === "points") { s.problems = state.problems || []; render(); }
+      viewVersion = Math.max(viewVersion, state.version);
+      if (s && s.step === "points") { s.problems = state.problems || []; s.clickRefusal = state.click_refusal; render(); }
       showViewState(state);
     } catch (error) { message(`3D view: ${error.message}`, true); }
+    viewSending = false;
+    if (viewDirty) flushView();
   }
 
   // connected null: no sample leased, so the view has nothing to show
@@ -149,6 +165,7 @@
           const grew = state.points.length > s.points.length;
           s.points = state.points;
           s.problems = state.problems || [];
+          s.clickRefusal = state.click_refusal; // a click off the cloth: not taken, and why
           if (grew && s.points.length === needed() && !s.problems.some(Boolean)) pointsDone(); else render();
           root.focus(); // take the keyboard back from the iframe after a click (after drawing: it is slow)
         }
@@ -186,8 +203,10 @@
     if (!pair.candidates) return "your pair";
     const [left, right] = pair.candidates;
     const words = s.sample.candidate_words || [];
-    const numbers = `<span class="muted">(candidates ${left} → ${right})</span>`;
-    return words.length ? `${escapeHtml(words[left])} + ${escapeHtml(words[right])} ${numbers}` : numbers;
+    const numbers = `candidates ${left} → ${right}`;
+    // the words come from the model's predicted NOCS: an untrained model names every pair alike
+    return words.length ? `${escapeHtml(words[left])} + ${escapeHtml(words[right])} ` +
+      `<span class="muted guess">(the model's guess of where they lie; ${numbers})</span>` : `<span class="muted">(${numbers})</span>`;
   }
 
   function render() {
@@ -205,7 +224,8 @@
       return;
     }
     const sample = s.sample;
-    $("sample-label").textContent = `sample ${sample.sample_id} · episode ${sample.episode_id} step ${sample.step}`;
+    $("sample-label").textContent = `sample ${sample.sample_id} · episode ${sample.episode_id} step ${sample.step}` +
+      ` (round ${sample.round_id}, #${sample.episode_index})`;
     const predicted = sample.prediction ? sample.prediction.action_type : "none";
     const probs = sample.prediction && sample.prediction.action_probabilities
       ? Object.entries(sample.prediction.action_probabilities).map(([k, v]) => `${k} ${(100 * v).toFixed(0)} %`).join(", ") : "";
@@ -236,7 +256,9 @@
         `<li>${label}: ${i < s.points.length ? pointText(s.problems[i]) : (i === s.points.length ? clickText(i) : "")}</li>`).join("") +
         "</ol><ul class='keys'>" + (canAccept ? li("a", "accept the model's points") : "") +
         li("u", "undo the last point") + "</ul>" +
-        (withheld ? `<p class="muted withheld">The model's points are not offered: ${escapeHtml(withheld)}.</p>` : "") +
+        (withheld ? `<p class="withheld">The model's ${escapeHtml(s.action)} points are not offered: ${escapeHtml(withheld)}. ` +
+          "Click them yourself.</p>" : "") +
+        (s.clickRefusal ? `<p class="problem click-refusal">Click not taken: ${escapeHtml(s.clickRefusal)}.</p>` : "") +
         (s.refusal ? `<p class="problem refusal">The server would refuse these points: ${escapeHtml(s.refusal)}. <kbd>u</kbd> undoes the last one.</p>` : "") +
         (s.action === "fling" ? noComparisons() : "");
       stepText = `points ${s.points.length}/${labels.length}`;
