@@ -14,7 +14,7 @@ from functools import wraps
 from typing import Any, TypeVar
 from urllib.parse import urlparse
 
-from flask import Blueprint, Flask, Response, abort, flash, g, jsonify, redirect, render_template, request, url_for
+from flask import Blueprint, Flask, Response, abort, current_app, flash, g, jsonify, redirect, render_template, request, url_for
 from flask import session as cookie_session
 from flask_login import LoginManager, UserMixin, current_user, login_user, logout_user
 from flask_wtf import FlaskForm
@@ -52,12 +52,14 @@ class SessionUser(UserMixin):
 
 def token_user() -> SessionUser | None:
     """The user of this request's ``Authorization: Bearer`` token when the token is valid
-    (looked up once per request). A request with a valid token acts as that user and its
+    (checked once per request, against the tokens this process checked before while the store's
+    credential epoch holds: ``store.accounts.TokenCache``). A request with a valid token acts as that user and its
     cookie is ignored; an invalid token authenticates nothing, so the cookie session (and its
     CSRF check) applies as if there were no header."""
     if "token_user" not in g:
         header = request.headers.get("Authorization", "")
-        user = accounts.user_for_token(database(), header[len("Bearer "):].strip()) if header.startswith("Bearer ") else None
+        tokens = current_app.extensions.setdefault("foldloop.tokens", accounts.TokenCache())
+        user = tokens.user(database(), header[len("Bearer "):].strip()) if header.startswith("Bearer ") else None
         g.token_user = SessionUser.of(user) if user is not None else None
     return g.token_user
 

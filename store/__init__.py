@@ -17,7 +17,11 @@ def init_app(app: object) -> None:
     settings = load_settings(
         **{key: config[name] for key, name in (("database_url", "DATABASE_URL"), ("blob_dir", "BLOB_DIR")) if name in config}
     )
+    from store.accounts import EPOCH_PING  # accounts imports this package's modules
+
     getattr(app, "extensions")["foldloop.store"] = (
-        Database(settings.resolved_database_url()),
+        # every request's connection is checked out with the credential epoch as its ping, so
+        # the API-token check pays no query of its own (app.auth.token_user)
+        Database(settings.resolved_database_url(), ping=EPOCH_PING),
         open_blob_store(settings),
     )

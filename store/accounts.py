@@ -7,6 +7,8 @@ import datetime as dt
 import functools
 import re
 import secrets
+import threading
+from dataclasses import dataclass
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
@@ -19,7 +21,7 @@ from store.config import load_settings
 from store.db import Database
 from store.enums import Role
 from store.errors import Conflict, InvalidInput, NotFound
-from store.models import ApiToken, User, utcnow
+from store.models import ApiToken, CredentialEpoch, User, utcnow
 
 _USERNAME = re.compile(r"^[A-Za-z0-9_.-]{2,64}$")
 TOKEN_PREFIX = "fl_"
@@ -124,6 +126,7 @@ def set_active(db: Database, username: str, active: bool, *, actor: str = "cli")
             raise NotFound(f"no user {username!r}")
         user.active = active
         _end_sessions(user)
+        _raise_epoch(session)
         revoked: list[int] = []
         if not active:
             revoked = list(session.scalars(
@@ -132,6 +135,27 @@ def set_active(db: Database, username: str, active: bool, *, actor: str = "cli")
             release_all_leases(session, user.id)
         audit.record(session, actor, "user.enable" if active else "user.disable", "user", user.id,
                      **({"revoked_tokens": sorted(revoked)} if revoked else {}))
+
+
+# the ping a web process checks its connections with (store.db): it reads the credential epoch
+EPOCH_PING = "SELECT value FROM credential_epoch WHERE id = 1"
+
+
+def _raise_epoch(session: Session) -> None:
+    """Every token a web process checked before this transaction must be checked again
+    (``CredentialEpoch``); in the caller's transaction, so the change and the raise commit together."""
+    session.execute(update(CredentialEpoch).where(CredentialEpoch.id == 1).values(value=CredentialEpoch.value + 1))
+
+
+def credential_epoch(db: Database) -> int | None:
+    """The credential epoch now: from the ping of the connection this thread's request scope
+    took (no query of its own, ``Database.ping_value``), else read; None on a store migrated
+    before it had one."""
+    value = db.ping_value()
+    if value is not None:
+        return int(value)
+    with db.session() as session:
+        return session.scalar(select(CredentialEpoch.value).where(CredentialEpoch.id == 1))
 
 
 def _end_sessions(user: User) -> None:
@@ -175,18 +199,76 @@ def revoke_token(db: Database, token_id: int, *, actor: str = "cli") -> None:
         if token.revoked_at is not None:
             raise Conflict(f"token {token_id} is already revoked")
         token.revoked_at = utcnow()
+        _raise_epoch(session)
         audit.record(session, actor, "token.revoke", "api_token", token_id)
 
 
 def user_for_token(db: Database, plaintext: str) -> User | None:
     """The active user a bearer token belongs to, or None for an unknown or revoked token.
     ``last_used_at`` is refreshed at most once a minute, so API reads stay reads."""
-    with db.session() as session:
-        token = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(plaintext)))
-    if token is None or token.revoked_at is not None or not token.user.active:
+    token = _live_token(db, hash_token(plaintext))
+    if token is None:
         return None
-    now = utcnow()
-    if token.last_used_at is None or now - token.last_used_at > _LAST_USED_RESOLUTION:
-        with db.transaction() as session:
-            session.execute(update(ApiToken).where(ApiToken.id == token.id).values(last_used_at=now))
+    _touch(db, token.id, token.last_used_at)
     return token.user
+
+
+def _live_token(db: Database, digest: str) -> ApiToken | None:
+    with db.session() as session:
+        token = session.scalar(select(ApiToken).where(ApiToken.token_hash == digest))
+    return None if token is None or token.revoked_at is not None or not token.user.active else token
+
+
+def _touch(db: Database, token_id: int, last_used_at: dt.datetime | None) -> dt.datetime | None:
+    """Note the token's use when its ``last_used_at`` is older than a minute; what it is now."""
+    now = utcnow()
+    if last_used_at is not None and now - last_used_at <= _LAST_USED_RESOLUTION:
+        return last_used_at
+    with db.transaction() as session:
+        session.execute(update(ApiToken).where(ApiToken.id == token_id).values(last_used_at=now))
+    return now
+
+
+@dataclass
+class _Checked:
+    token_id: int
+    user: User  # detached, read only
+    last_used_at: dt.datetime | None
+
+
+class TokenCache:
+    """``user_for_token`` for a process that serves many requests: the tokens it found good,
+    kept while the credential epoch stays what it was when they were checked. Every revoke,
+    disable and enable raises the epoch in its own transaction, and the epoch comes with each
+    request's connection (``credential_epoch``), so a revoked token fails at the next request
+    in every process, without a token query per request. Thread-safe."""
+
+    MAX_TOKENS = 10_000  # beyond this many, start again (they are all looked up again once)
+
+    def __init__(self) -> None:
+        self._epoch: int | None = None
+        self._checked: dict[str, _Checked] = {}
+        self._lock = threading.Lock()
+
+    def user(self, db: Database, plaintext: str) -> User | None:
+        epoch = credential_epoch(db)
+        if epoch is None:  # a store without the epoch: nothing can be kept
+            return user_for_token(db, plaintext)
+        digest = hash_token(plaintext)
+        with self._lock:
+            older = self._epoch is not None and epoch < self._epoch  # a request begun before the last change
+            if not older and (epoch != self._epoch or len(self._checked) >= self.MAX_TOKENS):
+                self._epoch, self._checked = epoch, {}
+            checked = None if older else self._checked.get(digest)
+        if older:
+            return user_for_token(db, plaintext)
+        if checked is None:
+            token = _live_token(db, digest)
+            if token is None:
+                return None  # unknown or refused tokens are not kept: the next try looks again
+            checked = _Checked(token.id, token.user, token.last_used_at)
+            with self._lock:
+                if self._epoch == epoch:
+                    self._checked[digest] = checked
+        checked.last_used_at = _touch(db, checked.token_id, checked.last_used_at)
+        return checked.user

@@ -25,19 +25,58 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+PING_VALUE = "foldloop_ping_value"  # where a connection keeps what its checkout's ping read
 _SQLITE_BEGIN = "foldloop_sqlite_begin"
 
 
-def make_engine(url: str, **kwargs: Any) -> Engine:
-    """Create an engine for ``url``; SQLite gets the pragmas and locking described above."""
+def make_engine(url: str, *, ping: str | None = None, **kwargs: Any) -> Engine:
+    """Create an engine for ``url``; SQLite gets the pragmas and locking described above.
+    ``ping``, a one-value query, replaces the pool's pre-ping (``_ping_on_checkout``)."""
     if url.startswith("sqlite"):
-        return _sqlite_engine(url, **kwargs)
-    if url.startswith("postgresql://") or url.startswith("postgres://"):
-        url = "postgresql+psycopg://" + url.split("://", 1)[1]
-    return create_engine(url, pool_pre_ping=True, **kwargs)
+        engine = _sqlite_engine(url, **kwargs)
+    else:
+        if url.startswith("postgresql://") or url.startswith("postgres://"):
+            url = "postgresql+psycopg://" + url.split("://", 1)[1]
+        engine = create_engine(url, pool_pre_ping=ping is None, **kwargs)
+    if ping is not None:
+        _ping_on_checkout(engine, ping)
+    return engine
+
+
+def _ping_on_checkout(engine: Engine, query: str) -> None:
+    """Check every connection the pool hands out with ``query`` instead of the pre-ping's
+    ``SELECT 1``, and keep its one value in the connection's ``info`` (``PING_VALUE``): the
+    round trip a checkout pays anyway then also brings a value each request needs (the web
+    app's credential epoch). A dead connection is replaced as the pre-ping replaces it
+    (``DisconnectionError``: the pool retries with a fresh one); any other error (a store not
+    migrated that far) leaves no value, and the caller reads it itself."""
+
+    @event.listens_for(engine, "checkout")
+    def _ping(dbapi_connection: Any, record: Any, _proxy: Any) -> None:
+        record.info.pop(PING_VALUE, None)
+        autocommit = getattr(dbapi_connection, "autocommit", None)  # psycopg: no transaction for a ping
+        try:
+            if autocommit is False:
+                dbapi_connection.autocommit = True
+            cursor = dbapi_connection.cursor()
+            try:
+                cursor.execute(query)
+                row = cursor.fetchone()
+            finally:
+                cursor.close()
+            if autocommit is False:
+                dbapi_connection.autocommit = False
+        except engine.dialect.loaded_dbapi.Error as error:
+            if engine.dialect.is_disconnect(error, dbapi_connection, None):
+                raise DisconnectionError(str(error)) from error
+            if autocommit is False:
+                dbapi_connection.autocommit = False
+            return
+        record.info[PING_VALUE] = row[0] if row else None
 
 
 def _sqlite_engine(url: str, **kwargs: Any) -> Engine:
@@ -80,9 +119,11 @@ class _Scope:
 class Database:
     """An engine plus a session factory. ``transaction()`` is the only way operations write."""
 
-    def __init__(self, url: str, **engine_kwargs: Any) -> None:
+    def __init__(self, url: str, *, ping: str | None = None, **engine_kwargs: Any) -> None:
+        """``ping``: a one-value query every connection is checked out with (``make_engine``),
+        its value read by ``ping_value``."""
         self.url = url
-        self.engine = make_engine(url, **engine_kwargs)
+        self.engine = make_engine(url, ping=ping, **engine_kwargs)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         # what a transaction() and a read-only session() set on their connection. PostgreSQL
         # reads run in autocommit: under READ COMMITTED (the store's level, PostgreSQL's
@@ -148,6 +189,17 @@ class Database:
             self._scope.reset(token)
             if scope is not None and scope.connection is not None:
                 scope.connection.close()  # back to the pool, reset; rolls back anything left open
+
+    def ping_value(self) -> Any:
+        """What the ping read as this thread's request scope took its connection (taking it
+        now if the scope has none yet), so the request pays no round trip for it; None outside
+        a scope, without a ping, or when the ping read nothing."""
+        scope = self._scope.get()
+        if scope is None:
+            return None
+        if scope.connection is None:
+            scope.connection = self.engine.connect()
+        return scope.connection.info.get(PING_VALUE)
 
     def _session(self, *, write: bool) -> Session:
         """A session on the scope's connection, set for writing or reading, when this thread

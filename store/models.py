@@ -13,6 +13,7 @@ from typing import Any, Optional
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     CheckConstraint,
     Column,
@@ -125,6 +126,19 @@ class LoginThrottle(Base):
     failures: Mapped[int] = mapped_column(default=0)
     last_failure_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
     next_try_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class CredentialEpoch(Base):
+    """One row, one number: raised in the transaction of every change that takes an API token
+    or an account's standing away (a token revoked, an account disabled or enabled). A web
+    process keeps the tokens it has checked with the epoch it checked them at, and reads the
+    epoch with the ping it sends as it takes a connection (``store.db``), so a token is looked
+    up again only after such a change, which every process then sees at its next request."""
+
+    __tablename__ = "credential_epoch"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    value: Mapped[int] = mapped_column(BigInteger, default=0)
 
 
 class ApiToken(Base):

@@ -86,11 +86,13 @@ def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _empty_postgres(url: str) -> None:
-    """Remove every row (the schema stays migrated) so a test starts from an empty store."""
+    """Remove every row (the schema stays migrated) so a test starts from an empty store, as a
+    migration leaves it (its one seeded row back)."""
     engine = create_engine(url)
     with engine.begin() as connection:
         tables = ", ".join(f'"{table.name}"' for table in Base.metadata.sorted_tables)
         connection.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
+        connection.execute(text("INSERT INTO credential_epoch (id, value) VALUES (1, 0)"))  # as migrated
     engine.dispose()
 
 

@@ -321,6 +321,67 @@ def test_disabling_revokes_the_accounts_tokens_and_gives_its_leases_back(any_acc
     assert client.get("/api/whoami", headers={"Authorization": f"Bearer {fresh}"}).status_code == 200
 
 
+def _token_queries(engine, run) -> int:
+    """How many statements ``run()`` sends that read the API tokens."""
+    from sqlalchemy import event
+
+    seen: list[str] = []
+
+    def statement(_conn, _cursor, sql, *_args) -> None:
+        if "FROM api_tokens" in sql:
+            seen.append(sql)
+
+    event.listen(engine, "before_cursor_execute", statement)
+    try:
+        run()
+    finally:
+        event.remove(engine, "before_cursor_execute", statement)
+    return len(seen)
+
+
+def test_a_token_is_looked_up_once_and_its_revocation_is_seen_at_the_next_request(any_accounts_app, any_db):
+    """The web process keeps the tokens it checked while the credential epoch holds (it comes
+    with each request's connection, as its ping): ten requests cost one token query, and a
+    revoke, or a disable, in another process fails the very next request."""
+    from store.accounts import list_tokens, revoke_token, set_active
+
+    engine = any_accounts_app.extensions["foldloop.store"][0].engine
+    _, token = create_token(any_db, "annotator0", "script")
+    _, other = create_token(any_db, "annotator1", "script")
+    client = any_accounts_app.test_client()
+    whoami = lambda plaintext: client.get("/api/whoami", headers={"Authorization": f"Bearer {plaintext}"})  # noqa: E731
+    assert _token_queries(engine, lambda: [whoami(token) for _ in range(10)]) == 1
+    assert all(whoami(token).status_code == 200 for _ in range(3))
+    revoke_token(any_db, list_tokens(any_db)[0].id)  # another process: the app's cache is not told
+    assert whoami(token).status_code == 401
+    assert whoami(other).status_code == 200  # looked up again after the change, and still good
+    set_active(any_db, "annotator1", False)
+    assert whoami(other).status_code == 401
+
+
+def test_the_connections_ping_brings_the_credential_epoch(any_db):
+    """The ping a web process checks its connections out with reads the epoch (no query of
+    its own per request); a revoke raises it."""
+    from factories import make_accounts
+
+    from store.accounts import EPOCH_PING, credential_epoch, revoke_token
+
+    make_accounts(any_db)
+    pinged = Database(any_db.url, ping=EPOCH_PING)
+    try:
+        with pinged.scope():
+            before = pinged.ping_value()
+            assert before == credential_epoch(pinged) and before is not None
+        row, _ = create_token(pinged, "annotator0", "script")
+        revoke_token(pinged, row.id)
+        with pinged.scope():
+            assert pinged.ping_value() == before + 1
+        assert pinged.ping_value() is None  # outside a request's scope there is no ping to read
+        assert credential_epoch(pinged) == before + 1
+    finally:
+        pinged.dispose()
+
+
 # --- the login rate limit: per (account, address), growing waits ------------------------------
 
 
