@@ -16,6 +16,7 @@ import io
 import os
 import re
 import tempfile
+import threading
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +32,10 @@ if TYPE_CHECKING:
 _HASH = re.compile(r"^[0-9a-f]{64}$")
 _ZSTD_LEVEL = 3
 ARRAY_MAGIC = b"FLA1"  # FoldLoop array, version 1: magic + zstd(.npy)
+# np.load parses the .npy header with ast.literal_eval, and CPython 3.11's AST constructor is not
+# safe in threads at once: bench.http_annotation's server threads got "SystemError: AST
+# constructor recursion depth mismatch" (a 500 on submit). Loading a decompressed array is a copy.
+_NPY_HEADER_LOCK = threading.Lock()
 
 
 def sha256_hex(data: bytes) -> str:
@@ -48,7 +53,8 @@ def decode_array(data: bytes) -> np.ndarray:
     if not data.startswith(ARRAY_MAGIC):
         raise ValueError("blob is not a FoldLoop array (missing FLA1 header)")
     raw = zstandard.ZstdDecompressor().decompress(data[len(ARRAY_MAGIC):])
-    return np.load(io.BytesIO(raw), allow_pickle=False)
+    with _NPY_HEADER_LOCK:
+        return np.load(io.BytesIO(raw), allow_pickle=False)
 
 
 def _check_hash(digest: str) -> str:
