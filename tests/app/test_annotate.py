@@ -651,3 +651,27 @@ def test_a_pairs_markers_and_line_stay_in_sight_when_its_point_lies_under_a_fold
     for share in np.linspace(0.0, 1.0, 21):
         target = (1 - share) * line[0] + share * line[1]
         assert _hidden_by(xyz, eye, target, MARKER_RADIUS_M / 2) == 0, f"the line is hidden {share:.2f} of the way"
+
+
+def test_a_judgements_view_update_looks_its_lease_up_at_most_once_a_second(fresh_viser, monkeypatch):
+    """Sixteen judgements' overlays need the lease looked up once, not sixteen times: the view
+    trusts a lease it found live within LEASE_CHECK_S, for that token and sample only."""
+    import app.viewer as viewer_module
+
+    viewer = Viewer(fresh_viser, "secret")
+    view_id, _ = viewer.open_view(user_id=1)
+    xyz, rgb = _shirt(500)
+    viewer.show(view_id, 1, 7, xyz, rgb, np.zeros((0, 3), np.float32))
+    assert not viewer.shows_lease(view_id, 1, "lease-token")  # never checked
+    viewer.lease_checked(view_id, 1, "lease-token")
+    assert viewer.shows_lease(view_id, 1, "lease-token")
+    assert not viewer.shows_lease(view_id, 1, "another-token")
+    now = time.monotonic()
+    monkeypatch.setattr(viewer_module.time, "monotonic", lambda: now + viewer_module.LEASE_CHECK_S + 0.1)
+    assert not viewer.shows_lease(view_id, 1, "lease-token")  # a second on: looked up again
+    monkeypatch.undo()
+    viewer.lease_checked(view_id, 1, "lease-token")
+    viewer.show(view_id, 1, 8, xyz, rgb, np.zeros((0, 3), np.float32))  # another sample: its lease is another
+    assert not viewer.shows_lease(view_id, 1, "lease-token")
+    with pytest.raises(Forbidden):
+        viewer.shows_lease(view_id, 2, "lease-token")
