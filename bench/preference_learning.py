@@ -152,6 +152,10 @@ def run(config: BenchConfig) -> None:
           f"{outcome.seconds['scorer']:.1f} s; held-out action accuracy {before.get('action_accuracy', float('nan')):.3f}"
           f" -> {after.get('action_accuracy', float('nan')):.3f}, demonstration loss "
           f"{before.get('demo_loss', float('nan')):.4g} -> {after.get('demo_loss', float('nan')):.4g}")
+    terms = sorted((name for name in after if name.startswith("demo_") and name != "demo_loss" and name in before),
+                   key=lambda name: -abs(after[name] - before[name]))
+    print("  demonstration loss by term (most changed first): "
+          + ", ".join(f"{name[5:]} {before[name]:.3g} -> {after[name]:.3g}" for name in terms))
     if "preference_accuracy" not in after:
         raise SystemExit("no held-out comparisons: collect more episodes (--episodes)")
     print(f"held-out pairwise accuracy: {before['preference_accuracy']:.3f} -> {after['preference_accuracy']:.3f} "
