@@ -5,12 +5,14 @@
 Prints cycles per second and p50/p99 latency of one lease+submit cycle for 1 and 16 client
 processes on SQLite and PostgreSQL, and the ratio against a baseline measured in the same run:
 the same clients each committing one trivial write transaction per cycle (the floor any
-transactional operation pays on that database).
+transactional operation pays on that database); beside them the database round trips of one
+cycle (``round_trips_per_cycle``) and the machine's load average.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -23,6 +25,7 @@ from sqlalchemy import create_engine, text
 from bench.lease_load import run_clients, seed_pool
 from store.blobs import LocalBlobStore
 from store.db import Database
+from store.leasing import lease_next_sample, submit_annotation
 from store.migrate import upgrade
 from store.models import AuditEvent
 
@@ -74,12 +77,32 @@ def _run_baseline(url: str, clients: int, cycles: int) -> float:
     return clients * cycles / (max(ended for _, ended in spans) - min(began for began, _ in spans))
 
 
+def round_trips_per_cycle(url: str, blobs: LocalBlobStore, user_id: int, cycles: int = 20) -> float:
+    """Database round trips of one lease+submit cycle as the store makes them (checkouts with
+    their pre-ping, BEGIN, statements, COMMIT; ``bench.http_annotation.RoundTrips``), over
+    ``cycles`` cycles of one client in this process."""
+    from bench.http_annotation import RoundTrips
+    from bench.lease_load import ANSWER
+
+    db = Database(url)
+    trips = RoundTrips(db.engine)
+    try:
+        for cycle in range(cycles):
+            grant = lease_next_sample(db, user_id)
+            submit_annotation(db, blobs, grant.token, user_id, ANSWER, f"round-trips-{cycle}")
+    finally:
+        trips.stop()
+        db.dispose()
+    return sum(trips.counts.values()) / cycles
+
+
 def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, float]:
     url, drop = _fresh(backend, folder)
     try:
         db, blobs = Database(url), LocalBlobStore(folder / f"blobs-{uuid.uuid4().hex}")
         users = seed_pool(db, blobs, samples=clients * cycles + 100, annotators=clients)
         db.dispose()
+        trips = round_trips_per_cycle(url, blobs, users[0])
         results = run_clients(url, blobs.root, users, cycles)
         elapsed = max(result.ended for result in results) - min(result.began for result in results)  # not the start-up
         latencies = sorted(latency for result in results for latency in result.latencies)
@@ -93,6 +116,7 @@ def measure(backend: str, clients: int, cycles: int, folder: Path) -> dict[str, 
         "p99_ms": 1000 * latencies[int(0.99 * (len(latencies) - 1))],
         "baseline_tx_per_s": baseline,
         "ratio": rate / baseline,
+        "round_trips": trips,
     }
 
 
@@ -102,13 +126,16 @@ def main() -> None:
     parser.add_argument("--clients", default="1,16")
     parser.add_argument("--backends", default="sqlite,postgresql")
     args = parser.parse_args()
-    print(f"{'backend':<11} {'clients':>7} {'cycles/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'baseline tx/s':>14} {'ratio':>6}")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"{'backend':<11} {'clients':>7} {'cycles/s':>9} {'p50 ms':>8} {'p99 ms':>8} {'baseline tx/s':>14} {'ratio':>6} "
+          f"{'trips/cycle':>11}")
     with tempfile.TemporaryDirectory() as folder:
         for backend in args.backends.split(","):
             for clients in map(int, args.clients.split(",")):
                 row = measure(backend, clients, args.cycles, Path(folder))
                 print(f"{backend:<11} {clients:>7} {row['cycles_per_s']:>9.1f} {row['p50_ms']:>8.1f} {row['p99_ms']:>8.1f} "
-                      f"{row['baseline_tx_per_s']:>14.1f} {row['ratio']:>6.2f}", flush=True)
+                      f"{row['baseline_tx_per_s']:>14.1f} {row['ratio']:>6.2f} {row['round_trips']:>11.1f}  "
+                      f"(load {os.getloadavg()[0]:.2f})", flush=True)
 
 
 if __name__ == "__main__":

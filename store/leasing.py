@@ -416,17 +416,17 @@ def submit_annotation(
         earlier = _retry_of(session, user_id, idempotency_key, token)
         if earlier is not None:
             return earlier
-        lease = session.scalar(select(Lease).where(Lease.token_hash == hash_token(token)))
+        # the lease and its sample in one round trip (the sample's foreign key makes it inner)
+        found = session.execute(select(Lease, Sample).join(Sample, Sample.id == Lease.sample_id)
+                                .where(Lease.token_hash == hash_token(token))).first()
+        lease, sample = found if found is not None else (None, None)
         problem = _problem_with(lease, user_id, now)
         if problem is not None:
             raise problem
-        sample = session.get(Sample, lease.sample_id)
-        assert sample is not None  # the lease's foreign key guarantees it
     answer = _checked(blobs, answer, sample)
     with db.transaction() as session:
-        earlier = _retry_of(session, user_id, idempotency_key, token)
-        if earlier is not None:
-            return earlier
+        # no second look for a retry here: a retry that committed since the read above closed
+        # the lease, so closing it finds nothing and the look below returns that retry's answer
         closed = _close_live_lease(session, token, user_id, LeaseStatus.submitted, now)
         if closed is None:
             earlier = _retry_of(session, user_id, idempotency_key, token)  # a concurrent retry won
