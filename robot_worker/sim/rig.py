@@ -15,6 +15,7 @@ import numpy as np
 from robot_worker.rig import Frame
 from robot_worker.sim.camera import Camera, back_project, render, shade, vertex_colours
 from robot_worker.sim.cloth import Cloth, ClothConfig
+from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.garment import LAYER_GAP, GarmentTemplate
 from robot_worker.sim.metrics import Metrics, canonical_distances, coverage, fold_states, iou
 from store.enums import InitRecipe, draw_init_recipe
@@ -34,6 +35,10 @@ MAX_FLING_WIDTH = 0.9
 FOLD_LIFT_FRACTION, MIN_FOLD_LIFT, MAX_FOLD_LIFT = 0.4, 0.05, 0.3  # fold arc height: of the distance, m, m
 PLACE_HEIGHT = 0.02  # grippers open this high above the table
 CARRY_SECONDS_PER_M, MIN_CARRY_SECONDS = 2.0, 0.6  # carry duration: per metre moved, at least
+# how long the cloth lies before a crossings figure is taken (issue 33): straight after the
+# untangling pass the count read 0, and 1 s of the cloth's own settle brought 0-29 back
+REST_SECONDS = 1.0
+CROSSINGS_LABEL = f"after {REST_SECONDS:g} s rest, before recovery"  # what every crossings figure says it is
 
 @dataclass(frozen=True)
 class Outcome:
@@ -51,8 +56,12 @@ class SimRig:
     """The simulated rig the robot worker drives. Deterministic for (template, seed)."""
 
     def __init__(self, template: GarmentTemplate, seed: int, *, camera: Camera | None = None,
-                 cloth_config: ClothConfig | None = None) -> None:
+                 cloth_config: ClothConfig | None = None, recovery: bool = True) -> None:
+        """``recovery``: whether the crumple and every primitive end with the untangling pass
+        (``recover``). Off, they end with the solver's own state, so a crossings figure can be
+        taken after a ``rest`` and before any recovery step, and ``recover`` called after it."""
         self.template = template
+        self.recovery = recovery
         self.mesh = template.mesh()
         self.camera = camera or Camera()
         self.cloth = Cloth(self.mesh, cloth_config)
@@ -105,7 +114,7 @@ class SimRig:
         # may be finer than a configured crumple's, and the lift's states were found without them)
         self.cloth.release()
         self.cloth.settle(max_seconds=3.0)
-        self.cloth.untangle()
+        self._recover_if_on()
 
     def _corner_pick_and_place(self) -> None:
         names = ("right_hem", "left_hem", "right_cuff", "left_cuff", "right_shoulder", "left_shoulder")
@@ -116,6 +125,34 @@ class SimRig:
         target[:2] = np.clip(target[:2], -0.6, 0.6)
         self._grasp_vertices([vertex], [start])
         self._carry([start], [target], lift=0.15)
+
+    def rest(self, seconds: float = REST_SECONDS) -> Outcome:
+        """Let the cloth lie for ``seconds`` of simulated time under gravity and contact, held by
+        nothing, as a real rig's cloth lies between primitives: the solver's own step, nothing
+        reset and no untangling pass. What the recovery step hid comes back here (a layer left
+        resting on the wrong side of another is pushed through it), so crossings are counted
+        after this."""
+        if seconds < 0:
+            raise ValueError(f"seconds must be >= 0, got {seconds}")
+        start_wall, start_sim = time.perf_counter(), self.cloth.sim_time
+        self.cloth.release()
+        self._hold(seconds)
+        return Outcome(True, "", self.cloth.sim_time - start_sim, time.perf_counter() - start_wall)
+
+    def rested_crossings(self, seconds: float = REST_SECONDS) -> int:
+        """``rest`` for ``seconds``, then count the crossings (``crossings.count_crossings``): the
+        one way a test or bench takes a crossings figure, labelled ``CROSSINGS_LABEL``. Only on a
+        rig with ``recovery`` off, and before its ``recover``: a figure taken straight after the
+        untangling pass read 0 while the solver still let cloth through cloth."""
+        if self.recovery:
+            raise RuntimeError("a crossings figure is taken before any recovery step: make the rig with recovery=False")
+        self.rest(seconds)
+        return count_crossings(self.positions, self.mesh)
+
+    def recover(self) -> int:
+        """The recovery step: undo what has passed through the garment (``Cloth.untangle``).
+        Returns how many vertices it moved. Never the state a crossings figure is taken from."""
+        return self.cloth.untangle()
 
     # ---- observation and metrics -----------------------------------------------------------
     def observe(self) -> Frame:
@@ -324,13 +361,17 @@ class SimRig:
 
     def _land(self) -> None:
         """Release and let the cloth settle, with the finer substeps of cloth landing on itself,
-        then undo what passed through itself on the way (``Cloth.untangle``): every primitive
-        (and the corner crumple) ends here, so the next one starts from a garment with no sheet
-        through another."""
+        then (with ``recovery`` on) undo what passed through itself on the way (``recover``):
+        every primitive (and the corner crumple) ends here, so the next one starts from a garment
+        with no sheet through another."""
         with self.cloth.substepping(self.cloth.config.landing_substeps):
             self.cloth.release()
             self.cloth.settle(max_seconds=1.5)
-            self.cloth.untangle()
+            self._recover_if_on()
+
+    def _recover_if_on(self) -> None:
+        if self.recovery:
+            self.recover()
 
 
 def _check_point(point: np.ndarray) -> None:

@@ -610,3 +610,42 @@ def test_expert_pulls_out_long_sleeves_after_a_fling():
     assert pull.action_type.value == "pick_and_place" and pull.points.shape == (4, 3)
     assert execute(rig, pull).ok
     assert rig.metrics().coverage > before + 0.05
+
+
+def test_rest_lets_the_cloth_lie_without_the_untangling_pass():
+    """Issue 33 item 2: ``rest`` is the solver's own step, held by nothing, and no recovery. A
+    front-layer disc pushed under the back layer stays through it over the rest (the pass would
+    take it back, ``test_untangling_brings_a_layer_pushed_through_the_other_back``); the cloth
+    stays finite, above the table and within its edge lengths; the same state rests the same."""
+    rig = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0)
+    pushed, _ = _front_disc_under_the_back(rig.mesh)
+    rig.cloth.set_state(pushed)
+    rig.cloth.pin(np.array([0]), 0, pushed[0])  # a grip left closed is let go: the cloth lies
+    outcome = rig.rest(0.5)
+    assert outcome.ok and outcome.sim_seconds == pytest.approx(0.5)
+    assert len(rig.cloth.pin_vertex) == 0
+    assert np.isfinite(rig.positions).all() and rig.positions[:, 2].min() > -0.002
+    assert np.abs(rig.cloth.edge_strain()).max() < 0.3
+    assert count_crossings(rig.positions, rig.mesh) > 40
+    again = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0)
+    again.cloth.set_state(pushed)
+    again.rest(0.5)
+    np.testing.assert_array_equal(again.positions, rig.positions)
+
+
+def test_a_crossings_figure_is_taken_after_a_rest_and_before_recovery():
+    """``rested_crossings`` rests the rig and counts; a rig that ends each primitive with the
+    untangling pass refuses it (its figures read 0 while cloth still went through cloth), and
+    ``recover`` runs the pass only when asked, after the figure."""
+    rig = SimRig(coarse(), seed=0)
+    with pytest.raises(RuntimeError, match="recovery"):
+        rig.rested_crossings()
+    rig = SimRig(coarse(), seed=0, recovery=False)
+    pushed, _ = _front_disc_under_the_back(rig.mesh)
+    rig.cloth.set_state(pushed)
+    start = rig.cloth.sim_time
+    assert rig.rested_crossings(0.2) > 0
+    assert rig.cloth.sim_time == pytest.approx(start + 0.2)
+    assert rig.recover() > 0
+    assert count_crossings(rig.positions, rig.mesh) == 0
+
