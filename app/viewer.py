@@ -54,6 +54,11 @@ just above the cloud's highest point (``lifted``), so they show at the pixel of 
 mark and nothing of the cloth, however it folds over that point, lies between them and the
 camera; a pair's line, between two points of that plane, lies in it too.
 
+Drawing waits for no request: ``show`` (a lease) and ``set_overlay`` (a judgement) change the
+view's state and answer, and one drawing thread per viewer then draws the latest of what was
+asked (``Viewer._draw_pending``). What a sample's scene needs (wire points, colour groups) is
+built once per sample and process (``Scene``).
+
 Scene names follow the data: ``/sample/<id>/cloud``, ``/sample/<id>/candidates/<k>``,
 ``/sample/<id>/overlay/...``.
 """
@@ -66,6 +71,7 @@ import logging
 import secrets
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 from urllib.parse import parse_qs, quote, urlsplit
@@ -127,6 +133,7 @@ MAX_WAITING_PER_USER = 1
 BUSY_RETRY_MS = 1000
 LEASE_CHECK_S = 1.0  # how often a waiting request checks that the view's sample is still leased
 SCENE_BYTES = 128 * 2**20  # the scenes kept (Scene): about 150 of 20k points
+FIT_COLOURS = 3000  # colours the palette is fitted on (colour_groups)
 CLOUD_COLOURS = 16  # colours of a cloud on the wire (one single-colour cloud each)
 NOCS_CELL_M = 0.02  # a point the model did not see takes the NOCS its neighbours in this top-view cell got
 UNKNOWN_GREY = (150, 150, 150)  # a point with no predicted NOCS near it
@@ -232,16 +239,21 @@ def wire_error(xyz: np.ndarray) -> float:
 
 def colour_groups(rgb: np.ndarray, groups: int = CLOUD_COLOURS, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """The cloud's colours reduced to at most ``groups`` (k-means from colours spread over the
-    brightness range): the palette (G, 3) uint8 and each point's entry in it (N,). rgb (N, 3) uint8."""
+    brightness range, fitted on at most FIT_COLOURS of them spread over the cloud: a sixth of
+    a 20k cloud's work, and the palette of a few thousand colours is the whole cloud's): the
+    palette (G, 3) uint8 and each point's entry in it (N,). rgb (N, 3) uint8."""
     colours = rgb.astype(np.float32)  # (N, 3)
-    order = np.argsort(colours.sum(axis=1))
-    palette = colours[order[np.linspace(0, len(order) - 1, min(groups, len(order))).astype(int)]]  # (G, 3)
+    fit = colours[:: max(1, len(colours) // FIT_COLOURS)]  # (M, 3)
+    order = np.argsort(fit.sum(axis=1))
+    palette = fit[order[np.linspace(0, len(order) - 1, min(groups, len(order))).astype(int)]]  # (G, 3)
     for _ in range(iterations):
-        labels = np.argmin(((colours[:, None, :] - palette[None]) ** 2).sum(axis=-1), axis=1)  # (N,)
+        labels = np.argmin(((fit[:, None, :] - palette[None]) ** 2).sum(axis=-1), axis=1)  # (M,)
         counts = np.bincount(labels, minlength=len(palette))  # (G,)
-        sums = np.stack([np.bincount(labels, colours[:, c], minlength=len(palette)) for c in range(3)], axis=1)
+        sums = np.stack([np.bincount(labels, fit[:, c], minlength=len(palette)) for c in range(3)], axis=1)
         palette = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], palette)
-    return np.clip(palette.round(), 0, 255).astype(np.uint8), labels
+    palette = np.clip(palette.round(), 0, 255)
+    labels = np.argmin(((colours[:, None, :] - palette[None]) ** 2).sum(axis=-1), axis=1)  # (N,) every point
+    return palette.astype(np.uint8), labels
 
 
 def spread_nocs(xyz: np.ndarray, index: np.ndarray, point_nocs: np.ndarray) -> np.ndarray:
@@ -324,6 +336,9 @@ class View:
     nocs: np.ndarray | None = None  # (N, 3) float32 predicted NOCS of each point (NaN: unknown), if any
     scene: Scene | None = None  # the sample's scene, shared with every view of the same sample
     lease_checked: tuple[str, float] | None = None  # (lease token, monotonic time) last found live for sample_id
+    draw_pending: bool = False  # a drawing of this view is queued (Viewer._draw_pending) ...
+    sample_pending: bool = False  # ... and it must draw the sample (a new one was shown)
+    recolour_pending: bool = False  # ... and it must redraw the cloud in new colours
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # (K, 3)
     overlay: Overlay = field(default_factory=Overlay)
     points: list[Point] = field(default_factory=list)
@@ -484,6 +499,8 @@ class Viewer:
         self._views: dict[str, View] = {}
         self._lock = threading.Lock()
         self._scenes: Cache[Scene] = Cache(SCENE_BYTES, size=lambda scene: scene.xyz.nbytes * 3)
+        # the overlays the pages ask for are drawn here, after their requests are answered
+        self._drawer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="viewer-draw")
         server.on_client_connect(self._connected)
         server.on_client_disconnect(self._disconnected)
 
@@ -612,8 +629,10 @@ class Viewer:
 
     def show(self, view_id: str, user_id: int, sample_id: int, xyz: np.ndarray, rgb: np.ndarray,
              candidates: np.ndarray) -> None:
-        """Put a sample in a view. The caller has checked the user's lease on it.
-        xyz (N, 3) float32 and candidates (K, 3) in the world frame, rgb (N, 3) uint8."""
+        """Put a sample in a view. The caller has checked the user's lease on it. The view
+        holds it at once (clicks, the state); it is drawn after the caller's reply
+        (``_draw_pending``). xyz (N, 3) float32 and candidates (K, 3) in the world frame, rgb
+        (N, 3) uint8."""
         if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or candidates.shape[-1:] != (3,):
             raise ValueError(f"xyz, rgb must be (N, 3) and candidates (K, 3): {xyz.shape}, {rgb.shape}, {candidates.shape}")
         view = self._own(view_id, user_id)
@@ -629,7 +648,8 @@ class Viewer:
             view.xyz, view.rgb, view.nocs = view.scene.xyz, view.scene.rgb, view.scene.nocs
             view.points, view.overlay, view.last_click, view.click_refusal = [], Overlay(), None, None
             view.bump()
-            self._draw_sample(view)
+            view.sample_pending = True  # drawn after the lease's reply (_draw_pending)
+            self._queue_draw(view)
 
     def lease_checked(self, view_id: str, user_id: int, token: str) -> None:
         """The caller found ``token`` a live lease of this user on the view's sample, now."""
@@ -650,7 +670,8 @@ class Viewer:
                     and hmac.compare_digest(checked[0], token) and time.monotonic() - checked[1] < LEASE_CHECK_S)
 
     def set_overlay(self, view_id: str, user_id: int, overlay: Overlay) -> dict[str, Any]:
-        """Take the page's points (undo, accepting the model's points) and what to draw."""
+        """Take the page's points (undo, accepting the model's points) and what to draw; the
+        view's state, before it is drawn (``_draw_pending``)."""
         view = self._own(view_id, user_id)
         with view.lock:
             recolour = overlay.colour != view.overlay.colour
@@ -659,11 +680,39 @@ class Viewer:
                 view.points = list(overlay.points)
                 view.click_refusal = None  # undone or accepted: the refused click is old news
                 view.bump()
-            if recolour and view.client is not None and "sample" in view.nodes:
-                with view.client.atomic():
-                    self._draw_cloud(view)
-            self._draw_overlay(view)
+            view.recolour_pending |= recolour
+            self._queue_draw(view)
             return view.state()
+
+    def _queue_draw(self, view: View) -> None:
+        """Have the drawing thread draw the view as it then is (caller holds view.lock): one
+        drawing in the queue per view, which draws the latest of what was asked meanwhile."""
+        if not view.draw_pending:
+            view.draw_pending = True
+            self._drawer.submit(self._draw_pending, view)
+
+    def wait_drawn(self, timeout: float = 30.0) -> None:
+        """Return once every overlay asked for so far is drawn (tests and benches)."""
+        self._drawer.submit(lambda: None).result(timeout=timeout)
+
+    def _draw_pending(self, view: View) -> None:
+        """Draw what was last asked for (a new sample by ``show``, an overlay by
+        ``set_overlay``), after the request that asked was answered: a lease's reply does not
+        wait for its cloud to be drawn, nor a judgement's for its pair, and what was asked
+        while this drawing waited is drawn once, as the last of it."""
+        try:
+            with view.lock:
+                view.draw_pending = False
+                sample, view.sample_pending = view.sample_pending, False
+                recolour, view.recolour_pending = view.recolour_pending, False
+                if sample:
+                    self._draw_sample(view)
+                elif recolour and view.client is not None and "sample" in view.nodes:
+                    with view.client.atomic():
+                        self._draw_cloud(view)
+                self._draw_overlay(view)
+        except Exception:  # noqa: BLE001 - a failed drawing must not end the drawing thread
+            log.exception("3D view %s: drawing the overlay failed", view.id)
 
     def state(self, view_id: str, user_id: int) -> dict[str, Any]:
         view = self._own(view_id, user_id)

@@ -599,6 +599,7 @@ def test_the_cloud_is_coloured_by_predicted_nocs_on_request_or_the_view_says_why
             client.received(quiet_s=0.5)
             state = viewer.set_overlay(view_id, 1, Overlay(colour="nocs"))
             assert state["colour"] == colour and (note or "") in (state["colour_note"] or "")
+            viewer.wait_drawn()  # drawn after set_overlay answered
             redrawn = _size(client.received(quiet_s=0.5))
             assert redrawn > 6 * len(xyz)  # the cloud again, in the colours asked for
         assert viewer.set_overlay(view_id, 1, Overlay())["colour_note"] is None
@@ -638,6 +639,7 @@ def test_a_pairs_markers_and_line_stay_in_sight_when_its_point_lies_under_a_fold
         viewer.set_overlay(view_id, 1, Overlay(pairs=[OverlayPair(name="A", xyz=tuple(map(tuple, pair.tolist())))]))
         view = viewer._own(view_id, 1)
         nodes = view.client.scene._handle_from_node_name  # what viser sent this client, by node name
+        viewer.wait_drawn()  # drawn after set_overlay answered
         ends = np.array([nodes[f"/sample/7/overlay/pairA/{side}"].position for side in "LR"])  # (2, 3)
         line = np.asarray(nodes["/sample/7/overlay/pairA"].points, np.float64)[0]  # (2, 3)
         eye = view.eye

@@ -185,11 +185,22 @@ def test_judgements_pressed_in_a_row_redraw_the_3d_view_once_they_are_painted(br
     updates = []
     page.on("request", lambda request: updates.append(request.url)
             if request.method == "POST" and "/api/view/" in request.url else None)
-    for _ in range(16):
-        page.keyboard.press("3")
-    page.wait_for_selector("#annotate:is([data-step=best], [data-step=review])")
-    page.wait_for_timeout(1500)  # any update still to go
-    assert 1 <= len(updates) <= 6, f"{len(updates)} 3D view updates for 16 judgements"
+    viewer = site["app"].extensions["foldloop.viewer"]
+    answer = viewer.set_overlay
+
+    def busy_view(*args, **kwargs):
+        time.sleep(0.5)  # a 3D view slower than the keys (as under software WebGL), deterministically
+        return answer(*args, **kwargs)
+
+    viewer.set_overlay = busy_view
+    try:
+        for _ in range(16):
+            page.keyboard.press("3")
+        page.wait_for_selector("#annotate:is([data-step=best], [data-step=review])")  # the panel kept up
+        page.wait_for_timeout(2000)  # any update still to go
+    finally:
+        del viewer.set_overlay
+    assert 1 <= len(updates) <= 4, f"{len(updates)} 3D view updates for 16 judgements"
     assert "(the model's guess of where they lie; candidates" in named, named
     page.context.close()
 
@@ -247,6 +258,8 @@ def test_the_audit_trail_shows_figures_not_raw_floats(browser, site):
     trail = page.locator(".card", has_text="Audit trail").inner_text()
     screenshot(page, site, "checkpoints")
     assert "held_out_loss=0.6183" in trail and str(AUDIT_FLOAT) not in trail
+    versions = page.locator(".card", has_text="Versions").inner_text()  # a summary without a stage: a mapping
+    assert "demo/total: 0.6667" in versions.replace("\n", " ") and "0.6666666" not in versions
     page.context.close()
 
 
