@@ -30,7 +30,7 @@ from learner.datasets import (
     demo_records,
     feedback_records,
 )
-from learner.evaluation import GateTolerance, gate, summary, validation_scores
+from learner.evaluation import GateTolerance, Units, gate, paired_noise, summary, validation_scores
 from learner.scorer import ScorerConfig, comparisons, train_scorer
 from learner.train import TrainConfig, TrainResult, make_fabric, train
 from policy.checkpoint import checkpoint_bytes, load_checkpoint
@@ -234,10 +234,12 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
     scorer_losses = train_scorer(model, data, config.scorer, seed=settings.seed)
     seconds["scorer"] = time.monotonic() - mark
     mark = time.monotonic()
-    scores = validation_scores(model, *datasets["validation"], demo_terms=settings.demo_terms)
+    units: tuple[Units, Units] = ({}, {})
+    scores = validation_scores(model, *datasets["validation"], demo_terms=settings.demo_terms, units=units[0])
     parent_scores = validation_scores(load_checkpoint(parent).model, *datasets["validation"],
-                                      demo_terms=settings.demo_terms)
-    reasons = gate(scores, parent_scores, config.tolerance)
+                                      demo_terms=settings.demo_terms, units=units[1])
+    noise = paired_noise(*units)
+    reasons = gate(scores, parent_scores, config.tolerance, noise)
     seconds["validation"] = time.monotonic() - mark
     mark = time.monotonic()
     training_summary = {
@@ -251,7 +253,7 @@ def train_once(db: Database, blobs: BlobStore, config: LearnerConfig, fabric: Fa
     }
     metrics = {"scores": scores, "parent_scores": parent_scores,
                "gate": {"decision": "reject" if reasons else "publish", "reasons": reasons,
-                        "tolerance": config.tolerance.to_dict()}}
+                        "tolerance": config.tolerance.to_dict(), "noise": noise}}
     data = checkpoint_bytes(model, {"parent": current.version, "annotation_watermark": watermark,
                                     "steps": result.steps})
     candidate = add_checkpoint(db, blobs, data, category=config.category, config_name=current.config_name,

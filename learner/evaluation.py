@@ -6,6 +6,10 @@ Scores (all on validation data no checkpoint trains on, see ``learner.datasets.S
 ``action_accuracy`` (annotated action types the network's stage head picks), and the mean
 ``demo_loss`` (the stage-1 supervised loss on held-out demonstrations). ``point_error`` (how far
 the network's points are from the annotators' folds and drags) is reported, not gated.
+
+The gate compares a candidate with the current checkpoint on the same held-out items, so besides
+each score's mean it can see how the two differ item by item (``Units``): a drop within that
+paired difference's own noise is no reason to reject.
 """
 
 from __future__ import annotations
@@ -30,12 +34,18 @@ _FIRST = COMPARISON_CODES[ComparisonLabel.first_better]
 _SECOND = COMPARISON_CODES[ComparisonLabel.second_better]
 
 
+# a gated score -> its values item by item (a batch's demonstration loss, one comparison or one
+# annotated action right or wrong), in the held-out data's fixed order
+Units = dict[str, list[float]]
+
+
 @torch.no_grad()
 def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 8,
-                terms: dict[str, float] | None = None) -> dict[str, float]:
+                terms: dict[str, float] | None = None, units: Units | None = None) -> dict[str, float]:
     """Mean supervised loss per term (``demo_loss`` is the weighted total) over ``dataset``,
     with the training's own term weights (``terms``): stage 2 does not train the scorer on
-    demonstrations, so its validation does not count their reward terms either."""
+    demonstrations, so its validation does not count their reward terms either. ``units`` gets
+    each batch's ``demo_loss`` (the loss is a batch mean)."""
     model.eval()
     device = next(model.parameters()).device  # mid-training (early stopping) it may be on a GPU
     sums: dict[str, float] = defaultdict(float)
@@ -44,14 +54,18 @@ def demo_scores(model: UFONet, dataset: DemonstrationDataset, batch_size: int = 
                                feedback=False)
         for name, value in losses.items():
             sums["demo_loss" if name == "total" else f"demo_{name}"] += float(value) * len(batch[keys.XYZ])
+        if units is not None:
+            units.setdefault("demo_loss", []).append(float(losses["total"]))
     return {name: value / max(len(dataset), 1) for name, value in sums.items()}
 
 
 @torch.no_grad()
-def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8) -> dict[str, float]:
+def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8,
+                    units: Units | None = None) -> dict[str, float]:
     """Preference and action-type accuracy on held-out annotations, with how many each counted,
     and ``point_error``: the mean distance (m) from the annotator's pick and place points to the
-    network's for the annotated action (fold1, fold2, drag, pick-and-place answers)."""
+    network's for the annotated action (fold1, fold2, drag, pick-and-place answers). ``units``
+    gets each strict comparison and each annotation as 1 (right) or 0."""
     model.eval()
     right_pairs = pairs = right_actions = 0
     distance, pointed = 0.0, 0
@@ -62,9 +76,14 @@ def feedback_scores(model: UFONet, dataset: FeedbackDataset, batch_size: int = 8
         labels = batch[keys.PREF_LABELS]
         strict = (labels == _FIRST) | (labels == _SECOND)
         first_wins = out[keys.PREF_R_CA1] > out[keys.PREF_R_CA2]
-        right_pairs += int((strict & (first_wins == (labels == _FIRST))).sum())
+        right = first_wins == (labels == _FIRST)
+        right_pairs += int((strict & right).sum())
         pairs += int(strict.sum())
-        right_actions += int((predicted_actions(out, threshold) == batch[keys.ACTION]).sum())
+        right_action = predicted_actions(out, threshold) == batch[keys.ACTION]
+        right_actions += int(right_action.sum())
+        if units is not None:
+            units.setdefault("preference_accuracy", []).extend(right[strict].float().tolist())
+            units.setdefault("action_accuracy", []).extend(right_action.float().tolist())
         points, has_points = own_action_points(out[keys.ACTION_POINTS], batch[keys.ACTION])
         known = has_points & (batch[HAS_POINTS] > 0.5)
         distance += float((points[known] - batch[keys.POINTS_TARGET][known]).norm(dim=-1).mean(dim=(1, 2)).sum())
@@ -91,13 +110,13 @@ def predicted_actions(out: dict[str, torch.Tensor], threshold: float) -> torch.T
 
 
 def validation_scores(model: UFONet, demo: DemonstrationDataset | None, feedback: FeedbackDataset | None,
-                      demo_terms: dict[str, float] | None = None) -> dict[str, float]:
-    """Every score the gate compares, on whichever held-out data exists."""
+                      demo_terms: dict[str, float] | None = None, units: Units | None = None) -> dict[str, float]:
+    """Every score the gate compares, on whichever held-out data exists (``units``: item by item)."""
     scores: dict[str, float] = {}
     if demo is not None and len(demo):
-        scores.update(demo_scores(model, demo, terms=demo_terms))
+        scores.update(demo_scores(model, demo, terms=demo_terms, units=units))
     if feedback is not None and len(feedback):
-        scores.update(feedback_scores(model, feedback))
+        scores.update(feedback_scores(model, feedback, units=units))
     return scores
 
 
@@ -145,15 +164,26 @@ def noise(differences: list[float], seed: int = 0) -> float:
     return (high - low) / 2
 
 
-def gate(candidate: dict[str, float], current: dict[str, float], tolerance: GateTolerance) -> list[str]:
+def paired_noise(candidate: Units, current: Units) -> dict[str, float]:
+    """Per gated score, the noise of the candidate - current differences item by item (``noise``);
+    a score whose items do not pair (other held-out data) has none."""
+    return {name: noise([a - b for a, b in zip(candidate[name], current[name])])
+            for name in SCORES if name in candidate and name in current and len(candidate[name]) == len(current[name])}
+
+
+def gate(candidate: dict[str, float], current: dict[str, float], tolerance: GateTolerance,
+         noise: dict[str, float] | None = None) -> list[str]:
     """Why the candidate may not be published (empty: publish). A score either side lacks (no
-    held-out feedback yet) is not compared."""
+    held-out feedback yet) is not compared. A score is allowed to be worse by its tolerance or by
+    its paired ``noise`` on the same held-out items (``paired_noise``), whichever is larger: on 50
+    held-out comparisons two networks that rank equally well differ by more than 0.05 by chance."""
     reasons = []
     for name, higher_is_better in SCORES.items():
         if name not in candidate or name not in current:
             continue
         old = current[name]
         allowed = tolerance.accuracy if higher_is_better else tolerance.demo_loss_fraction * abs(old)
+        allowed = max(allowed, (noise or {}).get(name, 0.0))
         reason = regression(name, candidate[name], old, higher_is_better=higher_is_better, allowed=allowed)
         if reason is not None:
             reasons.append(reason)

@@ -6,12 +6,13 @@ import dataclasses
 import signal
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 
 from learner.daemon import LearnerConfig, due, finish_pending, run, train_once, watermark_of
 from learner.datasets import SplitRule
-from learner.evaluation import GateTolerance, gate
+from learner.evaluation import GateTolerance, gate, paired_noise
 from store.checkpoints import current_checkpoint, request_training
 from store.enums import CheckpointStatus
 from store.models import AuditEvent, Checkpoint
@@ -51,6 +52,20 @@ def test_the_gate_compares_every_shared_score_within_its_tolerance():
     assert gate({**current, "demo_loss": float("nan")}, current, tolerance)
 
 
+def test_a_drop_within_the_paired_noise_of_the_held_out_items_is_no_rejection():
+    tolerance = GateTolerance(accuracy=0.05, demo_loss_fraction=0.1)
+    current_units = {"preference_accuracy": [1.0] * 35 + [0.0] * 15}  # 0.70 on 50 held-out comparisons
+    # 8 comparisons now wrong and 4 now right, in no pattern: 0.62, within the noise of 50 pairs
+    noisy = [0.0] * 8 + [1.0] * 27 + [1.0] * 4 + [0.0] * 11
+    noise = paired_noise({"preference_accuracy": noisy}, current_units)
+    assert noise["preference_accuracy"] > 0.08
+    candidate, current = {"preference_accuracy": float(np.mean(noisy))}, {"preference_accuracy": 0.70}
+    assert gate(candidate, current, tolerance) and gate(candidate, current, tolerance, noise) == []
+    # every held-out batch's demonstration loss 30 % higher: a real drop, whatever its spread
+    worse = paired_noise({"demo_loss": [1.3 * x for x in (2.0, 2.2, 1.8, 2.1)]}, {"demo_loss": [2.0, 2.2, 1.8, 2.1]})
+    assert [r.split()[0] for r in gate({"demo_loss": 2.6}, {"demo_loss": 2.0}, tolerance, worse)] == ["demo_loss"]
+
+
 def test_the_daemon_trains_when_due_and_publishes_with_its_summary(store, tmp_path):
     db, blobs = store
     cfg = config(tmp_path)
@@ -63,8 +78,10 @@ def test_the_daemon_trains_when_due_and_publishes_with_its_summary(store, tmp_pa
     assert summary["steps"] == KILL_TRAIN.max_steps and summary["annotations"] > 0
     assert watermark_of(current) > 0 and summary["split"]["holdout_every"] == 5
     assert set(current.validation_metrics["scores"]) >= {"demo_loss", "preference_accuracy", "action_accuracy"}
-    assert current.validation_metrics["gate"] == {"decision": "publish", "reasons": [],
-                                                  "tolerance": LENIENT.to_dict()}
+    gate_record = current.validation_metrics["gate"]
+    assert {key: gate_record[key] for key in ("decision", "reasons", "tolerance")} == {
+        "decision": "publish", "reasons": [], "tolerance": LENIENT.to_dict()}
+    assert set(gate_record["noise"]) == {"demo_loss", "preference_accuracy", "action_accuracy"}
     assert due(db, cfg) is None  # nothing new since v2
     assert not cfg.state_path.exists()
     request_training(db, CATEGORY, actor="operator")  # "train now" on the checkpoints page
