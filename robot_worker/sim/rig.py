@@ -38,6 +38,10 @@ CARRY_SECONDS_PER_M, MIN_CARRY_SECONDS = 2.0, 0.6  # carry duration: per metre m
 # how long the cloth lies before a crossings figure is taken (issue 33): straight after the
 # untangling pass the count read 0, and 1 s of the cloth's own settle brought 0-29 back
 REST_SECONDS = 1.0
+# a random lift whose drop leaves cloth beyond both arms' reach is lifted again from a new flat
+# pose, at most this many times (issue 33: long sleeve seed 6 landed 2.8 % of its vertices out of
+# reach and 3 of its flings failed on a grasp no arm could make)
+MAX_CRUMPLES = 5
 CROSSINGS_LABEL = f"after {REST_SECONDS:g} s rest, before recovery"  # what every crossings figure says it is
 
 @dataclass(frozen=True)
@@ -78,22 +82,32 @@ class SimRig:
     def reset(self, recipe: InitRecipe | str | None = None) -> tuple[InitRecipe, Outcome]:
         """Put the garment in a new initial state: a random lift and drop or one corner of a
         flat garment picked and placed (drawn by ``INIT_RECIPE_WEIGHTS``), unless ``recipe``
-        names one."""
+        names one. A random lift that drops the cloth partly out of both arms' reach is lifted
+        again from a new flat pose (``MAX_CRUMPLES`` tries in all): an episode that starts with
+        cloth no arm can grasp measures the rig's reach, not the policy. A flat garment placed
+        by a corner may keep a far corner out of reach (a flat pose often does), which a drag
+        brings back, so that recipe is not redone."""
         start = time.perf_counter()
         if recipe is None:
             recipe = draw_init_recipe(self.rng.random())
         elif recipe not in {r.value for r in InitRecipe}:
             raise ValueError(f"unknown initial recipe {recipe!r}; choose {', '.join(r.value for r in InitRecipe)}")
         recipe = InitRecipe(recipe)
-        self.cloth.set_state(self._random_flat_pose())
-        self.cloth.sim_time = 0.0
-        # finer substeps than a primitive's: a shirt dropped onto itself here would otherwise
-        # start the episode with sheets through each other, which no fling can undo
-        with self.cloth.substepping(self.cloth.config.crumple_substeps):
-            if recipe is InitRecipe.random_lift:
-                self._random_lift()
-            else:
-                self._corner_pick_and_place()
+        sim_seconds = 0.0
+        for _ in range(MAX_CRUMPLES):
+            self.cloth.set_state(self._random_flat_pose())
+            self.cloth.sim_time = 0.0
+            # finer substeps than a primitive's: a shirt dropped onto itself here would otherwise
+            # start the episode with sheets through each other, which no fling can undo
+            with self.cloth.substepping(self.cloth.config.crumple_substeps):
+                if recipe is InitRecipe.random_lift:
+                    self._random_lift()
+                else:
+                    self._corner_pick_and_place()
+            sim_seconds += self.cloth.sim_time
+            if recipe is not InitRecipe.random_lift or self.all_in_reach():
+                break
+        self.cloth.sim_time = sim_seconds
         return recipe, Outcome(True, "", self.cloth.sim_time, time.perf_counter() - start)
 
     def _random_flat_pose(self) -> np.ndarray:
@@ -204,6 +218,11 @@ class SimRig:
         """Slide the garment along the table: grasp p1 (p2), pull it low to q1 (q2), release."""
         picks, places = _pairs(p1, q1, p2, q2)
         return self._run(lambda: self._pick_place(picks, places, lift=0.02), picks + places)
+
+    def all_in_reach(self) -> bool:
+        """Whether an arm reaches every vertex of the garment (``reachable`` for each)."""
+        apart = np.linalg.norm(self.cloth.x[:, None, :2] - ARM_BASES[None, :, :2], axis=2).min(axis=1)
+        return bool(((apart <= REACH) & (self.cloth.x[:, 2] <= MAX_HEIGHT)).all())
 
     def reachable(self, point: np.ndarray) -> bool:
         """Whether either arm can reach a world-frame point."""

@@ -25,6 +25,7 @@ from robot_worker.sim.garment import (
     template_to_world,
 )
 from robot_worker.sim.metrics import canonical_distances, coverage, fold_states, iou
+from robot_worker.sim import rig as rig_module
 from robot_worker.sim.rig import GRIPPER_RADIUS, HELD_STRETCH, SimRig
 from store.enums import ActionType
 
@@ -649,3 +650,20 @@ def test_a_crossings_figure_is_taken_after_a_rest_and_before_recovery():
     assert rig.recover() > 0
     assert count_crossings(rig.positions, rig.mesh) == 0
 
+
+@pytest.mark.slow
+def test_a_crumple_out_of_reach_is_crumpled_again(monkeypatch):
+    """Issue 33 item 3: long sleeve seed 6's random lift dropped 2.8 % of its vertices beyond
+    both arms' reach (3 of its flings failed on a grasp no arm could make); the reset lifts it
+    again from a new flat pose until every vertex is in reach. A seed whose first drop lands in
+    reach (long sleeve seed 0) starts exactly as with one try."""
+    def crumpled(index: int) -> SimRig:
+        rig = SimRig(garment_set("long_sleeve", "train", 7)[index], seed=index)
+        rig.reset("random_lift")
+        return rig
+
+    again, in_reach = crumpled(6), crumpled(0)
+    assert again.all_in_reach() and in_reach.all_in_reach()
+    monkeypatch.setattr(rig_module, "MAX_CRUMPLES", 1)
+    assert not crumpled(6).all_in_reach()
+    np.testing.assert_array_equal(crumpled(0).positions, in_reach.positions)
