@@ -22,6 +22,14 @@ FLAT_RESIDUAL = 0.1  # a part of the body lies flat in place when its mean resid
 # those with a flat hem half 0.11-0.26. Its fold1 of a flung long sleeve that left one sleeve half
 # beside the body: 0.6 pooled, 0.99 and 0.43 per sleeve (long sleeve seed 2, not folded)
 ON_BODY_FRACTION = 0.5
+# fold2 lays the hem half on the collar half: its body vertices must lie, on average, within
+# FOLD2_MEAN (of sqrt(area)) of their mirror images across the body's middle line and
+# ON_BODY_FRACTION of them over the collar half's cloth, and the sleeves stay inside the body's
+# outline, as fold1 left them. Measured on the expert's 4 cm held-out episodes: its fold2s 0.94-0.99
+# of the hem half over the collar half, sleeves 1.0 inside; flung bundles 0.27-0.80 over, their
+# worse sleeve 0.13-0.58 inside. The mean alone let a shirt flung half folded, sleeves out, pass.
+FOLD2_MEAN = 0.12
+SLEEVE_INSIDE_FRACTION = 0.9  # share of each sleeve's vertices within the body's outline (fold1, fold2)
 
 
 @dataclass(frozen=True)
@@ -31,7 +39,7 @@ class Metrics:
     canonicalisation: float
     alignment: float
     fold1: bool  # both sleeves lie on the body, which lies flat
-    fold2: bool  # the body is folded in half
+    fold2: bool  # the body is folded in half, hem half on the collar half, sleeves inside it
 
     def as_dict(self) -> dict[str, float | bool]:
         return dict(self.__dict__)
@@ -131,15 +139,22 @@ def fold_states(positions: np.ndarray, mesh: GarmentMesh) -> tuple[bool, bool]:
 
 
 def _on_body(positions: np.ndarray, mesh: GarmentMesh) -> np.ndarray:
-    """(V,) whether body cloth lies under each vertex: a body vertex within one grid step of it
-    on the table and at least half a layer gap lower. A sleeve laid on the body has; a sleeve
-    tucked under it, or lying beside it, has not, though all three look alike from the side."""
-    sleeve, body = np.flatnonzero(mesh.part == SLEEVE), positions[mesh.part == BODY]
-    near = ((positions[sleeve, None, :2] - body[None, :, :2]) ** 2).sum(axis=2) < mesh.template.spacing ** 2
-    below = body[None, :, 2] < positions[sleeve, None, 2] - 0.5 * LAYER_GAP  # (sleeve, body)
+    """(V,) whether body cloth lies under each sleeve vertex (``_lies_over``); False elsewhere.
+    A sleeve laid on the body has; a sleeve tucked under it, or lying beside it, has not, though
+    all three look alike from the side."""
+    sleeve = np.flatnonzero(mesh.part == SLEEVE)
     out = np.zeros(len(positions), dtype=bool)
-    out[sleeve] = (near & below).any(axis=1)
+    out[sleeve] = _lies_over(positions, sleeve, np.flatnonzero(mesh.part == BODY), mesh.template.spacing)
     return out
+
+
+def _lies_over(positions: np.ndarray, upper: np.ndarray, lower: np.ndarray, spacing: float) -> np.ndarray:
+    """(len(upper),) whether each vertex of ``upper`` has a vertex of ``lower`` under it: within
+    one grid step ``spacing`` of it on the table and at least half a layer gap lower."""
+    top, bottom = positions[upper], positions[lower]
+    near = ((top[:, None, :2] - bottom[None, :, :2]) ** 2).sum(axis=2) < spacing ** 2
+    below = bottom[None, :, 2] < top[:, None, 2] - 0.5 * LAYER_GAP  # (upper, lower)
+    return (near & below).any(axis=1)
 
 
 def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) -> tuple[bool, bool]:
@@ -147,8 +162,11 @@ def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) 
     lays both sleeves on the body, fold2 folds the body in half, hem onto collar).
 
     Both need the collar half of the body, which neither fold moves, to be flat (mean residual
-    under ``FLAT_RESIDUAL`` * sqrt(area)). fold2: the hem half's body vertices lie, on average,
-    within 0.12 * sqrt(area) of their mirror images across the body's middle line. fold1: the
+    under ``FLAT_RESIDUAL`` * sqrt(area)). fold2: the hem half lies folded flat on the collar
+    half (near its vertices' mirror images across the body's middle line, ``FOLD2_MEAN``, and
+    over the collar half's cloth, not tucked under it) and the sleeves inside the body's outline
+    as fold1 left them: a fling that lands the shirt half folded, sleeves out, made no fold.
+    fold1: the
     hem half lies flat too, in place or folded by fold2; of each sleeve's vertices, at least 90 %
     lie within the body's outline (with a margin of 10 % of the body width) and
     ``ON_BODY_FRACTION`` over body cloth (``on_body``, (V,)). Without the last and the hem, a lump
@@ -165,12 +183,15 @@ def _fold_states(positions: np.ndarray, mesh: GarmentMesh, on_body: np.ndarray) 
     body_flat = np.linalg.norm(aligned[anchor] - mesh.canonical[anchor, :2], axis=1).mean() < FLAT_RESIDUAL * scale
     moving = np.setdiff1d(np.flatnonzero(mesh.part == BODY), anchor)
     target = np.column_stack([mesh.rest_2d[moving, 0], t.body_length - mesh.rest_2d[moving, 1]])
-    fold2 = bool(body_flat and np.linalg.norm(local[moving] - target, axis=1).mean() < 0.12 * scale)
-    hem_flat = np.linalg.norm(local[moving] - mesh.rest_2d[moving], axis=1).mean() < FLAT_RESIDUAL * scale
+    hem_apart = np.linalg.norm(local[moving] - target, axis=1)
     margin = 0.1 * t.body_width
     inside = ((np.abs(local[:, 0]) <= t.body_width / 2 + margin)
               & (local[:, 1] >= -margin) & (local[:, 1] <= t.body_length + margin))
     sleeves = [(mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] < 0), (mesh.part == SLEEVE) & (mesh.rest_2d[:, 0] > 0)]
-    fold1 = bool(body_flat and (hem_flat or fold2)
-                 and all(inside[s].mean() >= 0.9 and on_body[s].mean() >= ON_BODY_FRACTION for s in sleeves))
+    sleeves_inside = all(inside[s].mean() >= SLEEVE_INSIDE_FRACTION for s in sleeves)
+    fold2 = bool(body_flat and sleeves_inside and hem_apart.mean() < FOLD2_MEAN * scale
+                 and _lies_over(positions, moving, anchor, t.spacing).mean() >= ON_BODY_FRACTION)
+    hem_flat = np.linalg.norm(local[moving] - mesh.rest_2d[moving], axis=1).mean() < FLAT_RESIDUAL * scale
+    fold1 = bool(body_flat and (hem_flat or fold2) and sleeves_inside
+                 and all(on_body[s].mean() >= ON_BODY_FRACTION for s in sleeves))
     return fold1, fold2

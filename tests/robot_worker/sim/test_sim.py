@@ -507,16 +507,58 @@ def test_fold_checks_on_constructed_folds(category):
     sleeves_in = _template_pose(mesh, local, np.where(sleeves, 0.02, 0.0))
     if category == "short_sleeve":  # long sleeves mirrored at the seam overshoot the body
         assert fold_states(sleeves_in, mesh) == (True, False)
-    hem_half = (mesh.part == BODY) & (mesh.rest_2d[:, 1] < t.body_length / 2)
-    halved = mesh.rest_2d.copy()
-    halved[hem_half, 1] = t.body_length - halved[hem_half, 1]
-    assert fold_states(_template_pose(mesh, halved, np.where(hem_half, 0.02, 0.0)), mesh)[1]
+    folded = _folded_in_half(mesh)
+    assert fold_states(folded, mesh) == (True, True)
     # turned over (the mirror image, as a shirt lying back up) the checks still hold
-    assert fold_states(_template_pose(mesh, halved, np.where(hem_half, 0.02, 0.0))[mesh.mirror], mesh)[1]
+    assert fold_states(folded[mesh.mirror], mesh) == (True, True)
     # the hem dragged only half way up is not folded in half
+    hem_half = (mesh.part == BODY) & (mesh.rest_2d[:, 1] < t.body_length / 2)
     partial = mesh.rest_2d.copy()
     partial[hem_half, 1] += 0.25 * t.body_length
     assert not fold_states(_template_pose(mesh, partial, np.where(hem_half, 0.02, 0.0)), mesh)[1]
+
+
+def _folded_in_half(mesh, hem_half_as=None, sleeves_in: bool = True) -> np.ndarray:
+    """(V, 3) the shirt as fold1 then fold2 leave it: sleeves folded onto the body
+    (``_sleeves_folded_over``, or lying flat out when not ``sleeves_in``) and the hem half's body
+    vertices mirrored across the middle line, lying a layer over everything (``hem_half_as``:
+    (V, 3) positions to take for the hem half instead)."""
+    t = mesh.template
+    out = _sleeves_folded_over(mesh) if sleeves_in else mesh.canonical.copy()
+    hem_half = (mesh.part == BODY) & (mesh.rest_2d[:, 1] < t.body_length / 2)
+    halved = mesh.rest_2d.copy()
+    halved[hem_half, 1] = t.body_length - halved[hem_half, 1]
+    # turned over by the fold: the hem's front layer lies under its back layer
+    height = out[:, 2].max() + 2 * LAYER_GAP - (mesh.canonical[:, 2] - mesh.canonical[:, 2].min())
+    hem = np.column_stack([template_to_world(halved, t), height]) if hem_half_as is None else hem_half_as
+    out[hem_half] = hem[hem_half]
+    return out
+
+
+@pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
+def test_fold2_is_no_bundle_a_fling_could_land(category):
+    """Issue 33 item 3: fold2 needs the folded layer's geometry, not the hem half's mean place
+    alone (a flung bundle counted as fold2 with no fold made). Each state here has its collar
+    half flat and its hem half's body vertices on average within 0.12 * sqrt(area) of where
+    fold2 lays them, which was all the old check asked: folded in half with the sleeves lying
+    out, as a fling by the body's sides lands it, and the hem half tucked under the collar half
+    (both look alike from above). The shirt folded by the rules passes (``_folded_in_half``)."""
+    mesh = garment_set(category, "train", 1)[0].mesh()
+    t, scale = mesh.template, np.sqrt(mesh.area)
+    hem_half = (mesh.part == BODY) & (mesh.rest_2d[:, 1] < t.body_length / 2)
+    folded = _folded_in_half(mesh)
+    assert fold_states(folded, mesh) == (True, True)
+
+    def mean_apart(state: np.ndarray) -> float:  # the old check's measure, world frame (it lies in place)
+        return float(np.linalg.norm(state[hem_half, :2] - folded[hem_half, :2], axis=1).mean() / scale)
+
+    sleeves_out = _folded_in_half(mesh, sleeves_in=False)
+    under = folded.copy()
+    under[hem_half, 2] = -folded[hem_half, 2] + 2 * folded[~hem_half, 2].min()
+    under[:, 2] += -under[:, 2].min() + LAYER_GAP
+    for state in (sleeves_out, under):
+        assert mean_apart(state) < 0.12
+        assert not fold_states(state, mesh)[1]
 
 
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
