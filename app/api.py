@@ -73,13 +73,13 @@ def leased_sample(token: str) -> tuple[Lease, Sample]:
     """The caller's live lease for ``token`` and its sample, episode, round and garment loaded
     (the one "load it or refuse" of the views that show a leased sample); LeaseError when not theirs."""
     lease = live_lease(token, current_user.id)
-    return lease, _sample_of(lease)
+    return lease, _sample_of(lease.sample_id)
 
 
-def _sample_of(lease: Lease) -> Sample:
-    """The lease's sample with its episode, round and garment loaded."""
+def _sample_of(sample_id: int) -> Sample:
+    """A leased sample with its episode, round and garment loaded."""
     with database().session() as session:
-        row = session.get(Sample, lease.sample_id, options=[joinedload(Sample.episode).joinedload(Episode.round)])
+        row = session.get(Sample, sample_id, options=[joinedload(Sample.episode).joinedload(Episode.round)])
     assert row is not None  # the lease's foreign key guarantees it
     return row
 
@@ -128,7 +128,9 @@ def lease():
         return jsonify(lease=None, progress=progress(current_user.id))
     if view is not None:
         try:
-            _show_in_view(view, grant.token)
+            if _viewer().sample_of(view) != grant.sample_id:  # a retried lease: the view shows it already
+                _show_sample(view, grant.sample_id)  # granted just now: the lease needs no look-up
+            _viewer().lease_checked(view, current_user.id, grant.token)
         except Exception:
             release_lease(database(), grant.token, current_user.id)  # a refused request holds nothing
             raise
@@ -344,12 +346,17 @@ def _show_in_view(view_id: str, token: str) -> None:
     viewer.check_owner(view_id, current_user.id)
     lease = live_lease(token, current_user.id)
     if viewer.sample_of(view_id) != lease.sample_id:
-        row = _sample_of(lease)
-        arrays = load_arrays(cached_arrays(current_app), row, ["xyz", "rgb"])
-        prediction = prediction_of(row)
-        candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
-        viewer.show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
+        _show_sample(view_id, lease.sample_id)
     viewer.lease_checked(view_id, current_user.id, token)
+
+
+def _show_sample(view_id: str, sample_id: int) -> None:
+    """Put a sample the caller holds a live lease on in their 3D view."""
+    row = _sample_of(sample_id)
+    arrays = load_arrays(cached_arrays(current_app), row, ["xyz", "rgb"])
+    prediction = prediction_of(row)
+    candidates = np.zeros((0, 3), np.float32) if prediction is None else prediction.candidates_xyz
+    _viewer().show(view_id, current_user.id, row.id, arrays["xyz"], arrays["rgb"], candidates)
 
 
 @bp.get("/view/<view_id>")

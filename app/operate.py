@@ -183,8 +183,8 @@ def console_snapshot(db: Database) -> dict[str, Any]:
 def _render_console(form: Mapping[str, Any], garment_ids: list[str], status: int = 200):
     snapshot = console_snapshot(database())
     return (
-        render_template("operate/index.html", live=LIVE, flag_after=skips.FLAG_AFTER, stale_after=HEARTBEAT_STALE_SECONDS,
-                        form=form, chosen=set(garment_ids),
+        render_template("operate/index.html", live=LIVE, flag_after=skips.FLAG_AFTER,
+                        stale_after=HEARTBEAT_STALE_SECONDS, form=form, chosen=set(garment_ids),
                         categories=list(GarmentCategory), backends=list(Backend), policies=POLICY_LABELS,
                         **snapshot),
         status,

@@ -22,9 +22,10 @@ How a viser client is bound to a person (viser itself has no authentication):
    another view's sample.
 
 Clicks: ``client.scene.on_click`` gives a ray, not a hit point, so the server picks the cloud
-point nearest the ray (``nearest_point``), or, for a place target (the page says which points
-are), the point where the ray meets the table plane z = 0 (``View.target_point``). Candidate markers are clickable too (a click on one
-snaps to that candidate), and a click on a marker fires both the marker's and the scene's
+point nearest the ray (``nearest_point``) when it lies within ``SNAP_RADIUS_M`` of the ray (a
+click farther off the cloth is not taken, and the page is told why), or, for a place target (the
+page says which points are), the point where the ray meets the table plane z = 0
+(``View.target_point``). Candidate markers are clickable too (a click on one snaps to that candidate), and a click on a marker fires both the marker's and the scene's
 callback, so the second report of the same ray is dropped (``View.click``). The page learns
 about picked points by a long poll (``Viewer.wait_state``, served by ``app.annotate``): its
 request waits until the view changes, so a click reaches the page as soon as viser reports
