@@ -10,7 +10,8 @@ that same state and scores it with ``expert.fling_pair_score``. Prints, per cate
 rank correlation between score and the coverage the fling reached (within each state, then the
 mean over states), the pairwise agreement (of two pairs from one state whose coverages differ by
 more than ``TIE_COVERAGE``, how often the higher score reached the higher coverage), how often the
-fold1 check claimed a fold after a single fling, and the median crossings after the flings.
+fold1 check claimed a fold after a single fling, and the median crossings after the flings (taken
+as ``rig.CROSSINGS_LABEL`` says, on a copy of the rig: the rollout itself goes on unrested).
 The defaults take a few minutes on two cores (every fling is simulated); ``--states 6 --pairs 8``
 gives the figures quoted in the oracle's docstring. ``--save FILE.npz`` keeps every rollout.
 
@@ -36,6 +37,7 @@ solver's substeps (``HALF_SUBSTEPS``, the annotator's ``quick`` oracle).
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -43,11 +45,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robot_worker.sim.coarse import HALF_SUBSTEPS, CoarseTwin
-from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import fling_pair_score
 from robot_worker.sim.garment import garment_set
 from robot_worker.sim.metrics import Metrics
-from robot_worker.sim.rig import SimRig
+from robot_worker.sim.rig import CROSSINGS_LABEL, SimRig
 
 TIE_COVERAGE = 0.02  # coverages nearer than this count as a tie, which no comparison label can get right
 MIN_PAIR_DISTANCE = 0.1  # m, as the expert's flings
@@ -139,11 +140,22 @@ def candidate_pairs(rig: SimRig, points_xyz: np.ndarray, points_nocs: np.ndarray
     return pairs[:count]
 
 
-def fling_from(rig: SimRig, state: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> Metrics | None:
+def fling_from(rig: SimRig, state: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+               landed: list[SimRig] | None = None) -> Metrics | None:
     """The metrics a fling by world points ``p1`` and ``p2`` reaches from ``state``; None when the
-    rig refuses the grasp."""
+    rig refuses the grasp. With ``landed``, a copy of the rig as the fling left it, before the
+    untangling pass, is appended to it, for a crossings figure after a rest
+    (``SimRig.rested_crossings``) outside the rollout's time; the rig itself then runs the pass,
+    so its metrics are the ones a worker sees."""
     rig.cloth.set_state(state)
-    outcome = rig.fling(np.asarray(p1, float), np.asarray(p2, float))
+    rig.recovery = landed is None
+    try:
+        outcome = rig.fling(np.asarray(p1, float), np.asarray(p2, float))
+        if outcome.ok and landed is not None:
+            landed.append(copy.deepcopy(rig))
+            rig.recover()
+    finally:
+        rig.recovery = True
     return rig.metrics() if outcome.ok else None
 
 
@@ -201,12 +213,13 @@ def main() -> None:
             for i, j in pairs:
                 p1, p2 = obs.points_xyz[i], obs.points_xyz[j]
                 began = time.perf_counter()
-                after = fling_from(rig, state, p1, p2)
+                landed: list[SimRig] = []
+                after = fling_from(rig, state, p1, p2, landed)
                 rollout_seconds += time.perf_counter() - began
                 if after is None:
                     continue
                 flung = rig.positions.astype(np.float32)
-                knots.append(count_crossings(rig.positions, rig.mesh))
+                knots.append(landed[0].rested_crossings())
                 again = [coverage_of(fling_from(rig, state + noise.normal(0.0, STATE_NOISE, state.shape), p1, p2))
                          for _ in range(args.repeats - 1)]
                 reruns.append(np.nanmean(again) if again else np.nan)
@@ -267,7 +280,7 @@ def main() -> None:
             print(f"  the twins' mean ({sum(twin_seconds.values()) / max(flings, 1):.2f} s a fling) "
                   f"against the outcome: {together.summary()}")
         print(f"  fold1 check true after a single fling: {claimed} of {flings}")
-        print(f"  crossings after the flings: median {np.median(knots) if knots else float('nan'):.0f}")
+        print(f"  crossings after the flings ({CROSSINGS_LABEL}): median {np.median(knots) if knots else float('nan'):.0f}")
     if args.save:
         positions = np.empty(len(saved["positions"]), dtype=object)  # vertex counts differ by garment
         positions[:] = saved.pop("positions")

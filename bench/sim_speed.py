@@ -6,9 +6,11 @@ Prints wall seconds per crumple, fling, pick-and-place, render and whole expert 
 both categories; the real-time factor (simulated / wall seconds); the renderer against open3d's
 RaycastingScene in the same process; and, over seeded expert episodes, the fraction reaching
 coverage >= 0.8 within 5 flings, the fold1+fold2 success rate and mean coverage after each step;
-and how knotted the solver and its untangling pass leave the garment (edge-triangle crossings
-more than ``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple, after each kind of
-primitive and at the end of the episode).
+and how knotted the solver leaves the garment (edge-triangle crossings more than
+``crossings.LOCAL_HOPS`` mesh edges apart, after the crumple and after each kind of primitive),
+each taken as ``rig.CROSSINGS_LABEL`` says: after ``REST_SECONDS`` of rest (``SimRig.rest``) and
+before the untangling pass, which then runs, so the episode goes on as the worker's would, with
+the cloth's rest between primitives (its wall time is not counted in the episode's).
 Prints the machine's load average too: other processes skew the wall times.
 """
 
@@ -22,24 +24,34 @@ from collections import defaultdict
 import numpy as np
 
 from robot_worker.sim.camera import render
-from robot_worker.sim.crossings import count_crossings
 from robot_worker.sim.expert import UNFOLDING, run_expert_episode
 from robot_worker.sim.garment import garment_set
-from robot_worker.sim.rig import SimRig
+from robot_worker.sim.rig import CROSSINGS_LABEL, SimRig
 from store.enums import ActionType
 
 
 class CrossingsAfterEachPrimitive(SimRig):
     """A SimRig that counts crossings after every primitive it runs (``_run`` is where each of
-    fling, pick_and_place and drag ends), outside the primitive's timed wall seconds."""
+    fling, pick_and_place and drag ends), outside the primitive's timed wall seconds: it rests the
+    cloth, counts, and only then runs the untangling pass the primitive would have ended with
+    (``recovery`` is off), so no figure is taken from the state the pass makes."""
 
     def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+        super().__init__(*args, recovery=False, **kwargs)
         self.crossings_after: list[int] = []
+        self.measuring_seconds = 0.0  # wall seconds of the rests and counts, kept out of the episode's
+
+    def rested_then_recovered(self) -> int:
+        """The crossings after a rest (``rested_crossings``), then the recovery step."""
+        start = time.perf_counter()
+        count = self.rested_crossings()
+        self.recover()
+        self.measuring_seconds += time.perf_counter() - start
+        return count
 
     def _run(self, action, points):
         outcome = super()._run(action, points)
-        self.crossings_after.append(count_crossings(self.positions, self.mesh))
+        self.crossings_after.append(self.rested_then_recovered())
         return outcome
 
 
@@ -85,11 +97,10 @@ def main() -> None:
             t0 = time.perf_counter()
             render(rig.positions, rig.mesh.faces, rig.camera)
             times["render"].append(time.perf_counter() - t0)
-            crumple_crossings = count_crossings(rig.positions, rig.mesh)
+            crumple_crossings = rig.rested_then_recovered()
             records = run_expert_episode(rig)
-            times["expert episode (crumple included)"].append(time.perf_counter() - start)
+            times["expert episode (crumple included)"].append(time.perf_counter() - start - rig.measuring_seconds)
             crossings["after the crumple"].append(crumple_crossings)
-            crossings["at the end"].append(count_crossings(rig.positions, rig.mesh))
             executed = [r.action.action_type.value for r in records if r.outcome is not None]
             for kind, count in zip(executed, rig.crossings_after, strict=True):
                 crossings[f"after a {kind}"].append(count)
@@ -128,7 +139,7 @@ def main() -> None:
         print(f"  coverage >= 0.8 within 5 unfolding actions (flings, drags, pulls): "
               f"{smoothed_unfolding / args.episodes:.2f}")
         print(f"  fold1 + fold2 success rate:      {folded / args.episodes:.2f}")
-        print(f"  non-local crossings (edges through the garment; {len(rig.cloth.edges)} edges): " + ", ".join(
+        print(f"  non-local crossings ({CROSSINGS_LABEL}; edges through the garment; {len(rig.cloth.edges)} edges): " + ", ".join(
             f"{name} median {np.median(v):.0f} (max {np.max(v)})" for name, v in crossings.items()))
         print("  mean coverage after step: " + ", ".join(
             f"{step + 1}: {np.mean(v):.2f} (n={len(v)})" for step, v in sorted(coverage_after.items())))

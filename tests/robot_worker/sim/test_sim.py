@@ -36,6 +36,15 @@ def coarse(category: str = "short_sleeve", index: int = 0) -> GarmentTemplate:
     return dataclasses.replace(template, spacing=0.035)
 
 
+def rested_figure(rig: SimRig) -> int:
+    """The crossings figure on a rig made with ``recovery=False`` (after a rest, before any
+    recovery step: ``SimRig.rested_crossings``), then the recovery step the rig skipped, so the
+    test goes on from the state a worker's rig would be in."""
+    count = rig.rested_crossings()
+    rig.recover()
+    return count
+
+
 def test_params_round_trip_and_validation():
     template = garment_set("long_sleeve", "test", 1, seed=3)[0]
     assert GarmentTemplate.from_params(template.params) == template
@@ -206,7 +215,7 @@ def test_a_pull_wider_than_the_cloth_stops_where_it_is_taut(category):
     arms stop where the hem is taut and the shirt lies as it was. Carried to the places as
     asked, the cloth's tethers fought the grippers (edges 27-43 % stretched) and the shirt blew
     up (334-437 crossings, the hems 0.23 m apart after the release)."""
-    rig = SimRig(coarse(category), seed=0)
+    rig = SimRig(coarse(category), seed=0, recovery=False)
     rig.cloth.set_state(rig.mesh.canonical.copy())
     hems = [rig.mesh.keypoints[name] for name in ("right_hem", "left_hem")]
     picks = [rig.positions[v].copy() for v in hems]
@@ -216,7 +225,7 @@ def test_a_pull_wider_than_the_cloth_stops_where_it_is_taut(category):
     length = rig.cloth.geodesic(hems[0])[hems[1]]
     assert np.linalg.norm(rig.positions[hems[0]] - rig.positions[hems[1]]) > 0.9 * length
     assert rig.cloth.edge_strain().max() < 0.15
-    assert count_crossings(rig.positions, rig.mesh) <= 5
+    assert rig.rested_crossings() <= 5
 
 
 @pytest.mark.parametrize("category", ["short_sleeve", "long_sleeve"])
@@ -287,46 +296,70 @@ def test_crumple_is_finite_bounded_and_deterministic(coarse_crumples):
 
 
 @pytest.mark.slow
-def test_the_crumple_leaves_few_sheets_through_each_other(coarse_crumples):
+@pytest.mark.xfail(strict=True, reason="issue 33 item 1: the solver alone lets cloth through cloth; the untangling pass hid it and a rest brings it back")
+def test_the_crumple_leaves_few_sheets_through_each_other():
     """Issue 13 item 1: every episode starts from a shirt lifted by one point and dropped onto
     itself. With a primitive's 12 substeps a falling layer crossed the layer gap in under two
     substeps and the drop left these coarse shirts with a median of 108.5 crossings (short and long
     sleeves, 3 seeds each: 100, 117, 17 and 157, 145, 27); at 36 substeps 26.5 (6, 30, 11 and
     62, 46, 23); at ``crumple_substeps`` (72) 8 (4, 14, 8 and 54, 6, 8); with the untangling
     pass after it, 0 (0, 0, 0 and 5, 0, 0). On the bench's full ~2 cm grid, 50 episodes a
-    category, the median is 0 (issue 13's aim: at most 5)."""
-    crossings = [count_crossings(rig.positions, rig.mesh) for rig in coarse_crumples.values()]
+    category, the median is 0 (issue 13's aim: at most 5). Those figures were taken straight
+    after the pass; after 1 s of rest and before any pass (issue 33), 21 (31, 22, 14 and 79, 13,
+    20), which is what the solver's own self-contact has to bring under 5."""
+    crossings = []
+    for category, seed in [(c, s) for c in ("short_sleeve", "long_sleeve") for s in range(3)]:  # as coarse_crumples
+        rig = SimRig(coarse(category, index=seed), seed=seed, recovery=False)
+        rig.reset("random_lift")
+        crossings.append(rig.rested_crossings())
     assert np.median(crossings) <= 5, crossings
 
 
-@pytest.mark.slow
-def test_shoulder_fling_raises_mean_coverage_without_knotting_the_garment():
-    """Over 6 crumpled shirts whose shoulders the arms reach (not the issue's 20, for the time
-    budget; the bench runs 50) on a coarse 3.5 cm grid. The solver keeps most sheets from
-    passing through each other (a knotted shirt hangs as a lump and lands as one). Counted along
-    the mesh, which sees one layer through the other, the crumples and flings here left a median
-    of 36.5 crossings before the crumple had its own substeps, 16 with 36 of them and a
-    primitive's 12 for the landing, 3.5 with ``crumple_substeps`` and ``landing_substeps``
-    (issue 13's aim: at most 5 after the crumple and after each primitive)."""
+@pytest.fixture(scope="module")
+def shoulder_flings() -> tuple[list[float], list[float], list[int]]:
+    """Coverage before and after a shoulder fling of 6 crumpled coarse shirts whose shoulders the
+    arms reach, and the crossings after each crumple and fling (``rested_figure``)."""
     before, after, crossings = [], [], []
     for seed in range(12):
-        rig = SimRig(coarse(index=seed % 3), seed=seed)
+        rig = SimRig(coarse(index=seed % 3), seed=seed, recovery=False)
         rig.reset("random_lift")
+        crumpled = rested_figure(rig)
         kp = rig.mesh.keypoints
         shoulders = [rig.positions[kp[name]].copy() for name in ("right_shoulder", "left_shoulder")]
         if not all(rig.reachable(p) for p in shoulders):
             continue  # the expert would drag it closer first
         before.append(rig.metrics().coverage)
-        crossings.append(count_crossings(rig.positions, rig.mesh))
+        crossings.append(crumpled)
         outcome = rig.fling(*shoulders)
         assert outcome.ok, outcome.reason
+        crossings.append(rested_figure(rig))
         after.append(rig.metrics().coverage)
-        crossings.append(count_crossings(rig.positions, rig.mesh))
         if len(after) == 6:
             break
+    return before, after, crossings
+
+
+@pytest.mark.slow
+def test_shoulder_fling_raises_mean_coverage(shoulder_flings):
+    """Over 6 crumpled shirts whose shoulders the arms reach (not the issue's 20, for the time
+    budget; the bench runs 50) on a coarse 3.5 cm grid."""
+    before, after, _ = shoulder_flings
     assert len(after) == 6
     assert np.mean(after) > np.mean(before) + 0.2
     assert np.mean(after) > 0.75
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 33 item 1: the solver alone lets cloth through cloth; the untangling pass hid it and a rest brings it back")
+def test_shoulder_flings_leave_few_sheets_through_each_other(shoulder_flings):
+    """The solver keeps most sheets from passing through each other (a knotted shirt hangs as a
+    lump and lands as one). Counted along the mesh, which sees one layer through the other, the
+    crumples and flings of ``shoulder_flings`` left a median of 36.5 crossings before the crumple
+    had its own substeps, 16 with 36 of them and a primitive's 12 for the landing, 3.5 with
+    ``crumple_substeps`` and ``landing_substeps`` (issue 13's aim: at most 5 after the crumple and
+    after each primitive), all straight after the untangling pass. After 1 s of rest and before
+    the pass (issue 33): a median of 14 (31, 10, 22, 4, 14, 0, ...)."""
+    _, _, crossings = shoulder_flings
     assert np.median(crossings) <= 5, crossings
 
 
@@ -362,13 +395,15 @@ def test_folding_a_flat_shirt_twice_lays_cloth_on_cloth_without_crossings():
     four layers of the collar half and the folded sleeves. Released at a fixed height (2 cm,
     under that pile), the grippers pressed the hem's layers through it: 11 crossings here (12
     and 6 on two more shirts). Released a layer above the cloth already there, none."""
-    rig = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0)
+    rig = SimRig(garment_set("short_sleeve", "train", 1)[0], seed=0, recovery=False)
     rig.cloth.set_state(rig.mesh.canonical.copy())
     rig.cloth.settle(max_seconds=1.0)
+    crossings = []
     for action in (ActionType.fold1, ActionType.fold2):
         assert execute(rig, fold_action(rig, rig.observe(), action)).ok
+        crossings.append(rested_figure(rig))
     assert rig.metrics().fold2
-    assert count_crossings(rig.positions, rig.mesh) <= 5
+    assert max(crossings) <= 5, crossings
 
 
 def test_count_crossings_sees_a_sheet_through_another():
@@ -460,14 +495,18 @@ def test_untangling_brings_a_layer_pushed_through_the_other_back():
 
 
 @pytest.mark.slow
-def test_a_fling_leaves_no_edge_through_the_cloth():
+def test_the_untangling_pass_undoes_what_a_fling_left_through_the_cloth():
     """Issue 13 item 1, end to end: a fling of a crumpled short sleeve by two arbitrary visible
     points left 43 crossings. The pass's first stage (enclosed regions) brought that to 15; the
-    rest (edges through edges, a seam through the body beside it) only the second could undo."""
+    rest (edges through edges, a seam through the body beside it) only the second could undo.
+    A check of the recovery step itself, not a figure of the cloth: those are taken after a rest
+    and before the pass (issue 33), and the rest brings crossings back."""
     rig = SimRig(garment_set("short_sleeve", "train", 3)[2], seed=2)
     rig.reset()
     points = rig.observe().points_xyz.astype(float)
+    rig.recovery = False  # the fling ends with the solver's state; the pass runs below
     assert rig.fling(points[0], points[len(points) // 2]).ok
+    assert rig.recover() > 0
     assert count_crossings(rig.positions, rig.mesh) == 0
 
 
