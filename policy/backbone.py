@@ -7,6 +7,8 @@ One implementation: spconv is a hard requirement, so a second, hand-written one 
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -60,11 +62,25 @@ def _cpu_stream() -> int:
     return 0
 
 
+def quiet_fx_tracing_notice() -> None:
+    """spconv's ``SparseConvTensor`` asks torch.fx whether it is being traced, and torch logs, once
+    per process, that the question is deprecated for spconv to change: nothing a FoldLoop user can
+    act on (``make demo`` printed it 6 times). Only that one message is filtered out."""
+    fx_log = logging.getLogger("torch.fx._symbolic_trace")
+    if not any(f is _not_fx_tracing_notice for f in fx_log.filters):
+        fx_log.addFilter(_not_fx_tracing_notice)
+
+
+def _not_fx_tracing_notice(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("is_fx_tracing will return true")
+
+
 class SpconvKit:
     """spconv modules; layers of one level share an ``indice_key`` so their kernel maps are reused."""
 
     def __init__(self) -> None:
         patch_spconv_for_cpu()
+        quiet_fx_tracing_notice()
         import spconv.pytorch as spconv
 
         self.sp = spconv

@@ -41,3 +41,18 @@ def test_spconv_cpu_patch_is_still_needed():
     """)
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode != 0 and "cuda" in run.stderr.lower(), run.stderr[-2000:]
+
+
+def test_a_forward_pass_prints_no_torch_fx_notice_but_other_warnings_still_show():
+    """torch's is_fx_tracing deprecation notice (spconv's to act on) is not shown to users; the
+    filter takes that one message only."""
+    script = textwrap.dedent("""
+        import logging, torch
+        from policy.backbone import SparseResUNet
+        from policy.config import TINY
+        SparseResUNet(TINY)(torch.rand(1, 300, 3))
+        logging.getLogger("torch.fx._symbolic_trace").warning("another torch.fx warning")
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "is_fx_tracing" not in run.stderr and "another torch.fx warning" in run.stderr
