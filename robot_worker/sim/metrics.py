@@ -25,9 +25,10 @@ ON_BODY_FRACTION = 0.5
 # fold2 lays the hem half on the collar half: its body vertices must lie, on average, within
 # FOLD2_MEAN (of sqrt(area)) of their mirror images across the body's middle line and
 # ON_BODY_FRACTION of them over the collar half's cloth, and the sleeves stay inside the body's
-# outline, as fold1 left them. Measured on the expert's 4 cm held-out episodes: its fold2s 0.94-0.99
-# of the hem half over the collar half, sleeves 1.0 inside; flung bundles 0.27-0.80 over, their
-# worse sleeve 0.13-0.58 inside. The mean alone let a shirt flung half folded, sleeves out, pass.
+# outline, as fold1 left them. Measured on the expert's 12 long-sleeve held-out episodes (4 cm grid):
+# its fold2s 0.93-0.99 of the hem half over the collar half, sleeves 0.98-1.0 inside; the 5 flung
+# bundles nearest to passing, of 70 flings on that grid, 0.27-0.80 over, their worse sleeve 0.13-0.58
+# inside. The mean alone let a shirt flung half folded, sleeves out, pass.
 FOLD2_MEAN = 0.12
 SLEEVE_INSIDE_FRACTION = 0.9  # share of each sleeve's vertices within the body's outline (fold1, fold2)
 
