@@ -748,3 +748,35 @@ def test_a_crumple_out_of_reach_is_crumpled_again(monkeypatch):
     monkeypatch.setattr(rig_module, "MAX_CRUMPLES", 1)
     assert not crumpled(6).all_in_reach()
     np.testing.assert_array_equal(crumpled(0).positions, in_reach.positions)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 33 item 1: the solver alone lets cloth through cloth")
+def test_a_rested_random_fling_is_untangled_and_unstretched():
+    """Issue 33's "done means", on the garments' own ~2 cm grid: 1 s of rest after a random_lift
+    crumple and after a fling by a random pair of reachable visible points (at least 10 cm
+    apart), 3 seeds a category, before any recovery step: a median of at most 5 crossings, no
+    edge stretched more than 30 %, no vertex more than 2 mm under the table. Measured from
+    outside before item 1: 10 / 6 / 26 and 0 / 29 / 11 crossings after the flings (seeds 0 / 2 / 4);
+    here a median of 29.5 over the 12 figures (short sleeves, crumple then fling: 0, 13; 22, 56;
+    17, 20), with strain (at most 17 % there) and the table holding: the crossings fail it."""
+    crossings, strain, lowest = [], [], []
+    for category in ("short_sleeve", "long_sleeve"):
+        for seed in (0, 2, 4):
+            rig = SimRig(garment_set(category, "train", seed + 1)[seed], seed=seed, recovery=False)
+            rig.reset("random_lift")
+            for flung in (False, True):
+                if flung:
+                    points = rig.observe().points_xyz.astype(float)
+                    rng = np.random.default_rng(seed)
+                    while True:
+                        i, j = rng.choice(len(points), 2, replace=False)
+                        if (rig.reachable(points[i]) and rig.reachable(points[j])
+                                and np.linalg.norm(points[i] - points[j]) >= 0.1):
+                            break
+                    assert rig.fling(points[i], points[j]).ok
+                crossings.append(rig.rested_crossings())
+                strain.append(float(rig.cloth.edge_strain().max()))
+                lowest.append(float(rig.positions[:, 2].min()))
+                rig.recover()
+    assert np.median(crossings) <= 5 and max(strain) <= 0.3 and min(lowest) >= -0.002, (crossings, strain, lowest)
