@@ -11,13 +11,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from sqlalchemy import select
 
 from policy.types import POINT_ACTIONS, Prediction, best_safe_pair, pick_place_fields
 from store.accounts import create_user
 from store.blobs import BlobStore
 from store.db import Database
 from store.enums import ActionType, Backend, GarmentCategory, Role, Split
-from store.models import Garment, Sample, User
+from store.models import Episode, Garment, Sample, User
 from store.questions import UNSAFE_PAIR_DISTANCE_M
 from store.rounds import RoundSpec, claim_next_episode, start_round
 from store.samples import SampleFields, log_sample
@@ -170,3 +171,15 @@ class CountedCloud(np.ndarray):
             CountedCloud.touched += max(np.size(value) for value in inputs)
         plain = [np.asarray(value) if isinstance(value, CountedCloud) else value for value in inputs]
         return getattr(ufunc, method)(*plain, **kwargs)
+
+
+def round_episodes(db: Database, round_id: int) -> list[Episode]:
+    """A round's episodes, in their order within the round."""
+    with db.session() as session:
+        return list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
+
+
+def episode_samples(db: Database, episode_id: int) -> list[Sample]:
+    """An episode's samples, step by step."""
+    with db.session() as session:
+        return list(session.scalars(select(Sample).where(Sample.episode_id == episode_id).order_by(Sample.step)))

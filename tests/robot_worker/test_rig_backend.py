@@ -20,9 +20,8 @@ from click.testing import CliRunner
 from mocks import lab_rigs
 from mocks.lab_rigs import calibration_file
 from mocks.mock_rig import MockRig, publish_tiny, start
-from sqlalchemy import select
 
-from factories import make_accounts, make_garment
+from factories import episode_samples, make_accounts, make_garment, round_episodes
 from foldloop.cli import main
 from learner.datasets import FeedbackDataset, SplitRule, feedback_records
 from policy import TINY
@@ -31,22 +30,12 @@ from robot_worker.rig import RigStopped, connected
 from robot_worker.worker import Refused, RigHalted, Worker, WorkerConfig
 from store.enums import Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
 from store.leasing import lease_next_sample, submit_annotation
-from store.models import CollectionRound, Episode, Sample, WorkerHeartbeat
+from store.models import CollectionRound, Sample, WorkerHeartbeat
 
 RIG = WorkerConfig(backend=Backend.rig, rig="mocks.lab_rigs:coarse", worker_id="lab-1", once=True,
                    poll_seconds=0.1, heartbeat_seconds=0.2, episode=EpisodeConfig(max_steps=2, max_unfold_steps=1))
 GROUND_TRUTH = {"nocs", "vertex", "sim_state"}
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _episodes(db, round_id):
-    with db.session() as session:
-        return list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
-
-
-def _samples(db, episode_id):
-    with db.session() as session:
-        return list(session.scalars(select(Sample).where(Sample.episode_id == episode_id).order_by(Sample.step)))
 
 
 @pytest.mark.slow
@@ -59,12 +48,12 @@ def test_a_checkpoint_round_runs_on_a_lab_rig_without_ground_truth(any_db, blobs
     worker = Worker(any_db, blobs, dataclasses.replace(RIG, calibration=calibration))
     worker.run()
     assert lab_rigs.EVENTS == ["connect", "close"]  # one rig for the worker's life, both episodes on it
-    episodes = _episodes(any_db, collection_round.id)
+    episodes = round_episodes(any_db, collection_round.id)
     assert [e.status in (EpisodeStatus.succeeded, EpisodeStatus.failed) for e in episodes] == [True, True]
     assert all(e.worker_id == "lab-1" and e.checkpoint_version == version for e in episodes)
     assert all(e.final_coverage is None and e.final_iou is None for e in episodes)  # nothing to measure them by
     for episode in episodes:
-        samples = _samples(any_db, episode.id)
+        samples = episode_samples(any_db, episode.id)
         assert samples and [s.step for s in samples] == list(range(len(samples)))
         for sample in samples:
             assert {"xyz", "rgb", "image", "depth", "mask", "pred_nocs"} <= set(sample.blobs)
@@ -118,7 +107,7 @@ def test_an_emergency_stop_hands_the_episode_back_closes_the_rig_and_stops_the_w
     with pytest.raises(RigHalted, match="the rig stopped: emergency stop pressed; episode 1 was handed back"):
         Worker(db, blobs, config).run()
     assert lab_rigs.EVENTS == ["connect", "close"]
-    first, second, fresh = _episodes(db, collection_round.id)
+    first, second, fresh = round_episodes(db, collection_round.id)
     assert first.status is EpisodeStatus.abandoned and second.status is fresh.status is EpisodeStatus.pending
     assert (fresh.seed, fresh.init_recipe) == (first.seed, first.init_recipe)
 
@@ -142,7 +131,7 @@ def test_a_crash_hands_the_episode_back_and_closes_the_rig(db, blobs, tmp_path, 
     with pytest.raises(ZeroDivisionError):
         Worker(db, blobs, config).run()
     assert lab_rigs.EVENTS == ["connect", "close"]
-    old, fresh = _episodes(db, collection_round.id)
+    old, fresh = round_episodes(db, collection_round.id)
     assert old.status is EpisodeStatus.abandoned and fresh.status is EpisodeStatus.pending
 
 
@@ -208,16 +197,16 @@ def test_ctrl_c_finishes_the_step_hands_the_episode_back_and_closes_the_rig(db, 
     command = [str(Path(sys.executable).parent / "foldloop"), "worker", "--backend", "rig", "--worker-id", "lab-2",
                "--calibration", str(calibration_file(tmp_path)), "--max-steps", "8", "--heartbeat", "0.5"]
     worker = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    (episode,) = _episodes(db, collection_round.id)
+    (episode,) = round_episodes(db, collection_round.id)
     deadline = time.monotonic() + 120
-    while not _samples(db, episode.id):
+    while not episode_samples(db, episode.id):
         assert worker.poll() is None and time.monotonic() < deadline, worker.stdout.read()
         time.sleep(0.05)
     worker.send_signal(signal.SIGINT)
     log = worker.communicate(timeout=120)[0]
     assert worker.returncode == 0 and "got SIGINT: finishing the step in flight" in log, log
     assert "Traceback" not in log and log.index("given back") < log.index("rig closed")
-    old, fresh = _episodes(db, collection_round.id)
+    old, fresh = round_episodes(db, collection_round.id)
     assert old.status is EpisodeStatus.abandoned and fresh.status is EpisodeStatus.pending
 
 

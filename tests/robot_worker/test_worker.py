@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from factories import episode_samples, round_episodes
 from mocks.mock_rig import MockRig, publish_tiny, sim_garment, start
-from sqlalchemy import select
 
 from foldloop.cli import main
 from robot_worker.episode import EpisodeConfig
@@ -18,23 +18,13 @@ from robot_worker.rig import ACTION_POINT_COUNTS
 from robot_worker.worker import Refused, Worker, WorkerConfig
 from store.checkpoints import add_checkpoint, publish_checkpoint
 from store.enums import ActionType, Backend, EpisodeStatus, GarmentCategory, RoundPolicy, RoundStatus
-from store.models import CollectionRound, Episode, Sample, WorkerHeartbeat
+from store.models import CollectionRound, WorkerHeartbeat
 from store.rounds import change_round
 
 FAST = WorkerConfig(backend=Backend.sim, worker_id="w1", once=True, poll_seconds=0.1, heartbeat_seconds=0.2,
                     episode=EpisodeConfig(max_steps=2, max_unfold_steps=1), sim_spacing=0.035, image_scale=0.25)
 FINISHED = {EpisodeStatus.succeeded, EpisodeStatus.failed}
 OBSERVATION_ARRAYS = {"xyz", "rgb", "image", "depth", "mask", "nocs", "vertex", "sim_state"}
-
-
-def _episodes(db, round_id):
-    with db.session() as session:
-        return list(session.scalars(select(Episode).where(Episode.round_id == round_id).order_by(Episode.index)))
-
-
-def _samples(db, episode_id):
-    with db.session() as session:
-        return list(session.scalars(select(Sample).where(Sample.episode_id == episode_id).order_by(Sample.step)))
 
 
 def _mock_worker(db, blobs, rigs, **config):
@@ -50,11 +40,11 @@ def test_one_worker_runs_a_round_of_three(any_db, blobs):
     version = publish_tiny(any_db, blobs)
     collection_round = start(any_db, garment, episodes=3)
     _mock_worker(any_db, blobs, [MockRig(seed=i) for i in range(3)]).run()
-    episodes = _episodes(any_db, collection_round.id)
+    episodes = round_episodes(any_db, collection_round.id)
     assert all(e.status in FINISHED for e in episodes)
     assert all(e.worker_id == "w1" and e.checkpoint_version == version and e.steps == 2 for e in episodes)
     for episode in episodes:
-        samples = _samples(any_db, episode.id)
+        samples = episode_samples(any_db, episode.id)
         assert [s.step for s in samples] == list(range(len(samples))) and len(samples) >= 2
         for sample in samples:
             assert OBSERVATION_ARRAYS | {"pred_nocs", "pred_index"} <= set(sample.blobs)
@@ -73,8 +63,8 @@ def test_the_simulator_runs_a_checkpoint_episode(db, blobs):
     version = publish_tiny(db, blobs)
     collection_round = start(db, garment, episodes=1)
     Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=1))).run()
-    (episode,) = _episodes(db, collection_round.id)
-    (sample,) = _samples(db, episode.id)
+    (episode,) = round_episodes(db, collection_round.id)
+    (sample,) = episode_samples(db, episode.id)
     assert episode.status is EpisodeStatus.failed and episode.checkpoint_version == version
     assert OBSERVATION_ARRAYS | {"pred_nocs", "pred_index"} <= set(sample.blobs)
     assert 0 < sample.metrics_before["coverage"] <= 1.5 and sample.prediction["action_type"]
@@ -85,8 +75,8 @@ def test_an_expert_round_logs_demonstrations_in_the_stores_point_order(db, blobs
     garment = sim_garment(db, category="short_sleeve")
     collection_round = start(db, garment, episodes=1, policy=RoundPolicy.expert, seed=2)
     Worker(db, blobs, dataclasses.replace(FAST, episode=EpisodeConfig(max_steps=3))).run()
-    (episode,) = _episodes(db, collection_round.id)
-    samples = _samples(db, episode.id)
+    (episode,) = round_episodes(db, collection_round.id)
+    samples = episode_samples(db, episode.id)
     assert episode.status in (EpisodeStatus.succeeded, EpisodeStatus.failed) and samples
     for sample in samples:
         assert sample.prediction is None and sample.checkpoint_version is None
@@ -108,7 +98,7 @@ def _two_episodes_publishing(db, blobs, publish):
     rigs[0].on_execute = lambda rig, n: publish() if n == 1 else None
     worker = _mock_worker(db, blobs, rigs)
     worker.run()
-    return worker, _episodes(db, collection_round.id), first
+    return worker, round_episodes(db, collection_round.id), first
 
 
 def test_a_checkpoint_published_mid_round_is_used_from_the_next_episode(db, blobs):
@@ -116,8 +106,8 @@ def test_a_checkpoint_published_mid_round_is_used_from_the_next_episode(db, blob
     publish = lambda: published.append(publish_tiny(db, blobs, seed=1))  # noqa: E731
     _, (one, two), first = _two_episodes_publishing(db, blobs, publish)
     assert (one.checkpoint_version, two.checkpoint_version) == (first, published[0])
-    assert {s.checkpoint_version for s in _samples(db, one.id)} == {first}
-    assert {s.checkpoint_version for s in _samples(db, two.id)} == {published[0]}
+    assert {s.checkpoint_version for s in episode_samples(db, one.id)} == {first}
+    assert {s.checkpoint_version for s in episode_samples(db, two.id)} == {published[0]}
 
 
 def test_a_checkpoint_that_fails_to_load_leaves_the_previous_one_in_use(db, blobs):
@@ -140,7 +130,7 @@ def test_without_a_usable_checkpoint_the_worker_refuses_the_round(db, blobs, mon
     collection_round = start(db, garment, episodes=1)
     with pytest.raises(Refused, match="no published long_sleeve checkpoint"):
         _mock_worker(db, blobs, [MockRig()], round_id=collection_round.id).run()
-    assert _episodes(db, collection_round.id)[0].status is EpisodeStatus.pending  # nothing claimed
+    assert round_episodes(db, collection_round.id)[0].status is EpisodeStatus.pending  # nothing claimed
     monkeypatch.setenv("FOLDLOOP_DATABASE_URL", db.url)
     result = CliRunner().invoke(main, ["worker", "--round", str(collection_round.id), "--once"])
     assert result.exit_code == 1 and "Traceback" not in result.output
@@ -160,12 +150,12 @@ def test_a_paused_round_finishes_its_episode_and_claims_nothing_until_resumed(db
     rigs[0].on_execute = pause
     worker = _mock_worker(db, blobs, rigs)
     worker.run()
-    one, two = _episodes(db, collection_round.id)
+    one, two = round_episodes(db, collection_round.id)
     assert one.status in FINISHED and one.steps == 2  # ran to its end
     assert two.status is EpisodeStatus.pending and len(worker.results) == 1
     change_round(db, collection_round.id, "resume", actor="test")
     _mock_worker(db, blobs, rigs[1:]).run()
-    assert _episodes(db, collection_round.id)[1].status in FINISHED
+    assert round_episodes(db, collection_round.id)[1].status in FINISHED
 
 
 def test_an_aborted_round_stops_after_the_step_in_flight(db, blobs):
@@ -188,7 +178,7 @@ def test_an_aborted_round_stops_after_the_step_in_flight(db, blobs):
     rig.on_execute = abort_and_look
     worker = _mock_worker(db, blobs, [rig], episode=EpisodeConfig(max_steps=5), heartbeat_seconds=0.05)
     worker.run()
-    one, two = _episodes(db, collection_round.id)
-    assert one.status is EpisodeStatus.aborted and one.steps == 1 and len(_samples(db, one.id)) == 1
+    one, two = round_episodes(db, collection_round.id)
+    assert one.status is EpisodeStatus.aborted and one.steps == 1 and len(episode_samples(db, one.id)) == 1
     assert two.status is EpisodeStatus.aborted and len(rig.calls) == 1
     assert seen == {"state": "running", "episode": one.id, "step": 0}
