@@ -25,6 +25,10 @@ system-test: system-run
 # the whole system: store, accounts, garments, a tiny stage-1 checkpoint on the first run
 # (a few minutes, reused afterwards), a running round, then web + one worker + the learner
 DEMO_MIN_NEW ?= 10
+# the learner's simulation check between trainings: 4 episodes a checkpoint keep its next training
+# minutes away on one core (12, the default, are 24 episodes for a checkpoint and its parent); the
+# check rolls back only beyond its paired noise, so a small one is less sensitive, not wrong
+DEMO_EVAL_EPISODES ?= 4
 demo: venv system-run
 	$(BIN)/foldloop db upgrade
 	$(BIN)/foldloop users bootstrap
@@ -33,7 +37,7 @@ demo: venv system-run
 	@echo "The first run pretrains a tiny checkpoint (a few minutes). Then open http://127.0.0.1:5000/ as the"
 	@echo "annotator above: samples arrive within a minute, and $(DEMO_MIN_NEW) answers make the learner publish"
 	@echo "a new checkpoint that the worker's next episode uses. Ctrl-C stops everything."
-	$(BIN)/foldloop up --prepare --workers 1 --learner-args "--min-new $(DEMO_MIN_NEW)"
+	$(BIN)/foldloop up --prepare --workers 1 --learner-args "--min-new $(DEMO_MIN_NEW) --eval-episodes $(DEMO_EVAL_EPISODES)"
 
 test: venv system-test
 	$(BIN)/pytest -q -ra
