@@ -361,8 +361,7 @@ def test_unwritable_blob_store_gives_a_clear_error_and_writes_no_row(db, tmp_pat
     make_samples(db, LocalBlobStore(tmp_path / "blobs"), 1, points=300, garment=garment)
     with db.session() as session:
         before = session.scalar(select(func.count(Sample.id)))
-    broken = LocalBlobStore(tmp_path / "broken")
-    (tmp_path / "broken").rmdir()
+    broken = LocalBlobStore(tmp_path / "broken")  # its folder is made at its first write
     (tmp_path / "broken").write_text("not a folder")
     with pytest.raises(OSError) as raised:
         make_samples(db, broken, 1, points=300, seed=5, garment=garment)

@@ -69,4 +69,4 @@ def test_the_console_marks_silent_workers_shows_their_step_and_gives_their_episo
     assert [e.status for e in _episodes(db, collection_round.id)] == [EpisodeStatus.abandoned, EpisodeStatus.pending]
     assert _episodes(db, collection_round.id)[0].id == dead.id
     page = client.get("/operate/").data.decode()
-    assert "sim-dead" in page and "(stale)" in page and "checkpoint v7 failed to load; still using v6" in page
+    assert "sim-dead" in page and "(stale: no heartbeat for over" in page and "checkpoint v7 failed to load; still using v6" in page
